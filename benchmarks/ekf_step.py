@@ -1,0 +1,132 @@
+"""Time one EKF-SLAM step (predict + a 10-observation scan update) against the dense reference.
+
+Prints one JSON line per landmark count with the median step time, the dense seed-style
+reference's time on the same inputs, the memory floor (one in-place pass over P of the same size)
+and the step's peak traced memory. Usage: python benchmarks/ekf_step.py --json [--sizes 10 100]
+"""
+
+import argparse
+import json
+import pathlib
+import statistics
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+from slamcore import EkfSlam, FilterConfig, Observation, observe  # noqa: E402
+from slamcore.models import motion_jacobians, process_noise  # noqa: E402
+from tests import seed_reference as dense  # noqa: E402
+
+K_OBSERVED = 10
+CONFIG = FilterConfig(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02, gate_prob=None)
+
+
+def make_prior(rng, n_landmarks):
+    n = 3 + 2 * n_landmarks
+    mean = np.concatenate([[0.0, 0.0, 0.1], rng.uniform(-20, 20, 2 * n_landmarks)])
+    B = rng.normal(scale=0.05, size=(n, 4))
+    cov = B @ B.T
+    cov[np.diag_indices(n)] += 0.01
+    return mean, cov
+
+
+def make_scan(rng, mean, n_landmarks):
+    ids = rng.choice(n_landmarks, size=K_OBSERVED, replace=False)
+    obs = []
+    for i in sorted(ids):
+        z = observe(mean[:3], mean[3 + 2 * i : 5 + 2 * i]) + rng.normal(0, [0.1, 0.02])
+        obs.append(Observation(float(z[0]), float(z[1]), int(i)))
+    return obs
+
+
+def time_engine(ekf, scans, control):
+    times = []
+    for obs in scans:
+        t0 = time.perf_counter()
+        ekf.predict(*control)
+        ekf.update(obs)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def time_dense(mean, cov, scans, control):
+    y, P = mean.copy(), cov.copy()
+    R = np.diag([CONFIG.range_std**2, CONFIG.bearing_std**2])
+    times = []
+    for obs in scans:
+        t0 = time.perf_counter()
+        _, fu = motion_jacobians(y[:3], *control)
+        q = process_noise(fu, CONFIG.v_std, CONFIG.omega_std)
+        y, P = dense.ekf_slam_predict(y, P, np.array(control), q)
+        y, P, *_ = dense.stacked_update(y, P, [(o.range, o.bearing) for o in obs], [o.landmark_id for o in obs], R)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def time_floor(n, repeats):
+    P = np.ones((n, n))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        np.multiply(P, 1.0, out=P)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def peak_of_step(ekf, obs, control):
+    tracemalloc.start()
+    tracemalloc.reset_peak()
+    base = tracemalloc.get_traced_memory()[0]
+    ekf.predict(*control)
+    ekf.update(obs)
+    peak = tracemalloc.get_traced_memory()[1] - base
+    tracemalloc.stop()
+    return peak
+
+
+def run(n_landmarks, seed=0):
+    rng = np.random.default_rng(seed)
+    mean, cov = make_prior(rng, n_landmarks)
+    control = (0.5, 0.05, 0.1)
+    steps = 40 if n_landmarks <= 1000 else 15
+    dense_steps = 30 if n_landmarks <= 100 else (3 if n_landmarks <= 1000 else 2)
+    scans = [make_scan(rng, mean, n_landmarks) for _ in range(steps)]
+    ekf = EkfSlam.from_prior(CONFIG, mean, cov, range(n_landmarks))
+    ekf.update(scans[0])  # warm up
+    step_s = time_engine(ekf, scans, control)
+    dense_s = time_dense(mean, cov, scans[:dense_steps], control)
+    floor_s = time_floor(cov.shape[0], 15)
+    peak = peak_of_step(ekf, scans[0], control)
+    p_bytes = cov.nbytes
+    return {
+        "landmarks": n_landmarks,
+        "step_ms": round(step_s * 1e3, 4),
+        "dense_ms": round(dense_s * 1e3, 3),
+        "speedup_vs_dense": round(dense_s / step_s, 1),
+        "floor_ms": round(floor_s * 1e3, 4),
+        "floor_ratio": round(step_s / floor_s, 2),
+        "peak_mb": round(peak / 2**20, 3),
+        "p_mb": round(p_bytes / 2**20, 3),
+        "peak_over_p": round(peak / p_bytes, 4),
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object per line (default)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[10, 100, 1000, 2000])
+    ap.add_argument("--blas-threads", type=int, default=1,
+                    help="BLAS threads for engine and reference alike (1: what the nodes use)")
+    args = ap.parse_args()
+    with threadpool_limits(args.blas_threads):
+        for n in args.sizes:
+            print(json.dumps({**run(n), "blas_threads": args.blas_threads}), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,22 @@
+"""Angle wrapping to the half-open interval (-pi, pi], in radians."""
+
+import math
+
+import numpy as np
+
+_TWO_PI = 2.0 * math.pi
+
+
+def wrap_angle(a: float) -> float:
+    """Return ``a`` wrapped to (-pi, pi] (pi stays pi, -pi becomes pi)."""
+    w = math.fmod(a + math.pi, _TWO_PI)
+    if w <= 0.0:
+        w += _TWO_PI
+    return w - math.pi
+
+
+def wrap_angles(a: np.ndarray) -> np.ndarray:
+    """Vectorised :func:`wrap_angle` for an array of angles."""
+    w = np.fmod(np.asarray(a, dtype=float) + math.pi, _TWO_PI)
+    w = np.where(w <= 0.0, w + _TWO_PI, w)
+    return w - math.pi

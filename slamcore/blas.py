@@ -1,0 +1,83 @@
+"""In-place symmetric rank-k BLAS updates on a sub-block of a larger row-major buffer.
+
+NumPy and scipy's f2py wrappers copy any array that is not contiguous, so they cannot update the
+leading n x n block of a capacity-sized covariance buffer in place. scipy exports the raw BLAS
+routines for Cython (``scipy.linalg.cython_blas``); this module calls ``dsyrk`` and ``dsyr2k``
+through those function pointers with an explicit leading dimension. Only the lower triangle (in
+row-major terms) of the target is read and written.
+"""
+
+import ctypes
+
+import numpy as np
+import scipy.linalg.cython_blas as _cython_blas
+
+_c_int_p = ctypes.POINTER(ctypes.c_int)
+_c_double_p = ctypes.POINTER(ctypes.c_double)
+_c_char_p = ctypes.c_char_p
+
+_PyCapsule_GetPointer = ctypes.pythonapi.PyCapsule_GetPointer
+_PyCapsule_GetPointer.restype = ctypes.c_void_p
+_PyCapsule_GetPointer.argtypes = [ctypes.py_object, ctypes.c_char_p]
+_PyCapsule_GetName = ctypes.pythonapi.PyCapsule_GetName
+_PyCapsule_GetName.restype = ctypes.c_char_p
+_PyCapsule_GetName.argtypes = [ctypes.py_object]
+
+
+def _function(name: str, *argtypes):
+    capsule = _cython_blas.__pyx_capi__[name]
+    address = _PyCapsule_GetPointer(capsule, _PyCapsule_GetName(capsule))
+    return ctypes.CFUNCTYPE(None, *argtypes)(address)
+
+
+_dsyrk = _function(
+    "dsyrk", _c_char_p, _c_char_p, _c_int_p, _c_int_p, _c_double_p, _c_double_p, _c_int_p,
+    _c_double_p, _c_double_p, _c_int_p,
+)
+_dsyr2k = _function(
+    "dsyr2k", _c_char_p, _c_char_p, _c_int_p, _c_int_p, _c_double_p, _c_double_p, _c_int_p,
+    _c_double_p, _c_int_p, _c_double_p, _c_double_p, _c_int_p,
+)
+
+
+def _ptr(a: np.ndarray):
+    return a.ctypes.data_as(_c_double_p)
+
+
+def _check(buf: np.ndarray, n: int, *factors: np.ndarray) -> None:
+    if buf.dtype != np.float64 or not buf.flags.c_contiguous or buf.ndim != 2:
+        raise ValueError("buffer must be a C-contiguous float64 matrix")
+    if n > min(buf.shape):
+        raise ValueError("block larger than buffer")
+    for f in factors:
+        if f.dtype != np.float64 or not f.flags.c_contiguous or f.shape[0] != n:
+            raise ValueError("factors must be C-contiguous float64 with n rows")
+
+
+def syrk_lower(buf: np.ndarray, n: int, a: np.ndarray, alpha: float) -> None:
+    """``buf[:n, :n] += alpha * a @ a.T`` on the row-major lower triangle, in place."""
+    _check(buf, n, a)
+    k = a.shape[1]
+    if n == 0 or k == 0:
+        return
+    # Row-major lower triangle == column-major upper triangle; a (n x k, row-major) is the
+    # column-major k x n matrix A with a @ a.T = A^T A, i.e. trans = 'T'.
+    ld = ctypes.c_int(buf.shape[1])
+    _dsyrk(b"U", b"T", ctypes.byref(ctypes.c_int(n)), ctypes.byref(ctypes.c_int(k)),
+           ctypes.byref(ctypes.c_double(alpha)), _ptr(a), ctypes.byref(ctypes.c_int(k)),
+           ctypes.byref(ctypes.c_double(1.0)), _ptr(buf), ctypes.byref(ld))
+
+
+def syr2k_lower(buf: np.ndarray, n: int, a: np.ndarray, b: np.ndarray, alpha: float) -> None:
+    """``buf[:n, :n] += alpha * (a @ b.T + b @ a.T)`` on the row-major lower triangle, in place."""
+    _check(buf, n, a, b)
+    k = a.shape[1]
+    if b.shape[1] != k:
+        raise ValueError("factors must have the same number of columns")
+    if n == 0 or k == 0:
+        return
+    ld = ctypes.c_int(buf.shape[1])
+    kk = ctypes.c_int(k)
+    _dsyr2k(b"U", b"T", ctypes.byref(ctypes.c_int(n)), ctypes.byref(kk),
+            ctypes.byref(ctypes.c_double(alpha)), _ptr(a), ctypes.byref(kk), _ptr(b), ctypes.byref(kk),
+            ctypes.byref(ctypes.c_double(1.0)), _ptr(buf), ctypes.byref(ld))

@@ -1,0 +1,31 @@
+"""Filter consistency statistics: NEES and NIS with their chi-square acceptance bounds."""
+
+import numpy as np
+from scipy.stats import chi2
+
+from slamcore.angles import wrap_angle
+
+
+def pose_error(estimate, truth) -> np.ndarray:
+    """Estimate minus truth of a pose [x, y, theta], heading difference wrapped."""
+    e = np.asarray(estimate, dtype=float)[:3] - np.asarray(truth, dtype=float)[:3]
+    e[2] = wrap_angle(e[2])
+    return e
+
+
+def nees(error, cov) -> float:
+    """Normalised estimation error squared, error^T cov^-1 error."""
+    error = np.asarray(error, dtype=float)
+    return float(error @ np.linalg.solve(np.asarray(cov, dtype=float), error))
+
+
+def nis(innovation, S) -> float:
+    """Normalised innovation squared, nu^T S^-1 nu."""
+    return nees(innovation, S)
+
+
+def chi2_bounds(dof: int, runs: int = 1, prob: float = 0.95) -> tuple[float, float]:
+    """Two-sided ``prob`` bounds of the average of ``runs`` chi-square(dof) samples."""
+    tail = 0.5 * (1.0 - prob)
+    lo, hi = chi2.ppf([tail, 1.0 - tail], runs * dof)
+    return float(lo) / runs, float(hi) / runs

@@ -1,0 +1,341 @@
+"""EKF-SLAM over the augmented state ``[x, y, theta, m1x, m1y, ...]`` (world frame, SI, radians).
+
+The covariance lives in a preallocated buffer that grows by doubling; every operation works in
+place on its leading ``n x n`` block:
+
+- predict touches only the robot rows and columns (O(n));
+- a scan's observations of known landmarks are stacked into one update whose Jacobian touches only
+  the columns involved; the covariance correction is one in-place symmetric rank-k BLAS update
+  (``dsyrk``, O(k n^2), no n x n temporaries). Only the lower triangle of P is stored and updated,
+  so P is symmetric by construction; :attr:`EkfSlam.cov` returns the full symmetric matrix;
+- a landmark seen for the first time is initialised from the inverse observation model with its
+  full cross-covariance to the robot and to every other landmark, from the post-update estimate,
+  and that observation is not fused again.
+
+The gauge is fixed by the prior on the initial pose (seed section 6).
+"""
+
+from dataclasses import dataclass, field
+import math
+
+import numpy as np
+
+from slamcore.angles import wrap_angle
+from slamcore.blas import syr2k_lower, syrk_lower
+from slamcore.models import (
+    inverse_observation,
+    motion,
+    motion_jacobians,
+    observe,
+    observe_jacobians,
+    process_noise,
+)
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Noise and gating of the filter (1-sigma values, SI units and radians).
+
+    ``pose_noise_std`` is an additive per-predict (x, y, theta) noise (the seed's Q_pose) or None;
+    ``gate_prob`` is the chi-square probability of the individual-compatibility gate (None: off).
+    """
+
+    v_std: float = 0.1
+    omega_std: float = 0.05
+    pose_noise_std: tuple[float, float, float] | None = None
+    range_std: float = 0.1
+    bearing_std: float = 0.02
+    gate_prob: float | None = 0.999
+    joseph: bool = False
+    initial_pose_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
+
+    @property
+    def gate_threshold(self) -> float:
+        """Chi-square quantile with 2 dof at ``gate_prob`` (closed form: -2 ln(1 - p))."""
+        if self.gate_prob is None:
+            return math.inf
+        return -2.0 * math.log1p(-self.gate_prob)
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One range-bearing observation of the landmark with the given (any int) id."""
+
+    range: float
+    bearing: float
+    landmark_id: int
+
+
+@dataclass
+class UpdateResult:
+    """What one scan update did: stacked innovation, its covariance S, NIS and the ids involved."""
+
+    innovation: np.ndarray
+    S: np.ndarray
+    nis: float
+    dof: int
+    accepted: list[int] = field(default_factory=list)
+    rejected: list[int] = field(default_factory=list)
+    new_landmarks: list[int] = field(default_factory=list)
+
+
+class EkfSlam:
+    """EKF-SLAM with known data association; landmark ids are arbitrary ints mapped to slots."""
+
+    def __init__(self, config: FilterConfig, initial_pose=(0.0, 0.0, 0.0), capacity: int = 32):
+        self.config = config
+        size = max(3, 3 + 2 * capacity)
+        self._mean = np.zeros(size)
+        self._P = np.zeros((size, size))
+        self._n = 3
+        self._mean[:3] = initial_pose
+        self._mean[2] = wrap_angle(self._mean[2])
+        self._P[np.diag_indices(3)] = np.square(config.initial_pose_std)
+        self._ids: list[int] = []
+        self._slot: dict[int, int] = {}
+
+    @classmethod
+    def from_prior(cls, config: FilterConfig, mean, cov, landmark_ids) -> "EkfSlam":
+        """A filter that starts from a given Gaussian over pose and landmarks (in slot order)."""
+        mean = np.asarray(mean, dtype=float)
+        cov = np.asarray(cov, dtype=float)
+        ids = [int(i) for i in landmark_ids]
+        n = 3 + 2 * len(ids)
+        if mean.shape != (n,) or cov.shape != (n, n):
+            raise ValueError(f"prior of {len(ids)} landmarks needs mean ({n},) and cov ({n},{n})")
+        ekf = cls(config, mean[:3], capacity=len(ids))
+        ekf._n = n
+        ekf._mean[:n] = mean
+        ekf._mean[2] = wrap_angle(mean[2])
+        ekf._P[:n, :n] = cov
+        ekf._ids = ids
+        ekf._slot = {lid: 3 + 2 * k for k, lid in enumerate(ids)}
+        if len(ekf._slot) != len(ids):
+            raise ValueError("duplicate landmark id in prior")
+        return ekf
+
+    # -- state access -----------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        """State dimension 3 + 2N."""
+        return self._n
+
+    @property
+    def mean(self) -> np.ndarray:
+        """The state mean (a view; do not modify)."""
+        return self._mean[: self._n]
+
+    @property
+    def cov(self) -> np.ndarray:
+        """The full symmetric state covariance (a new n x n array, built from the lower triangle)."""
+        low = np.tril(self._P[: self._n, : self._n])
+        return low + np.tril(low, -1).T
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self._mean[:3]
+
+    @property
+    def pose_cov(self) -> np.ndarray:
+        """Covariance (3, 3) of the pose."""
+        return self._block(0, 3)
+
+    @property
+    def landmark_ids(self) -> list[int]:
+        """Landmark ids in slot order."""
+        return list(self._ids)
+
+    def has_landmark(self, landmark_id: int) -> bool:
+        return landmark_id in self._slot
+
+    def landmark(self, landmark_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """Mean (2,) and covariance (2, 2) of one landmark."""
+        s = self._slot[landmark_id]
+        return self._mean[s : s + 2].copy(), self._block(s, 2)
+
+    def _block(self, s: int, size: int) -> np.ndarray:
+        """Symmetric diagonal block ``P[s:s+size, s:s+size]`` from the stored lower triangle."""
+        low = np.tril(self._P[s : s + size, s : s + size])
+        return low + np.tril(low, -1).T
+
+    def _columns(self, slots) -> np.ndarray:
+        """Full columns of P for the robot and the given landmark slots: n x (3 + 2 len(slots)).
+
+        Assembled from the stored lower triangle: rows at or below a column come from that
+        column, rows above it from the transposed row (contiguous).
+        """
+        n = self._n
+        P = self._P
+        out = np.empty((n, 3 + 2 * len(slots)))
+        out[:, :3] = P[:n, :3]
+        out[:3, :3] = self._block(0, 3)
+        for j, s in enumerate(slots):
+            c = 3 + 2 * j
+            out[s:n, c : c + 2] = P[s:n, s : s + 2]
+            out[:s, c : c + 2] = P[s : s + 2, :s].T
+            out[s, c + 1] = P[s + 1, s]
+        return out
+
+    # -- predict ------------------------------------------------------------------------------
+    def predict(self, v: float, omega: float, dt: float, v_std=None, omega_std=None) -> None:
+        """Propagate the pose through the unicycle model; O(n), only robot rows/columns change.
+
+        ``v_std``/``omega_std`` override the configured control noise for this step (per message).
+        """
+        cfg = self.config
+        n = self._n
+        pose = self._mean[:3]
+        fx, fu = motion_jacobians(pose, v, omega, dt)
+        q = process_noise(
+            fu,
+            cfg.v_std if v_std is None else v_std,
+            cfg.omega_std if omega_std is None else omega_std,
+            cfg.pose_noise_std,
+        )
+        self._mean[:3] = motion(pose, v, omega, dt)
+        P = self._P
+        prr = fx @ self._block(0, 3) @ fx.T + q
+        P[:3, :3] = 0.5 * (prr + prr.T)
+        if n > 3:
+            P[3:n, :3] = P[3:n, :3] @ fx.T
+
+    # -- update ---------------------------------------------------------------------------------
+    def update(self, observations, range_std=None, bearing_std=None) -> UpdateResult:
+        """Fuse one scan: a stacked, gated update with the known landmarks, then new landmarks.
+
+        A landmark id seen for the first time is initialised from its first observation in the
+        scan; further observations of it in the same scan are fused after it exists.
+        """
+        cfg = self.config
+        r_var = (cfg.range_std if range_std is None else range_std) ** 2
+        b_var = (cfg.bearing_std if bearing_std is None else bearing_std) ** 2
+        known, fresh, after = [], [], []
+        fresh_ids = set()
+        for ob in observations:
+            if ob.landmark_id in self._slot:
+                known.append(ob)
+            elif ob.landmark_id in fresh_ids:
+                after.append(ob)
+            else:
+                fresh_ids.add(ob.landmark_id)
+                fresh.append(ob)
+        result = self._stacked_update(known, r_var, b_var)
+        for ob in fresh:
+            self._add_landmark(ob, r_var, b_var)
+            result.new_landmarks.append(ob.landmark_id)
+        if after:
+            second = self._stacked_update(after, r_var, b_var)
+            result = _merge(result, second)
+        return result
+
+    def _stacked_update(self, obs, r_var: float, b_var: float) -> UpdateResult:
+        if not obs:
+            return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0)
+        n = self._n
+        mean = self._mean
+        pose = mean[:3]
+        slots = sorted({self._slot[ob.landmark_id] for ob in obs})
+        cols = [0, 1, 2]
+        col_of = {}
+        for s in slots:
+            col_of[s] = len(cols)
+            cols += [s, s + 1]
+        k = len(obs)
+        Hc = np.zeros((2 * k, len(cols)))
+        nu = np.empty(2 * k)
+        for i, ob in enumerate(obs):
+            s = self._slot[ob.landmark_id]
+            lm = mean[s : s + 2]
+            zhat = observe(pose, lm)
+            hx, hm = observe_jacobians(pose, lm)
+            Hc[2 * i : 2 * i + 2, :3] = hx
+            c = col_of[s]
+            Hc[2 * i : 2 * i + 2, c : c + 2] = hm
+            nu[2 * i] = ob.range - zhat[0]
+            nu[2 * i + 1] = wrap_angle(ob.bearing - zhat[1])
+        cols_arr = np.array(cols)
+        Pc = self._columns(slots)  # n x c, columns in the order of cols
+        Pcc = Pc[cols_arr]
+        R = np.tile([r_var, b_var], k)
+        S = Hc @ Pcc @ Hc.T
+        S[np.diag_indices(2 * k)] += R
+
+        # individual compatibility gate
+        accepted_idx, rejected = [], []
+        threshold = self.config.gate_threshold
+        for i, ob in enumerate(obs):
+            blk = S[2 * i : 2 * i + 2, 2 * i : 2 * i + 2]
+            v = nu[2 * i : 2 * i + 2]
+            d2 = float(v @ np.linalg.solve(blk, v))
+            if d2 <= threshold:
+                accepted_idx += [2 * i, 2 * i + 1]
+            else:
+                rejected.append(ob.landmark_id)
+        accepted = [ob.landmark_id for ob in obs if ob.landmark_id not in rejected]
+        if not accepted_idx:
+            return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0, [], rejected)
+        if rejected:
+            a = np.array(accepted_idx)
+            Hc, nu, S, R = Hc[a], nu[a], S[np.ix_(a, a)], R[a]
+
+        PHt = Pc @ Hc.T  # n x m
+        chol = np.linalg.cholesky(S)
+        chol_inv = np.linalg.inv(chol)  # C^-1 (lower), S = C C^T
+        white = chol_inv @ nu
+        nis = float(white @ white)
+        L = PHt @ chol_inv.T  # P H^T C^-T (n x m, C-contiguous): K S K^T = L L^T
+        mean[:n] += L @ white
+        mean[2] = wrap_angle(mean[2])
+        if self.config.joseph:
+            # (I-KH) P (I-KH)^T + K R K^T = P - K PHt^T - PHt K^T + K S K^T
+            #                             = P + W K^T + K W^T  with W = K S / 2 - PHt.
+            K = L @ chol_inv  # P H^T S^-1
+            W = 0.5 * (K @ S) - PHt
+            syr2k_lower(self._P, n, W, K, 1.0)
+        else:
+            syrk_lower(self._P, n, L, -1.0)
+        return UpdateResult(nu, S, nis, len(nu), accepted, rejected)
+
+    # -- augmentation -------------------------------------------------------------------------
+    def _add_landmark(self, ob: Observation, r_var: float, b_var: float) -> None:
+        n = self._n
+        self._reserve(n + 2)
+        P = self._P
+        pose = self._mean[:3]
+        m, gx, gz = inverse_observation(pose, (ob.range, ob.bearing))
+        robot = self._columns([])  # n x 3
+        P[n : n + 2, :n] = gx @ robot.T
+        mm = gx @ robot[:3] @ gx.T + (gz * np.array([r_var, b_var])) @ gz.T
+        P[n : n + 2, n : n + 2] = 0.5 * (mm + mm.T)
+        self._mean[n : n + 2] = m
+        self._slot[ob.landmark_id] = n
+        self._ids.append(ob.landmark_id)
+        self._n = n + 2
+
+    def _reserve(self, size: int) -> None:
+        cap = self._P.shape[0]
+        if size <= cap:
+            return
+        new_cap = max(size, 2 * cap - 3)
+        n = self._n
+        P = np.zeros((new_cap, new_cap))
+        P[:n, :n] = self._P[:n, :n]
+        mean = np.zeros(new_cap)
+        mean[:n] = self._mean[:n]
+        self._P, self._mean = P, mean
+
+
+def _merge(a: UpdateResult, b: UpdateResult) -> UpdateResult:
+    m = len(a.innovation) + len(b.innovation)
+    S = np.zeros((m, m))
+    S[: len(a.innovation), : len(a.innovation)] = a.S
+    S[len(a.innovation) :, len(a.innovation) :] = b.S
+    return UpdateResult(
+        np.concatenate([a.innovation, b.innovation]),
+        S,
+        a.nis + b.nis,
+        a.dof + b.dof,
+        a.accepted + b.accepted,
+        a.rejected + b.rejected,
+        a.new_landmarks + b.new_landmarks,
+    )

@@ -1,0 +1,249 @@
+"""EKF-SLAM engine: agreement with the seed, stacked updates, symmetry, gauge and consistency."""
+
+import math
+
+import numpy as np
+import pytest
+
+from slamcore import EkfSlam, FilterConfig, Observation, motion, observe
+from slamcore.angles import wrap_angle
+from slamcore.consistency import chi2_bounds, nees, pose_error
+from tests import seed_reference as seed
+
+SEED_Q_POSE = np.diag([0.02**2, 0.02**2, np.deg2rad(1.0) ** 2])
+SEED_R = np.diag([0.10**2, np.deg2rad(2.0) ** 2])
+SEED_CONFIG = FilterConfig(
+    v_std=0.0,
+    omega_std=0.0,
+    pose_noise_std=(0.02, 0.02, float(np.deg2rad(1.0))),
+    range_std=0.10,
+    bearing_std=float(np.deg2rad(2.0)),
+    gate_prob=None,
+)
+
+
+def seed_demo_prior():
+    y = np.zeros(9)
+    y[3:] = [3.0, 1.0, 7.0, 0.0, 1.0, -2.0]
+    P = np.eye(9) * 1e-3
+    for i in range(3):
+        P[3 + 2 * i : 5 + 2 * i, 3 + 2 * i : 5 + 2 * i] = np.eye(2) * 4.0
+    return y, P
+
+
+def seed_demo_runs(joseph):
+    """Run the seed's demo (seed 7) through the dense reference and through the engine together."""
+    np.random.seed(7)
+    landmarks = np.array([[4.0, 2.0], [8.0, -1.0], [2.0, -3.0]])
+    x_true = np.zeros(3)
+    y, P = seed_demo_prior()
+    ekf = EkfSlam.from_prior(
+        FilterConfig(**{**SEED_CONFIG.__dict__, "joseph": joseph}), y, P, landmark_ids=[10, 20, 30]
+    )
+    U = [np.array(u) for u in ([1.0, 0.10, 1.0], [1.0, 0.00, 1.0], [1.0, -0.10, 1.0], [1.0, 0.00, 1.0])]
+    traj = []
+    for u in U:
+        x_true = seed.motion_model(x_true, u) + np.random.multivariate_normal(np.zeros(3), SEED_Q_POSE)
+        x_true[2] = seed.wrap_angle(x_true[2])
+        y, P = seed.ekf_slam_predict(y, P, u, SEED_Q_POSE)
+        ekf.predict(*u)
+        for i in range(3):
+            z = seed.measurement_model_pose_landmark(x_true, landmarks[i])
+            z = z + np.random.multivariate_normal(np.zeros(2), SEED_R)
+            z[1] = seed.wrap_angle(z[1])
+            y, P = seed.ekf_slam_update_landmark(y, P, z, i, SEED_R)
+            ekf.update([Observation(z[0], z[1], (i + 1) * 10)])
+        traj.append((y.copy(), P.copy(), ekf.mean.copy(), ekf.cov.copy()))
+    return traj
+
+
+@pytest.mark.parametrize("joseph", [False, True])
+def test_engine_reproduces_seed_demo(joseph):
+    traj = seed_demo_runs(joseph)
+    for y, P, mean, cov in traj:
+        np.testing.assert_allclose(mean, y, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(cov, P, atol=1e-9, rtol=0)
+    # the seed's demo converges towards the true landmarks from its guessed prior
+    final = traj[-1][2]
+    assert np.linalg.norm(final[3:5] - [4.0, 2.0]) < 0.5
+
+
+def random_filter(rng, n_landmarks, config=FilterConfig()):
+    """A filter whose state holds ``n_landmarks`` around the robot with a random SPD covariance."""
+    n = 3 + 2 * n_landmarks
+    mean = np.concatenate([[0.3, -0.2, 0.4], rng.uniform(-8, 8, 2 * n_landmarks)])
+    A = rng.normal(size=(n, n)) * 0.1
+    cov = A @ A.T + np.eye(n) * 0.05
+    return EkfSlam.from_prior(config, mean, cov, landmark_ids=[100 + 7 * i for i in range(n_landmarks)])
+
+
+def test_stacked_update_equals_dense_stacked_and_one_by_one_at_same_linearisation():
+    rng = np.random.default_rng(11)
+    ekf = random_filter(rng, 6, FilterConfig(gate_prob=None))
+    y0, P0 = ekf.mean.copy(), ekf.cov.copy()
+    R = np.diag([0.1**2, 0.02**2])
+    slots = [0, 2, 3, 5]
+    zs = [observe(y0[:3], y0[3 + 2 * s : 5 + 2 * s]) + rng.normal(0, [0.1, 0.02]) for s in slots]
+    res = ekf.update([Observation(z[0], z[1], 100 + 7 * s) for z, s in zip(zs, slots)])
+
+    y_ref, P_ref, nu_ref, S_ref, H = seed.stacked_update(y0, P0, zs, slots, R)
+    np.testing.assert_allclose(ekf.mean, y_ref, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(ekf.cov, P_ref, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(res.innovation, nu_ref, atol=1e-12)
+    np.testing.assert_allclose(res.S, S_ref, atol=1e-12)
+    assert res.nis == pytest.approx(nu_ref @ np.linalg.solve(S_ref, nu_ref), rel=1e-10)
+
+    # one observation at a time, each with the Jacobian and prediction frozen at the prior
+    y, P = y0.copy(), P0.copy()
+    for i in range(len(slots)):
+        Hi = H[2 * i : 2 * i + 2]
+        nui = nu_ref[2 * i : 2 * i + 2] - Hi @ (y - y0)
+        S = Hi @ P @ Hi.T + R
+        K = P @ Hi.T @ np.linalg.inv(S)
+        y = y + K @ nui
+        P = (np.eye(y.size) - K @ Hi) @ P
+    np.testing.assert_allclose(ekf.mean, y, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(ekf.cov, P, atol=1e-9, rtol=0)
+
+
+def test_joseph_and_standard_forms_agree():
+    rng = np.random.default_rng(12)
+    a = random_filter(rng, 5, FilterConfig(gate_prob=None))
+    b = EkfSlam.from_prior(FilterConfig(gate_prob=None, joseph=True), a.mean.copy(), a.cov.copy(), a.landmark_ids)
+    obs = [Observation(4.0, 0.2, 107), Observation(6.0, -1.0, 121)]
+    a.update(obs)
+    b.update(obs)
+    np.testing.assert_allclose(a.mean, b.mean, atol=1e-12)
+    np.testing.assert_allclose(a.cov, b.cov, atol=1e-12)
+    assert np.array_equal(b.cov, b.cov.T)
+
+
+def test_new_landmark_matches_dense_augmentation_and_is_not_fused_twice():
+    rng = np.random.default_rng(13)
+    ekf = random_filter(rng, 3)
+    y0, P0 = ekf.mean.copy(), ekf.cov.copy()
+    z = (5.0, 0.3)
+    res = ekf.update([Observation(*z, landmark_id=-42)])
+    assert res.new_landmarks == [-42] and res.dof == 0
+    y_ref, P_ref = seed.add_landmark(y0, P0, z, np.diag([0.1**2, 0.02**2]))
+    np.testing.assert_allclose(ekf.mean, y_ref, atol=1e-12)
+    np.testing.assert_allclose(ekf.cov, P_ref, atol=1e-12)
+    assert ekf.landmark_ids[-1] == -42
+    # a second observation of the new id in the same scan is fused after the landmark exists
+    ekf2 = EkfSlam.from_prior(ekf.config, y0, P0, [100, 107, 114])
+    res2 = ekf2.update([Observation(*z, landmark_id=5), Observation(5.05, 0.31, 5)])
+    assert res2.new_landmarks == [5] and res2.accepted == [5] and res2.dof == 2
+
+
+def test_growth_beyond_capacity_keeps_state():
+    ekf = EkfSlam(FilterConfig(), capacity=1)
+    rng = np.random.default_rng(14)
+    for k in range(40):
+        ekf.predict(0.5, 0.1, 0.1)
+        ekf.update([Observation(rng.uniform(1, 5), rng.uniform(-1, 1), 1000 + k)])
+    assert ekf.n == 3 + 80 and len(ekf.landmark_ids) == 40
+    assert np.array_equal(ekf.cov, ekf.cov.T)
+    assert np.linalg.eigvalsh(ekf.cov).min() > 0
+
+
+class World:
+    """A seeded simulation of a robot driving a loop among landmarks, known association."""
+
+    def __init__(self, rng, n_landmarks=8, v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02):
+        self.rng = rng
+        self.landmarks = rng.uniform(-6, 6, size=(n_landmarks, 2))
+        self.pose = np.array([0.0, -3.0, 0.0])
+        self.noise = (v_std, omega_std, range_std, bearing_std)
+
+    def step(self, dt=0.2, max_range=7.0):
+        v_std, omega_std, range_std, bearing_std = self.noise
+        v, w = 1.0, 0.3
+        self.pose = motion(self.pose, v, w, dt)
+        odom = (v + self.rng.normal(0, v_std), w + self.rng.normal(0, omega_std), dt)
+        obs = []
+        for i, lm in enumerate(self.landmarks):
+            z = observe(self.pose, lm)
+            if z[0] < max_range:
+                obs.append(Observation(z[0] + self.rng.normal(0, range_std), wrap_angle(z[1] + self.rng.normal(0, bearing_std)), i))
+        return odom, obs
+
+
+def test_covariance_stays_symmetric_positive_definite_over_10k_steps():
+    rng = np.random.default_rng(15)
+    world = World(rng, n_landmarks=10)
+    ekf = EkfSlam(FilterConfig(v_std=0.05, omega_std=0.02, initial_pose_std=(1e-3, 1e-3, 1e-3)))
+    min_eig = math.inf
+    for step in range(10_000):
+        odom, obs = world.step()
+        ekf.predict(*odom)
+        ekf.update(obs[: rng.integers(0, len(obs) + 1)])
+        if step % 500 == 0:
+            assert np.array_equal(ekf.cov, ekf.cov.T)
+            min_eig = min(min_eig, np.linalg.eigvalsh(ekf.cov).min())
+    assert np.array_equal(ekf.cov, ekf.cov.T)
+    assert min(min_eig, np.linalg.eigvalsh(ekf.cov).min()) > 0
+    assert np.all(np.isfinite(ekf.mean))
+
+
+def test_gate_rejects_outliers_and_counts_them():
+    rng = np.random.default_rng(16)
+    ekf = random_filter(rng, 4, FilterConfig(gate_prob=0.99))
+    good = observe(ekf.pose, ekf.mean[3:5])
+    res = ekf.update([Observation(good[0], good[1], 100), Observation(40.0, 2.0, 107)])
+    assert res.accepted == [100] and res.rejected == [107] and res.dof == 2
+
+
+def test_gauge_invariance_under_a_rigid_transform_of_the_world():
+    alpha, t = 0.9, np.array([3.0, -7.0])
+    R = np.array([[math.cos(alpha), -math.sin(alpha)], [math.sin(alpha), math.cos(alpha)]])
+    cfg = FilterConfig(initial_pose_std=(0.01, 0.01, 0.001))
+    start = np.array([0.0, -3.0, 0.0])
+    start_t = np.concatenate([R @ start[:2] + t, [wrap_angle(start[2] + alpha)]])
+    a, b = EkfSlam(cfg, start), EkfSlam(cfg, start_t)
+    world = World(np.random.default_rng(17))
+    for _ in range(60):
+        odom, obs = world.step()  # controls and observations are relative: the same in both worlds
+        for f in (a, b):
+            f.predict(*odom)
+            f.update(obs)
+    n = a.n
+    J = np.zeros((n, n))
+    J[2, 2] = 1.0
+    expect = a.mean.copy()
+    for s in [0] + list(range(3, n, 2)):
+        J[s : s + 2, s : s + 2] = R
+        expect[s : s + 2] = R @ a.mean[s : s + 2] + t
+    expect[2] = wrap_angle(a.mean[2] + alpha)
+    np.testing.assert_allclose(b.mean, expect, atol=1e-9)
+    np.testing.assert_allclose(b.cov, J @ a.cov @ J.T, atol=1e-9)
+
+
+def test_monte_carlo_nees_and_nis_within_95_percent_bounds():
+    runs, steps = 60, 25
+    nees_sum = np.zeros(steps)
+    nis_sum, nis_dof = np.zeros(steps), np.zeros(steps)
+    for r in range(runs):
+        rng = np.random.default_rng(1000 + r)
+        world = World(rng)
+        world.landmarks = np.random.default_rng(99).uniform(-6, 6, size=(8, 2))
+        ekf = EkfSlam(FilterConfig(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02, gate_prob=None), world.pose)
+        for k in range(steps):
+            odom, obs = world.step()
+            ekf.predict(*odom)
+            res = ekf.update(obs)
+            nees_sum[k] += nees(pose_error(ekf.pose, world.pose), ekf.pose_cov)
+            nis_sum[k] += res.nis
+            nis_dof[k] += res.dof
+    avg_nees = nees_sum / runs
+    lo, hi = chi2_bounds(3, runs)
+    # each step's run-average is a chi-square(3 * runs) / runs sample: ~95% should fall inside
+    inside = np.mean((avg_nees >= lo) & (avg_nees <= hi))
+    assert inside >= 0.85, (avg_nees, lo, hi)
+    # NIS: the sum over runs of chi-square variables with the summed dof
+    from scipy.stats import chi2
+
+    ok = [(chi2.ppf(0.025, d) <= s <= chi2.ppf(0.975, d)) for s, d in zip(nis_sum, nis_dof) if d > 0]
+    assert np.mean(ok) >= 0.85, nis_sum / np.maximum(nis_dof, 1)
+    # and the whole horizon's average NEES is inside its bounds as well
+    lo_all, hi_all = chi2_bounds(3, runs)
+    assert lo_all <= avg_nees.mean() <= hi_all
