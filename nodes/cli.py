@@ -1,0 +1,154 @@
+"""The ``zslam`` command: one entry point for launching, running single nodes, replaying,
+comparing and inspecting logs. Errors are one line on stderr with a non-zero exit code."""
+
+import argparse
+import asyncio
+import json
+import sys
+
+from nodes.runtime import DEFAULT_ENDPOINT, UserError, add_zenoh_arguments, setup_logging
+
+EPILOG = f"""Nodes connect to {DEFAULT_ENDPOINT} unless --connect says otherwise.
+Examples:
+  zslam launch                           run the default scenario, log to logs/<UTC>.mcap
+  zslam launch --rate 0 --out run.mcap   as fast as possible
+  zslam echo zslam/estimate/pose         print live estimates as JSON lines
+  zslam replay run.mcap --out again.mcap && zslam diff run.mcap again.mcap
+"""
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="zslam", description="Filter-based SLAM over Zenoh, logged to MCAP.",
+                                epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    la = sub.add_parser("launch", help="run the whole pipeline as separate processes",
+                        description="Start router, recorder, estimator, sensor and sim; stop them in order; "
+                                    "print a summary. Exits non-zero naming a node that failed.")
+    la.add_argument("scenario", nargs="?", default=None, help="scenario file or name (default: default)")
+    la.add_argument("--duration", type=float, help="sim seconds to run (default: the scenario's)")
+    la.add_argument("--rate", type=float, default=1.0, help="sim time per real time; 0 = as fast as possible")
+    la.add_argument("--out", help="MCAP file to write (default: logs/<UTC timestamp>.mcap)")
+    add_zenoh_arguments(la)
+    la.set_defaults(run=_launch)
+
+    nd = sub.add_parser("node", help="run one node process (what launch starts)")
+    nd.add_argument("name", choices=["sim", "sensor", "estimator", "recorder"])
+    nd.add_argument("--scenario", help="scenario file or name (default: default)")
+    nd.add_argument("--rate", type=float, default=1.0, help="sim: sim time per real time (0: flat out)")
+    nd.add_argument("--duration", type=float, help="sim: override the scenario duration")
+    nd.add_argument("--out", help="recorder: MCAP file to write")
+    nd.add_argument("--expect-eos", action="append", default=[], metavar="NODE:STREAM",
+                    help="recorder: finish once these end-of-stream markers arrived")
+    nd.add_argument("--command-line", default="", help="recorder: command line to store in the metadata")
+    nd.add_argument("--association", choices=["known", "nn", "jcbb"], help="estimator: association policy")
+    add_zenoh_arguments(nd)
+    nd.set_defaults(run=_node)
+
+    sc = sub.add_parser("schema", help="print the JSON Schema of a message type")
+    sc.add_argument("name", nargs="?", help="message type (default: list them)")
+    sc.set_defaults(run=_schema)
+
+    ec = sub.add_parser("echo", help="print messages on a key as JSON lines")
+    ec.add_argument("key", help="key expression, e.g. zslam/estimate/pose or 'zslam/**'")
+    ec.add_argument("--count", type=int, help="stop after this many messages")
+    add_zenoh_arguments(ec)
+    ec.set_defaults(run=_echo)
+
+    info = sub.add_parser("info", help="channels, counts, time span and metadata of a log")
+    info.add_argument("log")
+    info.add_argument("--json", action="store_true", help="machine-readable output")
+    info.set_defaults(run=_info)
+    return p
+
+
+def _launch(args) -> int:
+    from nodes.launch import launch
+
+    return asyncio.run(launch(args))
+
+
+def _node(args) -> int:
+    from nodes import common
+    from nodes.runtime import run_node
+
+    path, scenario, text = common.load(args.scenario)
+    if args.name == "sim":
+        from nodes import sim
+
+        if args.duration is not None:
+            scenario.duration = args.duration
+        body = lambda ctx: sim.run(ctx, scenario, args.rate)  # noqa: E731
+    elif args.name == "sensor":
+        from nodes import sensor
+
+        body = lambda ctx: sensor.run(ctx, scenario)  # noqa: E731
+    elif args.name == "estimator":
+        from threadpoolctl import threadpool_limits
+
+        from nodes import estimator
+
+        threadpool_limits(1)  # one BLAS thread: the pipeline's processes share the cores
+        cfg = scenario.estimator
+        if args.association:
+            cfg.association = args.association
+        body = lambda ctx: estimator.run(ctx, cfg, scenario.robot.initial_pose)  # noqa: E731
+    else:
+        from nodes import recorder
+
+        if not args.out:
+            raise UserError("recorder needs --out FILE.mcap")
+        meta = common.run_metadata(scenario, text, args.command_line, args.ns)
+        attachments = [(path.name, "application/toml", text.encode())]
+        body = lambda ctx: recorder.run(ctx, args.out, meta, attachments, args.expect_eos)  # noqa: E731
+    return asyncio.run(run_node(args.name, args, body))
+
+
+def _schema(args) -> int:
+    from schemas import MESSAGE_TYPES, json_schema
+
+    if not args.name:
+        print("\n".join(MESSAGE_TYPES))
+        return 0
+    try:
+        print(json.dumps(json_schema(args.name), indent=2))
+    except KeyError as exc:
+        raise UserError(exc.args[0]) from None
+    return 0
+
+
+def _echo(args) -> int:
+    from nodes.echo import echo
+
+    return asyncio.run(echo(args))
+
+
+def _info(args) -> int:
+    from nodes.info import info
+
+    return info(args)
+
+
+def main(argv=None) -> int:
+    from nodes.mcaplog import LogError
+    from schemas.scenario import ScenarioError
+
+    args = _parser().parse_args(argv)
+    setup_logging(getattr(args, "name", None) or args.command, args.verbose)
+    try:
+        return args.run(args) or 0
+    except (UserError, ScenarioError, LogError, ValueError) as exc:
+        print(f"zslam: error: {exc}", file=sys.stderr)
+        return 2 if isinstance(exc, (ScenarioError, ValueError)) else 1
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        return 0
+    except Exception as exc:  # anything unexpected still ends as one line (traceback with -v)
+        if args.verbose:
+            import traceback
+
+            traceback.print_exc()
+        print(f"zslam: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1

@@ -1,0 +1,76 @@
+"""Small helpers shared by the commands: scenario lookup, run metadata, progress display."""
+
+import importlib.metadata
+import json
+import pathlib
+import sys
+
+from schemas.scenario import ScenarioError, load_scenario
+
+REPO_SCENARIOS = pathlib.Path(__file__).resolve().parents[1] / "scenarios"
+
+
+def resolve_scenario(name: str | None) -> pathlib.Path:
+    """A scenario path: an existing file, or a name in ./scenarios or the project's scenarios/."""
+    if name is None:
+        name = "default"
+    p = pathlib.Path(name)
+    if p.is_file():
+        return p
+    for base in (pathlib.Path.cwd() / "scenarios", REPO_SCENARIOS):
+        for cand in (base / name, base / f"{name}.toml"):
+            if cand.is_file():
+                return cand
+    raise ScenarioError(f"no scenario file {name!r} (looked in ./scenarios and {REPO_SCENARIOS})")
+
+
+def load(name: str | None):
+    path = resolve_scenario(name)
+    scenario, text = load_scenario(path)
+    return path, scenario, text
+
+
+def versions() -> dict[str, str]:
+    out = {}
+    for dist in ("zslam", "eclipse-zenoh", "mcap", "msgspec", "numpy", "scipy"):
+        try:
+            out[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
+def run_metadata(scenario, scenario_text: str, command_line: str, ns: str) -> dict[str, str]:
+    return {
+        "scenario": scenario.name,
+        "scenario_toml": scenario_text,
+        "seed": str(scenario.seed),
+        "namespace": ns,
+        "versions": json.dumps(versions(), sort_keys=True),
+        "command_line": command_line,
+    }
+
+
+class Progress:
+    """A one-line progress display on a terminal; silent when output is piped."""
+
+    def __init__(self, label: str, total: float, unit: str = ""):
+        self.enabled = sys.stderr.isatty()
+        self.label, self.total, self.unit = label, total, unit
+        self._last = ""
+
+    def update(self, done: float, extra: str = "") -> None:
+        if not self.enabled:
+            return
+        frac = min(1.0, done / self.total) if self.total else 0.0
+        bar = "#" * int(frac * 30)
+        line = f"\r{self.label} [{bar:<30}] {done:.1f}/{self.total:.1f}{self.unit} {extra}"
+        if line != self._last:
+            sys.stderr.write(line[:200])
+            sys.stderr.flush()
+            self._last = line
+
+    def close(self) -> None:
+        if self.enabled and self._last:
+            sys.stderr.write("\n")
+            sys.stderr.flush()

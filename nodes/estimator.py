@@ -1,0 +1,312 @@
+"""The estimator: EKF-SLAM from slamcore behind a reorder buffer, and its Zenoh node.
+
+:class:`EstimatorLogic` is pure (no Zenoh, no clock): it takes raw input payloads and the current
+time, and returns the encoded output messages. The live node, ``zslam replay --in-process`` and
+the tests all drive this same class, so their outputs are the same bytes.
+"""
+
+import asyncio
+import logging
+import time
+
+import numpy as np
+
+from nodes.reorder import ReorderBuffer
+from nodes.runtime import TIMEOUT, DropCounter, decode_or_drop
+from schemas import (
+    EndOfStream,
+    FilterStats,
+    InputSeq,
+    Keys,
+    LandmarkEstimate,
+    MapEstimate,
+    Odometry,
+    PoseEstimate,
+    RangeBearingScan,
+    StateSnapshot,
+    encode,
+)
+from schemas.scenario import Estimator as EstimatorConfig
+from slamcore import EkfSlam, FilterConfig, Observation
+
+log = logging.getLogger("zslam.estimator")
+
+INPUT_STREAMS = ("odom", "scan")
+
+
+def filter_config(cfg: EstimatorConfig) -> FilterConfig:
+    return FilterConfig(
+        v_std=cfg.v_std,
+        omega_std=cfg.omega_std,
+        pose_noise_std=cfg.pose_noise_std,
+        range_std=cfg.range_std,
+        bearing_std=cfg.bearing_std,
+        gate_prob=cfg.gate_prob,
+        joseph=cfg.joseph,
+        initial_pose_std=cfg.initial_pose_std,
+    )
+
+
+class EstimatorLogic:
+    """Inputs in, encoded estimates out; deterministic in the ordered input events."""
+
+    def __init__(self, cfg: EstimatorConfig, keys: Keys, initial_pose=(0.0, 0.0, 0.0),
+                 logger: logging.Logger = log):
+        self.cfg = cfg
+        self.keys = keys
+        self.log = logger
+        self.ekf = EkfSlam(filter_config(cfg), initial_pose)
+        self.buffer = ReorderBuffer(INPUT_STREAMS, cfg.stall_timeout)
+        self.drops = DropCounter(logger)
+        self.input_seq = {"odom": -1, "scan": -1}
+        self._seq: dict[str, int] = {}
+        self._last: dict[str, tuple[int, int]] = {}  # output key -> (seq, stamp) of last message
+        self.stamp_ns = 0
+        self.late = 0
+        self.processed = 0
+        self._map_period_ns = int(round(cfg.map_period * 1e9))
+        self._next_map_ns: int | None = None
+        self.finished = False
+        self._stream_of = {keys.odom: "odom", keys.scan: "scan"}
+        self._max_seq = {s: -1 for s in INPUT_STREAMS}  # highest seq decoded per stream
+        self._eos_pending: dict[str, tuple[int, float]] = {}  # stream -> (last_seq, since)
+
+    # -- inputs -------------------------------------------------------------------------------
+    def on_input(self, key: str, data: bytes, now: float = 0.0) -> list[tuple[str, bytes]]:
+        """Handle one raw payload on the odom or scan key; returns the outputs it released."""
+        stream = self._stream_of.get(key)
+        if stream is None:
+            self.drops.drop(key, "not an input key")
+            return []
+        if self.finished:
+            self.drops.drop(key, "after end of stream")
+            return []
+        msg = decode_or_drop(Odometry if stream == "odom" else RangeBearingScan, key, data, self.drops)
+        if msg is None:
+            return []
+        self._max_seq[stream] = max(self._max_seq[stream], msg.seq)
+        out = []
+        cause, late = self.buffer.push(stream, msg.stamp_ns, msg.seq, msg, now)
+        if cause:
+            self.drops.drop(key, cause, f"seq {msg.seq} stamp {msg.stamp_ns}")
+        elif late is not None:
+            self.late += 1
+            self.log.warning("late %s seq %d (stream was stalled): consumed out of order", stream, msg.seq)
+            out += self._process(late)
+        for ev in self.buffer.pop_ready(now):
+            out += self._process(ev)
+        pending = self._eos_pending.get(stream)
+        if pending is not None and self._max_seq[stream] >= pending[0]:
+            out += self.end_stream(stream, now)
+        return out
+
+    def on_eos(self, key: str, data: bytes, now: float = 0.0) -> list[tuple[str, bytes]]:
+        """Handle an EndOfStream of a source; the estimator finishes once every input ended."""
+        msg = decode_or_drop(EndOfStream, key, data, self.drops)
+        if msg is None or msg.stream not in INPUT_STREAMS:
+            return []
+        if self._max_seq[msg.stream] >= msg.last_seq:
+            return self.end_stream(msg.stream, now)
+        # the marker overtook the stream's last messages: end once they are in (or stall)
+        self._eos_pending[msg.stream] = (msg.last_seq, now)
+        return []
+
+    def end_stream(self, stream: str, now: float = 0.0) -> list[tuple[str, bytes]]:
+        if stream not in INPUT_STREAMS or self.finished:
+            return []
+        self._eos_pending.pop(stream, None)
+        self.buffer.end(stream)
+        out = [o for ev in self.buffer.pop_ready(now) for o in self._process(ev)]
+        if self.buffer.all_ended():
+            out += self.finish()
+        return out
+
+    def poll(self, now: float) -> list[tuple[str, bytes]]:
+        """Stall detection: call periodically with the current time."""
+        out = []
+        for stream, (last_seq, since) in list(self._eos_pending.items()):
+            if now - since > self.buffer.stall_timeout:
+                self.log.warning("%s ended at seq %d but only %d arrived within %.1f s: ending it",
+                                 stream, last_seq, self._max_seq[stream], self.buffer.stall_timeout)
+                out += self.end_stream(stream, now)
+        newly = self.buffer.check_stalls(now)
+        if not newly:
+            return out
+        for s in newly:
+            self.log.warning("input stream %s stalled for %.1f s: going on without it (non-deterministic)",
+                             s, self.buffer.stall_timeout)
+        return out + [o for ev in self.buffer.pop_ready(now) for o in self._process(ev)]
+
+    def finish(self) -> list[tuple[str, bytes]]:
+        """Release everything buffered, publish the final map and the end-of-stream markers."""
+        if self.finished:
+            return []
+        out = [o for ev in self.buffer.pop_ready(flush=True) for o in self._process(ev)]
+        out.append(self._emit(self.keys.estimate_map, self._map_message()))
+        eos_key = self.keys.eos("estimator")
+        for key in (self.keys.estimate_pose, self.keys.estimate_map, self.keys.estimate_stats):
+            last_seq, last_stamp = self._last.get(key, (-1, -1))
+            stream = self.keys.suffix(key)
+            out.append(self._emit(eos_key, EndOfStream(stamp_ns=self.stamp_ns, seq=self._seq.get(eos_key, 0),
+                                                        stream=stream, last_seq=last_seq,
+                                                        last_stamp_ns=last_stamp)))
+        self.finished = True
+        return out
+
+    # -- processing ---------------------------------------------------------------------------
+    def _emit(self, key: str, msg) -> tuple[str, bytes]:
+        self._seq[key] = self._seq.get(key, 0) + 1
+        self._last[key] = (msg.seq, msg.stamp_ns)
+        return key, encode(msg)
+
+    def _next_seq(self, key: str) -> int:
+        return self._seq.get(key, 0)
+
+    def _process(self, ev) -> list[tuple[str, bytes]]:
+        msg = ev.item
+        self.stamp_ns = max(self.stamp_ns, msg.stamp_ns)
+        self.processed += 1
+        out = []
+        if ev.stream == "odom":
+            self.ekf.predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
+            self.input_seq["odom"] = msg.seq
+        else:
+            obs = []
+            for o in msg.observations:
+                if o.landmark_id is None:
+                    self.drops.drop(self.keys.scan, "observation without landmark id (association: known)")
+                    continue
+                obs.append(Observation(o.range, o.bearing, o.landmark_id))
+            res = self.ekf.update(obs, msg.range_std, msg.bearing_std)
+            self.input_seq["scan"] = msg.seq
+            key = self.keys.estimate_stats
+            out.append(self._emit(key, FilterStats(
+                stamp_ns=msg.stamp_ns, seq=self._next_seq(key), nis=res.nis, dof=res.dof,
+                accepted=len(res.accepted), rejected=len(res.rejected),
+                new_landmarks=len(res.new_landmarks), late=self.late,
+                stalled=self.buffer.stalled_streams())))
+        out.append(self._emit(self.keys.estimate_pose, self._pose_message(msg.stamp_ns)))
+        if self._next_map_ns is None:
+            self._next_map_ns = msg.stamp_ns
+        if msg.stamp_ns >= self._next_map_ns:
+            out.append(self._emit(self.keys.estimate_map, self._map_message()))
+            self._next_map_ns = msg.stamp_ns + self._map_period_ns
+        return out
+
+    def _pose_message(self, stamp_ns: int) -> PoseEstimate:
+        x, y, th = (float(v) for v in self.ekf.pose)
+        return PoseEstimate(
+            stamp_ns=stamp_ns, seq=self._next_seq(self.keys.estimate_pose), x=x, y=y, theta=th,
+            covariance=self.ekf.pose_cov.ravel().tolist(),
+            landmark_count=len(self.ekf.landmark_ids),
+            input_seq=InputSeq(odom=self.input_seq["odom"], scan=self.input_seq["scan"]))
+
+    def _map_message(self) -> MapEstimate:
+        lms = []
+        for lid in self.ekf.landmark_ids:
+            m, c = self.ekf.landmark(lid)
+            lms.append(LandmarkEstimate(id=lid, x=float(m[0]), y=float(m[1]),
+                                        covariance=[float(c[0, 0]), float(c[0, 1]), float(c[1, 1])]))
+        return MapEstimate(stamp_ns=self.stamp_ns, seq=self._next_seq(self.keys.estimate_map), landmarks=lms)
+
+    def snapshot(self) -> StateSnapshot:
+        """The full mean and covariance now (the answer to an ``estimate/state`` query)."""
+        key = self.keys.estimate_state
+        self._seq[key] = self._seq.get(key, 0) + 1
+        return StateSnapshot(stamp_ns=self.stamp_ns, seq=self._seq[key] - 1,
+                             mean=self.ekf.mean.tolist(), covariance=self.ekf.cov.ravel().tolist(),
+                             landmark_ids=self.ekf.landmark_ids)
+
+
+async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_period: float = 1.0) -> int:
+    """The estimator node: inputs from Zenoh into :class:`EstimatorLogic`, estimates back out."""
+    import zenoh
+
+    keys = ctx.keys
+    logic = EstimatorLogic(cfg, keys, initial_pose)
+    loop = asyncio.get_running_loop()
+    queries: asyncio.Queue = asyncio.Queue()
+
+    def on_query(query):
+        try:
+            loop.call_soon_threadsafe(queries.put_nowait, query)
+        except RuntimeError:
+            pass
+
+    async def answer_queries():
+        while True:
+            query = await queries.get()
+            try:
+                query.reply(keys.estimate_state, encode(logic.snapshot()),
+                            encoding=zenoh.Encoding.APPLICATION_JSON.with_schema("StateSnapshot"))
+            finally:
+                query.drop()
+
+    ctx.subscribe(keys.odom)
+    ctx.subscribe(keys.scan)
+    ctx.subscribe(keys.ns + "/eos/*")
+    queryable = ctx.session.declare_queryable(keys.estimate_state, on_query)
+    for key, schema in ((keys.estimate_pose, "PoseEstimate"), (keys.estimate_map, "MapEstimate"),
+                        (keys.estimate_stats, "FilterStats"), (keys.eos("estimator"), "EndOfStream")):
+        ctx.pubs.get(key, schema)
+    ctx.ready()
+    answering = asyncio.ensure_future(answer_queries())
+    step_us: list[float] = []
+    next_diag = time.monotonic() + diag_period
+
+    def publish(outputs):
+        for key, data in outputs:
+            ctx.pubs.put_bytes(key, data)
+
+    try:
+        while not logic.finished:
+            item = await ctx.inbox.next(timeout=0.2)
+            if item is None:
+                break
+            now = time.monotonic()
+            if item is not TIMEOUT:
+                key, data = item
+                t0 = time.perf_counter()
+                if "/eos/" in key:
+                    out = logic.on_eos(key, data, now)
+                else:
+                    out = logic.on_input(key, data, now)
+                step_us.append((time.perf_counter() - t0) * 1e6)
+                if logic.finished:  # diagnostics go out before the end-of-stream markers
+                    ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, 0, step_us))
+                publish(out)
+            publish(logic.poll(now))
+            if now >= next_diag:
+                next_diag = now + diag_period
+                ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, ctx.inbox.queue.qsize(), step_us))
+                step_us.clear()
+        if not logic.finished:
+            # stopped: consume what already arrived, then finish in order
+            while (item := ctx.inbox.queue.get_nowait() if not ctx.inbox.queue.empty() else None) is not None:
+                key, data = item
+                publish(logic.on_eos(key, data) if "/eos/" in key else logic.on_input(key, data))
+            ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, 0, step_us))
+            publish(logic.finish())
+        if logic.drops.total:
+            log.info("dropped inputs: %s", dict(logic.drops.counts))
+        return 0
+    finally:
+        answering.cancel()
+        queryable.undeclare()
+
+
+def _diag(logic: EstimatorLogic, queue_depth: int, step_us: list[float]) -> bytes:
+    """Non-deterministic figures for ``diag/estimator`` (never compared)."""
+    import msgspec
+
+    return msgspec.json.encode({
+        "wall_time": time.time(),
+        "queue_depth": queue_depth,
+        "processed": logic.processed,
+        "buffered": len(logic.buffer),
+        "step_us_p50": float(np.median(step_us)) if step_us else None,
+        "step_us_max": max(step_us) if step_us else None,
+        "drops": logic.drops.counts,
+        "stalled": logic.buffer.stalled_streams(),
+        "late": logic.late,
+    })

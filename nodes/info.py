@@ -1,0 +1,53 @@
+"""``zslam info LOG``: what a log holds, including whether it was cut short."""
+
+import json
+
+from nodes.mcaplog import read_log
+
+
+def summarize(path) -> dict:
+    c = read_log(path)
+    channels = {}
+    for topic, stamp, seq, _ in c.messages:
+        ch = channels.setdefault(topic, {"schema": c.channels.get(topic, ""), "count": 0,
+                                         "first_ns": stamp, "last_ns": stamp})
+        ch["count"] += 1
+        ch["first_ns"] = min(ch["first_ns"], stamp)
+        ch["last_ns"] = max(ch["last_ns"], stamp)
+    for topic, schema in c.channels.items():
+        channels.setdefault(topic, {"schema": schema, "count": 0, "first_ns": None, "last_ns": None})
+    stamps = [s for _, s, _, _ in c.messages]
+    meta = {k: {kk: vv for kk, vv in v.items() if kk != "scenario_toml"} for k, v in c.metadata.items()}
+    return {
+        "path": str(path),
+        "complete": c.complete,
+        "cut_short": None if c.complete else c.error,
+        "messages": len(c.messages),
+        "start_ns": min(stamps) if stamps else None,
+        "end_ns": max(stamps) if stamps else None,
+        "channels": dict(sorted(channels.items())),
+        "metadata": meta,
+        "attachments": sorted(c.attachments),
+    }
+
+
+def info(args) -> int:
+    s = summarize(args.log)
+    if args.json:
+        print(json.dumps(s, indent=2))
+        return 0
+    print(f"log:      {s['path']}")
+    if not s["complete"]:
+        print(f"WARNING:  file was cut short ({s['cut_short']}); showing everything up to the last flushed chunk")
+    span = (s["end_ns"] - s["start_ns"]) / 1e9 if s["messages"] else 0.0
+    print(f"messages: {s['messages']}   time span: {span:.3f} s")
+    print("channels:")
+    for topic, ch in s["channels"].items():
+        print(f"  {topic:<34} {ch['schema']:<18} {ch['count']:>8}")
+    for name, meta in s["metadata"].items():
+        print(f"metadata {name}:")
+        for k, v in meta.items():
+            print(f"  {k}: {v}")
+    if s["attachments"]:
+        print(f"attachments: {', '.join(s['attachments'])}")
+    return 0

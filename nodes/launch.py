@@ -1,0 +1,262 @@
+"""``zslam launch``: the pipeline as separate OS processes around an embedded Zenoh router.
+
+Order: the router (in this process, unless --connect names an external one), then recorder,
+estimator and sensor; once their liveliness tokens are seen, the sim. At the end, or on Ctrl-C,
+the sim stops first and the end-of-stream markers close the rest in order; a node that dies is
+named, the others are stopped in the same order and the recorder still finishes its file.
+"""
+
+import asyncio
+import contextlib
+import datetime
+import math
+import os
+import pathlib
+import shlex
+import signal
+import subprocess
+import sys
+import time
+
+import zenoh
+
+from nodes import common
+from nodes.mcaplog import read_log
+from nodes.runtime import DEFAULT_ENDPOINT, UserError, log, open_session, zenoh_config
+from schemas import Keys, LandmarkLayout, MapEstimate, PoseEstimate, Pose2D, SchemaError, decode
+
+NODE_ORDER = ("sim", "sensor", "estimator", "recorder")  # shutdown order
+EXPECTED_EOS = ["sim:truth/pose", "sim:odom", "sensor:scan", "estimator:estimate/pose",
+                "estimator:estimate/map", "estimator:estimate/stats"]
+
+
+def default_log_path() -> pathlib.Path:
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+    return pathlib.Path("logs") / f"{stamp}.mcap"
+
+
+class Node:
+    def __init__(self, name: str, argv: list[str], env: dict[str, str]):
+        self.name = name
+        self.argv = argv
+        self.proc = subprocess.Popen(argv, env=env, start_new_session=True, stdin=subprocess.DEVNULL)
+        self.signalled = False
+
+    @property
+    def returncode(self):
+        return self.proc.poll()
+
+    def signal(self, sig=signal.SIGINT) -> None:
+        if self.proc.poll() is None:
+            self.signalled = True
+            with contextlib.suppress(ProcessLookupError):
+                self.proc.send_signal(sig)
+
+    async def wait(self, timeout: float) -> int | None:
+        deadline = time.monotonic() + timeout
+        while self.proc.poll() is None and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+        return self.proc.poll()
+
+    async def stop(self, grace: float = 10.0) -> int:
+        """SIGINT, then SIGTERM, then SIGKILL: always returns with the process reaped."""
+        for sig, wait in ((signal.SIGINT, grace), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
+            if self.proc.poll() is not None:
+                break
+            self.signal(sig)
+            await self.wait(wait)
+        return self.proc.wait()
+
+
+class Watcher:
+    """The launcher's own view of the bus: liveliness, message counts, latest truth/estimate."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys):
+        self.keys = keys
+        self.alive: set[str] = set()
+        self.counts: dict[str, int] = {}
+        self.truth: dict[int, tuple[float, float]] = {}
+        self.last_truth_ns = 0
+        self.last_estimate: PoseEstimate | None = None
+        prefix = keys.ns + "/alive/"
+        self._live = session.liveliness().declare_subscriber(keys.ns + "/alive/*", self._on_live, history=True)
+        self._sub = session.declare_subscriber(keys.all, self._on_sample)
+        self._prefix = prefix
+
+    def _on_live(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr)[len(self._prefix):]
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.alive.add(name)
+        else:
+            self.alive.discard(name)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        self.counts[key] = self.counts.get(key, 0) + 1
+        if key == self.keys.truth_pose:
+            with contextlib.suppress(SchemaError):
+                p = decode(Pose2D, sample.payload.to_bytes())
+                self.last_truth_ns = p.stamp_ns
+        elif key == self.keys.estimate_pose:
+            with contextlib.suppress(SchemaError):
+                self.last_estimate = decode(PoseEstimate, sample.payload.to_bytes())
+
+    def close(self) -> None:
+        for s in (self._live, self._sub):
+            with contextlib.suppress(Exception):
+                s.undeclare()
+
+
+def node_argv(name: str, args, endpoint_args: list[str], extra: list[str]) -> list[str]:
+    return [sys.executable, "-m", "nodes", "node", name, "--ns", args.ns, *endpoint_args, *extra]
+
+
+async def launch(args) -> int:
+    path, scenario, text = common.load(args.scenario)
+    if args.duration is not None:
+        if not (args.duration > 0 and math.isfinite(args.duration)):
+            raise UserError("--duration must be > 0")
+        scenario.duration = args.duration
+    if args.rate < 0 or not math.isfinite(args.rate):
+        raise UserError("--rate must be >= 0 (0: as fast as possible)")
+    keys = Keys(args.ns)
+    out = pathlib.Path(args.out) if args.out else default_log_path()
+    if args.connect:
+        endpoint_args = sum((["--connect", e] for e in args.connect), [])
+        conf = zenoh_config("client", args.connect, (), args.zenoh_config)
+    else:
+        listen = args.listen or [DEFAULT_ENDPOINT]
+        endpoint_args = sum((["--connect", e] for e in listen), [])
+        conf = zenoh_config("router", (), listen, args.zenoh_config)
+    if args.zenoh_config:
+        endpoint_args += ["--zenoh-config", args.zenoh_config]
+    session = await asyncio.to_thread(open_session, conf)
+    watcher = Watcher(session, keys)
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    command_line = shlex.join(["zslam", *sys.argv[1:]])
+    nodes: dict[str, Node] = {}
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    interrupts = 0
+
+    def on_interrupt():
+        nonlocal interrupts
+        interrupts += 1
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, on_interrupt)
+    failure = None
+    progress = common.Progress("sim", scenario.duration, " s")
+    t_start = time.monotonic()
+    try:
+        scen = ["--scenario", str(path)]
+        nodes["recorder"] = Node("recorder", node_argv("recorder", args, endpoint_args, scen + [
+            "--out", str(out), "--command-line", command_line, *sum((["--expect-eos", e] for e in EXPECTED_EOS), [])]), env)
+        nodes["estimator"] = Node("estimator", node_argv("estimator", args, endpoint_args, scen), env)
+        nodes["sensor"] = Node("sensor", node_argv("sensor", args, endpoint_args, scen), env)
+        failure = await _wait_alive(nodes, watcher, ("recorder", "estimator", "sensor"), stop, timeout=60.0)
+        if failure is None and not stop.is_set():
+            nodes["sim"] = Node("sim", node_argv("sim", args, endpoint_args, scen + [
+                "--rate", str(args.rate), "--duration", str(scenario.duration)]), env)
+            failure = await _monitor(nodes, watcher, stop, progress, scenario, args.rate)
+    finally:
+        progress.close()
+        for name in NODE_ORDER:
+            node = nodes.get(name)
+            if node is None:
+                continue
+            if failure is not None or interrupts > 1:
+                node.signal(signal.SIGINT)
+            rc = await node.stop(grace=30.0 if name == "recorder" else 15.0)
+            if rc not in (0, None) and failure is None and not node.signalled:
+                failure = f"node {name} failed (exit code {rc})"
+        watcher.close()
+        session.close()
+    wall = time.monotonic() - t_start
+    _summary(out, wall, scenario)
+    if failure:
+        raise UserError(failure)
+    return 130 if interrupts else 0
+
+
+async def _wait_alive(nodes, watcher, names, stop, timeout) -> str | None:
+    deadline = time.monotonic() + timeout
+    while not all(n in watcher.alive for n in names):
+        for n in names:
+            rc = nodes[n].returncode
+            if rc is not None:
+                return f"node {n} exited during start-up (exit code {rc})"
+        if stop.is_set():
+            return None
+        if time.monotonic() > deadline:
+            missing = [n for n in names if n not in watcher.alive]
+            return f"nodes did not come up within {timeout:.0f} s: {', '.join(missing)}"
+        await asyncio.sleep(0.02)
+    return None
+
+
+async def _monitor(nodes, watcher, stop, progress, scenario, rate) -> str | None:
+    """Watch the run; returns a failure message or None when every node finished cleanly."""
+    budget = (scenario.duration / rate if rate > 0 else scenario.duration) + 60.0
+    deadline = time.monotonic() + budget
+    sim_stopped = False
+    while True:
+        if stop.is_set() and not sim_stopped:
+            nodes["sim"].signal(signal.SIGINT)
+            sim_stopped = True
+        for name in NODE_ORDER:
+            node = nodes.get(name)
+            rc = node.returncode if node else None
+            if rc is not None and rc != 0 and not node.signalled:
+                return f"node {name} died (exit code {rc}); stopped the others"
+        if all(n.returncode is not None for n in nodes.values()):
+            return None
+        if time.monotonic() > deadline:
+            return f"run did not finish within {budget:.0f} s"
+        est = watcher.last_estimate
+        extra = f"landmarks {est.landmark_count}" if est else ""
+        progress.update(watcher.last_truth_ns / 1e9, extra)
+        await asyncio.sleep(0.1)
+
+
+def _summary(out: pathlib.Path, wall: float, scenario) -> None:
+    """The closing summary, read back from the log that was written."""
+    if not out.exists():
+        print(f"no log written ({out})")
+        return
+    contents = read_log(out)
+    counts: dict[str, int] = {}
+    for topic, *_ in contents.messages:
+        counts[topic] = counts.get(topic, 0) + 1
+    truth = {}
+    est = None
+    layout = None
+    last_map = None
+    for topic, stamp, _, data in contents.messages:
+        try:
+            if topic.endswith("/truth/pose"):
+                p = decode(Pose2D, data)
+                truth[p.stamp_ns] = p
+            elif topic.endswith("/estimate/pose"):
+                est = decode(PoseEstimate, data)
+            elif topic.endswith("/truth/landmarks"):
+                layout = decode(LandmarkLayout, data)
+            elif topic.endswith("/estimate/map"):
+                last_map = decode(MapEstimate, data)
+        except SchemaError:
+            continue
+    sim_s = max(truth, default=0) / 1e9
+    print(f"log: {out}{'' if contents.complete else ' (cut short: ' + contents.error + ')'}")
+    print(f"sim time {sim_s:.1f} s in {wall:.1f} s wall ({sim_s / wall if wall else 0:.1f}x real time)")
+    print("messages per key:")
+    for topic in sorted(counts):
+        print(f"  {topic:<32} {counts[topic]}")
+    if est is not None and est.stamp_ns in truth:
+        t = truth[est.stamp_ns]
+        err = math.hypot(est.x - t.x, est.y - t.y)
+        dth = math.remainder(est.theta - t.theta, 2 * math.pi)
+        print(f"final pose error: {err:.3f} m, {math.degrees(dth):+.2f} deg")
+    if last_map is not None:
+        true_n = len(layout.landmarks) if layout else "?"
+        print(f"landmarks mapped: {len(last_map.landmarks)} (true: {true_n})")

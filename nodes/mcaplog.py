@@ -1,0 +1,153 @@
+"""MCAP logs in the layout of DESIGN.md section 6: writing them, and reading them back even when
+the writer was killed (the indexed reader refuses such files; the stream reader does not)."""
+
+import json
+import logging
+import pathlib
+from dataclasses import dataclass, field
+
+import msgspec
+from mcap.exceptions import McapError
+from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from schemas import Header, Keys, json_schema
+
+log = logging.getLogger("zslam.mcap")
+
+_header_decoder = msgspec.json.Decoder(Header)
+DIAG_SCHEMA = {"type": "object", "description": "node-defined diagnostics (not deterministic)"}
+
+
+class LogError(Exception):
+    """A log file that cannot be read at all (one-line reason)."""
+
+
+class McapRecorder:
+    """Writes messages as received, one channel per key, log/publish time = stamp, sequence = seq."""
+
+    def __init__(self, path: str | pathlib.Path, keys: Keys, metadata: dict[str, str] | None = None,
+                 attachments: list[tuple[str, str, bytes]] = ()):
+        self.path = pathlib.Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.keys = keys
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
+        self._writer.start(profile="", library="zslam")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+        self.dropped = 0
+        self._pending = 0
+        for name, media, data in attachments:
+            self._writer.add_attachment(create_time=0, log_time=0, name=name, media_type=media, data=data)
+        if metadata:
+            self._writer.add_metadata("zslam", metadata)
+
+    def _channel(self, key: str) -> int:
+        ch = self._channels.get(key)
+        if ch is None:
+            kind = self.keys.message_type(key)
+            name = kind.__name__ if kind else "zslam.Diagnostics"
+            sid = self._schemas.get(name)
+            if sid is None:
+                schema = json_schema(kind) if kind else DIAG_SCHEMA
+                sid = self._schemas[name] = self._writer.register_schema(
+                    name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+            ch = self._channels[key] = self._writer.register_channel(
+                topic=key, message_encoding="json", schema_id=sid)
+        return ch
+
+    def write(self, key: str, data: bytes, stamp_ns: int | None = None, seq: int | None = None) -> int | None:
+        """Record one payload and return its seq; payloads without a valid stamp/seq header are
+        counted and dropped (None)."""
+        if stamp_ns is None or seq is None:
+            try:
+                h = _header_decoder.decode(data)
+                stamp_ns, seq = h.stamp_ns, h.seq
+            except (msgspec.ValidationError, msgspec.DecodeError):
+                if key.startswith(self.keys.ns + "/diag/"):
+                    stamp_ns, seq = 0, 0
+                else:
+                    self.dropped += 1
+                    return None
+        if stamp_ns < 0 or seq < 0 or stamp_ns >= 2**64 or seq >= 2**32:
+            self.dropped += 1
+            return None
+        self._writer.add_message(channel_id=self._channel(key), log_time=stamp_ns, publish_time=stamp_ns,
+                                 sequence=seq, data=data)
+        self.counts[key] = self.counts.get(key, 0) + 1
+        self._pending += 1
+        return seq
+
+    def flush(self) -> None:
+        """Finish the chunk in progress so a crash loses nothing written so far."""
+        if self._pending:
+            self._writer.flush()
+            self._pending = 0
+
+    def finish(self, extra_metadata: dict[str, str] | None = None) -> None:
+        self.flush()
+        if extra_metadata:
+            self._writer.add_metadata("zslam.recorder", extra_metadata)
+        self._writer.finish()
+        self._file.close()
+
+
+@dataclass
+class LogContents:
+    """Everything read from a log: messages in file order, channels, metadata, attachments."""
+
+    messages: list[tuple[str, int, int, bytes]] = field(default_factory=list)  # (topic, log_time, seq, data)
+    channels: dict[str, str] = field(default_factory=dict)  # topic -> schema name
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    attachments: dict[str, bytes] = field(default_factory=dict)
+    complete: bool = True
+    error: str = ""
+
+    def topic(self, topic: str) -> list[tuple[int, int, bytes]]:
+        return [(t, s, d) for k, t, s, d in self.messages if k == topic]
+
+
+def read_log(path: str | pathlib.Path, progress=None) -> LogContents:
+    """Read a log forward record by record; a file cut short yields what was flushed before the cut."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise LogError(f"no such log: {path}")
+    out = LogContents()
+    schemas: dict[int, str] = {}
+    topics: dict[int, str] = {}
+    try:
+        f = open(path, "rb")
+    except OSError as exc:
+        raise LogError(f"cannot open {path}: {exc.strerror}") from None
+    with f:
+        saw_footer = False
+        try:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if isinstance(record, Message):
+                    out.messages.append((topics[record.channel_id], record.log_time, record.sequence, record.data))
+                    if progress and len(out.messages) % 10000 == 0:
+                        progress(len(out.messages))
+                elif isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                    out.channels[record.topic] = schemas.get(record.schema_id, "")
+                elif isinstance(record, Schema):
+                    schemas[record.id] = record.name
+                elif isinstance(record, Metadata):
+                    out.metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, Attachment):
+                    out.attachments[record.name] = record.data
+                elif type(record).__name__ == "Footer":
+                    saw_footer = True
+        except (McapError, EOFError, ValueError, KeyError, OSError) as exc:
+            if not out.messages and not out.channels:
+                raise LogError(f"{path} is not a readable MCAP file: {exc or type(exc).__name__}") from None
+            out.complete = False
+            out.error = str(exc) or type(exc).__name__
+        else:
+            if not saw_footer:
+                out.complete = False
+                out.error = "no footer"
+    return out

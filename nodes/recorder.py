@@ -1,0 +1,65 @@
+"""The recorder node: everything under ``{ns}/**`` into an MCAP file, flushed at least every
+``flush_period`` seconds, finished cleanly on SIGINT/SIGTERM or once the expected end-of-stream
+markers have arrived."""
+
+import logging
+import time
+
+from nodes.mcaplog import McapRecorder
+from nodes.runtime import TIMEOUT
+from schemas import EndOfStream, SchemaError, decode
+
+log = logging.getLogger("zslam.recorder")
+
+
+async def run(ctx, out_path: str, metadata: dict[str, str], attachments, expect_eos: list[str],
+              flush_period: float = 0.5) -> int:
+    """``expect_eos`` holds ``node:stream`` pairs; once all were recorded the file is finished."""
+    keys = ctx.keys
+    rec = McapRecorder(out_path, keys, metadata, attachments)
+    pending = set(expect_eos)
+    eos_prefix = keys.ns + "/eos/"
+    max_seq: dict[str, int] = {}  # key -> highest seq recorded
+    awaited: dict[str, int] = {}  # key -> last seq announced by its end-of-stream marker
+
+    def complete() -> bool:
+        return not pending and all(max_seq.get(k, -1) >= s for k, s in awaited.items())
+
+    ctx.subscribe(keys.all)
+    ctx.ready()
+    last_flush = time.monotonic()
+    try:
+        while True:
+            item = await ctx.inbox.next(timeout=flush_period)
+            if item is None:
+                # stopped: keep what already arrived
+                while not ctx.inbox.queue.empty():
+                    it = ctx.inbox.queue.get_nowait()
+                    if it is not None:
+                        rec.write(*it)
+                break
+            if item is not TIMEOUT:
+                key, data = item
+                seq = rec.write(key, data)
+                if seq is not None and seq > max_seq.get(key, -1):
+                    max_seq[key] = seq
+                if expect_eos and key.startswith(eos_prefix):
+                    try:
+                        eos = decode(EndOfStream, data)
+                        pending.discard(f"{key[len(eos_prefix):]}:{eos.stream}")
+                        awaited[f"{keys.ns}/{eos.stream}"] = eos.last_seq
+                    except SchemaError:
+                        pass
+                if expect_eos and complete():
+                    log.info("all expected streams ended")
+                    break
+            now = time.monotonic()
+            if now - last_flush >= flush_period:
+                rec.flush()
+                last_flush = now
+    finally:
+        rec.finish({"dropped_without_header": str(rec.dropped),
+                    "complete": "true" if not pending else "false"})
+        total = sum(rec.counts.values())
+        log.info("wrote %d messages on %d channels to %s", total, len(rec.counts), out_path)
+    return 0

@@ -1,0 +1,268 @@
+"""What every zslam process shares: Zenoh configuration and sessions, lossless publishers, the
+bridge from Zenoh callback threads to asyncio, liveliness, signals and logging.
+
+zenoh-python has no asyncio API: subscriber callbacks run on Zenoh threads, so they only copy the
+payload and hand it to the event loop with ``call_soon_threadsafe``.
+"""
+
+import asyncio
+import contextlib
+import json
+import logging
+import signal
+import socket
+import sys
+
+import zenoh
+
+from schemas import SchemaError, encode
+
+log = logging.getLogger("zslam")
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+class UserError(Exception):
+    """An error to show the user as one line, with a non-zero exit."""
+
+
+def setup_logging(name: str, verbose: bool = False) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format=f"%(asctime)s {name} %(levelname)s %(message)s",
+        datefmt="%H:%M:%S",
+        stream=sys.stderr,
+        force=True,
+    )
+
+
+def free_tcp_endpoint() -> str:
+    """A tcp/127.0.0.1:PORT endpoint on a currently free loopback port."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def zenoh_config(mode: str, connect=(), listen=(), config_file: str | None = None,
+                 connect_timeout_ms: int = 10_000) -> zenoh.Config:
+    """A Zenoh config: multicast scouting off, explicit endpoints, loopback only by default.
+
+    With ``config_file`` the user's JSON5 config is taken as is (TLS, auth, ACL...), only the
+    mode and the given endpoints are added.
+    """
+    if config_file:
+        try:
+            conf = zenoh.Config.from_file(config_file)
+        except Exception as exc:  # zenoh raises its own ZError
+            raise UserError(f"cannot load Zenoh config {config_file}: {exc}") from None
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "true")
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        conf.insert_json5("connect/timeout_ms", str(connect_timeout_ms))
+        conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500}')
+    if listen and config_file:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return conf
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:
+        raise UserError(f"cannot open Zenoh session: {exc}") from None
+
+
+def declare_publisher(session: zenoh.Session, key: str, schema: str | None = None):
+    """A lossless publisher: reliable, congestion control BLOCK, JSON encoding with schema name."""
+    encoding = zenoh.Encoding.APPLICATION_JSON
+    if schema:
+        encoding = encoding.with_schema(schema)
+    return session.declare_publisher(
+        key,
+        encoding=encoding,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
+
+
+class Publishers:
+    """Lazily declared lossless publishers, one per key; ``put`` encodes a message."""
+
+    def __init__(self, session: zenoh.Session):
+        self.session = session
+        self._pubs: dict[str, zenoh.Publisher] = {}
+
+    def get(self, key: str, schema: str | None = None):
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = declare_publisher(self.session, key, schema)
+        return pub
+
+    def put(self, key: str, msg) -> bytes:
+        data = encode(msg)
+        self.get(key, type(msg).__name__).put(data)
+        return data
+
+    def put_bytes(self, key: str, data: bytes, schema: str | None = None) -> None:
+        self.get(key, schema).put(data)
+
+    async def wait_matching(self, keys, timeout: float = 10.0) -> None:
+        """Wait until every publisher in ``keys`` has a matching subscriber (routes exist)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        for key in keys:
+            pub = self.get(key)
+            while not pub.matching_status:
+                if loop.time() > deadline:
+                    raise UserError(f"no subscriber for {key} after {timeout:.0f} s")
+                await asyncio.sleep(0.01)
+
+    def undeclare(self) -> None:
+        for pub in self._pubs.values():
+            with contextlib.suppress(Exception):
+                pub.undeclare()
+        self._pubs.clear()
+
+
+TIMEOUT = object()
+
+
+class Inbox:
+    """An asyncio queue fed from Zenoh callback threads: items are (key, payload bytes).
+
+    ``close()`` puts a ``None`` sentinel so a waiting reader wakes up and stops.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop):
+        self.loop = loop
+        self.queue: asyncio.Queue = asyncio.Queue()
+
+    def close(self) -> None:
+        self.queue.put_nowait(None)
+
+    async def next(self, timeout: float | None = None):
+        """The next item, ``None`` once closed, or ``TIMEOUT`` if nothing came within timeout."""
+        try:
+            return self.queue.get_nowait()
+        except asyncio.QueueEmpty:
+            pass
+        if timeout is None:
+            return await self.queue.get()
+        try:
+            return await asyncio.wait_for(self.queue.get(), timeout)
+        except TimeoutError:
+            return TIMEOUT
+
+    def _put(self, item) -> None:
+        try:
+            self.loop.call_soon_threadsafe(self.queue.put_nowait, item)
+        except RuntimeError:  # loop closed during shutdown
+            pass
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        self._put((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def subscribe(self, session: zenoh.Session, key: str):
+        return session.declare_subscriber(key, self.on_sample)
+
+
+class NodeContext:
+    """What a node's body gets: its session, keys, inbox, stop event and liveliness switch."""
+
+    def __init__(self, name: str, session: zenoh.Session, keys, loop: asyncio.AbstractEventLoop):
+        self.name = name
+        self.session = session
+        self.keys = keys
+        self.inbox = Inbox(loop)
+        self.stop = asyncio.Event()
+        self.pubs = Publishers(session)
+        self._token = None
+        self._subs = []
+
+    def subscribe(self, key: str) -> None:
+        self._subs.append(self.inbox.subscribe(self.session, key))
+
+    def request_stop(self) -> None:
+        if not self.stop.is_set():
+            log.info("stop requested")
+        self.stop.set()
+        self.inbox.close()
+
+    def ready(self) -> None:
+        """Declare the liveliness token: call once the node's subscribers exist."""
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
+
+    def close(self) -> None:
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self.pubs.undeclare()
+        if self._token is not None:
+            with contextlib.suppress(Exception):
+                self._token.undeclare()
+        self.session.close()
+
+
+def add_zenoh_arguments(parser) -> None:
+    parser.add_argument("--ns", default="zslam", help="key namespace (default: zslam)")
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                        help=f"Zenoh endpoint to connect to, e.g. {DEFAULT_ENDPOINT} (repeatable)")
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to listen on (peer mode)")
+    parser.add_argument("--zenoh-config", metavar="FILE", help="a full Zenoh JSON5 config to start from")
+
+
+async def run_node(name: str, args, body) -> int:
+    """Open the session, install SIGINT/SIGTERM, run ``body(ctx)`` and close everything."""
+    from schemas import Keys
+
+    keys = Keys(args.ns)
+    mode = "client" if args.connect and not args.listen else "peer"
+    conf = zenoh_config(mode, args.connect, args.listen, args.zenoh_config)
+    session = await asyncio.to_thread(open_session, conf)
+    loop = asyncio.get_running_loop()
+    ctx = NodeContext(name, session, keys, loop)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, ctx.request_stop)
+    try:
+        return await body(ctx)
+    finally:
+        ctx.close()
+
+
+class DropCounter:
+    """Counts dropped inputs by cause and logs each cause once (with key and reason)."""
+
+    def __init__(self, logger: logging.Logger = log):
+        self.counts: dict[str, int] = {}
+        self.logger = logger
+
+    def drop(self, key: str, cause: str, reason: str = "") -> None:
+        label = f"{key}: {cause}"
+        n = self.counts.get(label, 0)
+        if n == 0:
+            self.logger.warning("dropped input on %s (%s)%s; further drops of this cause are counted",
+                                key, cause, f": {reason}" if reason else "")
+        self.counts[label] = n + 1
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+def decode_or_drop(kind, key: str, data: bytes, drops: DropCounter):
+    """Decode a message or count and log the drop; returns None when dropped."""
+    from schemas import decode
+
+    try:
+        return decode(kind, data)
+    except SchemaError as exc:
+        reason = str(exc)
+        cause = "malformed JSON" if "malformed" in reason or "truncated" in reason else "invalid message"
+        drops.drop(key, cause, reason)
+        return None

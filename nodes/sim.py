@@ -1,0 +1,84 @@
+"""The simulated robot: true pose and noisy odometry every tick, the true landmarks at start."""
+
+import asyncio
+import logging
+import time
+
+from nodes import world
+from schemas import EndOfStream, Keys, LandmarkLayout, LandmarkPoint, Odometry, Pose2D
+from schemas.scenario import Scenario
+
+log = logging.getLogger("zslam.sim")
+
+
+class SimLogic:
+    """Pure: ``start()`` then ``tick()`` until ``done``; each returns (key, message) pairs."""
+
+    def __init__(self, scenario: Scenario, keys: Keys):
+        self.scenario = scenario
+        self.keys = keys
+        self.robot = world.robot(scenario)
+        self.ids, self.landmarks = world.landmarks(scenario)
+        self.dt_ns = world.tick_ns(scenario)
+        self.ticks = world.tick_count(scenario)
+        self.k = 0
+        self.odom_seq = 0
+
+    @property
+    def done(self) -> bool:
+        return self.k >= self.ticks
+
+    def _pose(self) -> Pose2D:
+        x, y, th = (float(v) for v in self.robot.pose)
+        return Pose2D(stamp_ns=self.k * self.dt_ns, seq=self.k, x=x, y=y, theta=th)
+
+    def start(self) -> list:
+        layout = LandmarkLayout(stamp_ns=0, seq=0, landmarks=[
+            LandmarkPoint(id=i, x=float(p[0]), y=float(p[1])) for i, p in zip(self.ids, self.landmarks)])
+        return [(self.keys.truth_landmarks, layout), (self.keys.truth_pose, self._pose())]
+
+    def tick(self) -> list:
+        dt = self.dt_ns / 1e9
+        v, omega = self.robot.step(self.k * dt, dt)
+        self.k += 1
+        noise = self.scenario.odometry
+        odom = Odometry(stamp_ns=self.k * self.dt_ns, seq=self.odom_seq, v=float(v), omega=float(omega), dt=dt,
+                        v_std=noise.v_std if noise.declare_noise else None,
+                        omega_std=noise.omega_std if noise.declare_noise else None)
+        self.odom_seq += 1
+        return [(self.keys.truth_pose, self._pose()), (self.keys.odom, odom)]
+
+    def end(self) -> list:
+        eos = self.keys.eos("sim")
+        last = self.k * self.dt_ns
+        return [
+            (eos, EndOfStream(stamp_ns=last, seq=0, stream="truth/pose", last_seq=self.k, last_stamp_ns=last)),
+            (eos, EndOfStream(stamp_ns=last, seq=1, stream="odom", last_seq=self.odom_seq - 1,
+                              last_stamp_ns=last if self.odom_seq else -1)),
+        ]
+
+
+async def run(ctx, scenario: Scenario, rate: float) -> int:
+    """Publish the scenario's run; ``rate`` is sim time per real time (0: as fast as possible)."""
+    keys, pubs, stop = ctx.keys, ctx.pubs, ctx.stop
+    logic = SimLogic(scenario, keys)
+    ctx.ready()
+    await pubs.wait_matching([keys.truth_landmarks, keys.truth_pose, keys.odom])
+    for key, msg in logic.start():
+        pubs.put(key, msg)
+    t0 = time.monotonic()
+    dt = logic.dt_ns / 1e9
+    while not logic.done and not stop.is_set():
+        for key, msg in logic.tick():
+            pubs.put(key, msg)
+        if rate > 0:
+            delay = t0 + logic.k * dt / rate - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
+        elif logic.k % 50 == 0:
+            await asyncio.sleep(0)
+    if not logic.done:
+        log.info("stopped at tick %d of %d", logic.k, logic.ticks)
+    for key, msg in logic.end():
+        pubs.put(key, msg)
+    return 0

@@ -1,0 +1,25 @@
+"""Refuse non-finite numbers anywhere in a message (JSON cannot carry NaN or infinity)."""
+
+import math
+
+import msgspec
+
+
+def check_finite(value, path: str = "$") -> None:
+    """Raise ValueError naming the first NaN or infinity inside ``value`` (Structs, lists, floats)."""
+    kind = type(value)
+    if kind is float:
+        if not math.isfinite(value):
+            raise ValueError(f"non-finite number {value!r} at `{path}`")
+    elif kind is list:
+        if value and type(value[0]) is float:
+            try:
+                if math.isfinite(math.fsum(value)):
+                    return
+            except (ValueError, OverflowError, TypeError):
+                pass
+        for i, item in enumerate(value):
+            check_finite(item, f"{path}[{i}]")
+    elif isinstance(value, msgspec.Struct):
+        for name in value.__struct_fields__:
+            check_finite(getattr(value, name), f"{path}.{name}")

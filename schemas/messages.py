@@ -1,0 +1,174 @@
+"""The messages of DESIGN.md section 4 (SI units, radians wrapped to (-pi, pi], stamps in ns).
+
+Every message has ``stamp_ns`` (logical time, never receive time) and ``seq`` (per-publisher
+counter from 0). Decoding is strict (unknown fields are an error) and every float must be finite:
+the check runs on construction and on decode (``__post_init__``) and again on encode.
+Schema changes are append-only: new fields get defaults.
+"""
+
+from typing import Annotated
+
+import msgspec
+
+from schemas.finite import check_finite
+
+NonNegInt = Annotated[int, msgspec.Meta(ge=0)]
+NonNegFloat = Annotated[float, msgspec.Meta(ge=0.0)]
+PosFloat = Annotated[float, msgspec.Meta(gt=0.0)]
+Cov3x3 = Annotated[list[float], msgspec.Meta(min_length=9, max_length=9)]
+Cov2x2Upper = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
+
+
+class Message(msgspec.Struct, forbid_unknown_fields=True):
+    """Base of all wire messages: the finiteness check."""
+
+    def __post_init__(self):
+        check_finite(self)
+
+
+class Part(msgspec.Struct, forbid_unknown_fields=True):
+    """Base of nested records (checked by their message)."""
+
+
+class Header(msgspec.Struct):
+    """The two fields every message has; decoding it ignores the rest (used by the recorder)."""
+
+    stamp_ns: int
+    seq: int
+
+
+class Pose2D(Message):
+    stamp_ns: NonNegInt
+    seq: NonNegInt
+    x: float
+    y: float
+    theta: float
+
+
+class LandmarkPoint(Part):
+    id: int
+    x: float
+    y: float
+
+
+class LandmarkLayout(Message):
+    stamp_ns: NonNegInt
+    seq: NonNegInt
+    landmarks: list[LandmarkPoint]
+
+
+class Odometry(Message):
+    """Control (v [m/s], omega [rad/s]) applied over (stamp - dt, stamp]; optional 1-sigma noise."""
+
+    stamp_ns: NonNegInt
+    seq: NonNegInt
+    v: float
+    omega: float
+    dt: PosFloat
+    v_std: NonNegFloat | None = None
+    omega_std: NonNegFloat | None = None
+
+
+class RangeBearing(Part):
+    """One observation: range [m], bearing [rad] from the heading, landmark id or null if unknown."""
+
+    range: PosFloat
+    bearing: float
+    landmark_id: int | None = None
+
+
+class RangeBearingScan(Message):
+    stamp_ns: NonNegInt
+    seq: NonNegInt
+    observations: list[RangeBearing]
+    range_std: PosFloat | None = None
+    bearing_std: PosFloat | None = None
+
+
+class InputSeq(Part):
+    """Last input consumed of each stream (-1: none yet)."""
+
+    odom: int
+    scan: int
+
+
+class PoseEstimate(Message):
+    stamp_ns: NonNegInt
+    seq: NonNegInt
+    x: float
+    y: float
+    theta: float
+    covariance: Cov3x3
+    landmark_count: NonNegInt
+    input_seq: InputSeq
+
+
+class LandmarkEstimate(Part):
+    id: int
+    x: float
+    y: float
+    covariance: Cov2x2Upper  # [cxx, cxy, cyy]
+
+
+class MapEstimate(Message):
+    stamp_ns: NonNegInt
+    seq: NonNegInt
+    landmarks: list[LandmarkEstimate]
+
+
+class FilterStats(Message):
+    """Per scan update. ``late`` counts inputs consumed after their stream was declared stalled."""
+
+    stamp_ns: NonNegInt
+    seq: NonNegInt
+    nis: NonNegFloat
+    dof: NonNegInt
+    accepted: NonNegInt
+    rejected: NonNegInt
+    new_landmarks: NonNegInt
+    late: NonNegInt = 0
+    stalled: list[str] = []
+
+
+class StateSnapshot(Message):
+    stamp_ns: NonNegInt
+    seq: NonNegInt
+    mean: list[float]
+    covariance: list[float]
+    landmark_ids: list[int]
+
+
+class EndOfStream(Message):
+    """Last message of a stream: the seq and stamp of the stream's last message (-1: none)."""
+
+    stamp_ns: NonNegInt
+    seq: NonNegInt
+    stream: str
+    last_seq: int
+    last_stamp_ns: int
+
+
+class TruthAssociations(Message):
+    """True landmark id (null for clutter) of each observation of the scan with ``scan_seq``."""
+
+    stamp_ns: NonNegInt
+    seq: NonNegInt
+    scan_seq: NonNegInt
+    landmark_ids: list[int | None]
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    t.__name__: t
+    for t in (
+        Pose2D,
+        LandmarkLayout,
+        Odometry,
+        RangeBearingScan,
+        PoseEstimate,
+        MapEstimate,
+        FilterStats,
+        StateSnapshot,
+        EndOfStream,
+        TruthAssociations,
+    )
+}

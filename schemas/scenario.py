@@ -1,0 +1,129 @@
+"""The scenario file format (TOML): world, robot commands, tick rate, noise, sensor, estimator.
+
+Decoded strictly with msgspec: an unknown key is an error that names it. Units are SI and
+radians; every noise is a 1-sigma value.
+"""
+
+import math
+import pathlib
+import tomllib
+
+import msgspec
+
+from schemas.messages import LandmarkPoint
+
+
+class Strict(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class RandomLandmarks(Strict):
+    """``count`` landmarks uniform in ``area`` = [xmin, ymin, xmax, ymax], at least
+    ``min_separation`` apart, drawn from the scenario seed."""
+
+    count: int
+    area: tuple[float, float, float, float]
+    min_separation: float = 0.0
+
+
+class World(Strict):
+    landmarks: list[LandmarkPoint] = []
+    random: RandomLandmarks | None = None
+
+
+class Command(Strict):
+    duration: float
+    v: float
+    omega: float
+
+
+class Robot(Strict):
+    initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    commands: list[Command] = []
+    repeat: bool = True
+
+
+class OdometryNoise(Strict):
+    """Noise on the reported (v, omega); ``declare_noise`` puts v_std/omega_std in each message."""
+
+    v_std: float = 0.05
+    omega_std: float = 0.02
+    declare_noise: bool = True
+
+
+class Sensor(Strict):
+    every_ticks: int = 1
+    max_range: float = 6.0
+    fov: float = math.pi
+    range_std: float = 0.1
+    bearing_std: float = 0.02
+    detection_prob: float = 1.0
+    unknown_ids: bool = False
+    clutter_rate: float = 0.0
+    declare_noise: bool = True
+
+
+class Estimator(Strict):
+    """Filter noise used when a message does not declare its own, the gate, and output rates."""
+
+    v_std: float = 0.05
+    omega_std: float = 0.02
+    range_std: float = 0.1
+    bearing_std: float = 0.02
+    pose_noise_std: tuple[float, float, float] | None = None
+    initial_pose_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
+    gate_prob: float | None = 0.999
+    joseph: bool = False
+    map_period: float = 1.0
+    stall_timeout: float = 5.0
+    association: str = "known"
+
+
+class Scenario(Strict):
+    name: str = "scenario"
+    seed: int = 0
+    duration: float = 60.0
+    rate_hz: float = 10.0
+    world: World = msgspec.field(default_factory=World)
+    robot: Robot = msgspec.field(default_factory=Robot)
+    odometry: OdometryNoise = msgspec.field(default_factory=OdometryNoise)
+    sensor: Sensor = msgspec.field(default_factory=Sensor)
+    estimator: Estimator = msgspec.field(default_factory=Estimator)
+
+    def __post_init__(self):
+        problems = []
+        if self.duration <= 0 or not math.isfinite(self.duration):
+            problems.append("duration must be > 0")
+        if self.rate_hz <= 0 or not math.isfinite(self.rate_hz):
+            problems.append("rate_hz must be > 0")
+        if self.sensor.every_ticks < 1:
+            problems.append("sensor.every_ticks must be >= 1")
+        if not 0.0 <= self.sensor.detection_prob <= 1.0:
+            problems.append("sensor.detection_prob must be in [0, 1]")
+        if self.estimator.association not in ("known", "nn", "jcbb"):
+            problems.append("estimator.association must be known, nn or jcbb")
+        if self.estimator.gate_prob is not None and not 0.0 < self.estimator.gate_prob < 1.0:
+            problems.append("estimator.gate_prob must be in (0, 1)")
+        if problems:
+            raise ValueError("; ".join(problems))
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be read or is invalid (one-line reason)."""
+
+
+def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
+    try:
+        return msgspec.toml.decode(text.encode(), type=Scenario)
+    except (msgspec.ValidationError, msgspec.DecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
+
+
+def load_scenario(path: str | pathlib.Path) -> tuple[Scenario, str]:
+    """Read and validate a scenario file; returns the Scenario and its text."""
+    path = pathlib.Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ScenarioError(f"cannot read scenario {path}: {exc.strerror}") from None
+    return parse_scenario(text, str(path)), text

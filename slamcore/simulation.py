@@ -1,0 +1,108 @@
+"""Ground-truth simulation: landmark layouts, a robot following a command schedule, and a
+range-bearing sensor with field of view, detection probability and clutter.
+
+World frame, SI units, radians. Randomness comes only from the ``numpy.random.Generator``
+passed in, so the same seed gives the same world, noise and scans.
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from slamcore.angles import wrap_angle
+from slamcore.models import motion, observe
+
+
+def random_landmarks(rng: np.random.Generator, count: int, area, min_separation: float = 0.0,
+                     max_tries: int = 100_000) -> np.ndarray:
+    """``count`` points uniform in ``area`` = (xmin, ymin, xmax, ymax), pairwise >= min_separation."""
+    xmin, ymin, xmax, ymax = area
+    points: list[tuple[float, float]] = []
+    tries = 0
+    while len(points) < count:
+        tries += 1
+        if tries > max_tries:
+            raise ValueError(f"cannot place {count} landmarks {min_separation} m apart in {area}")
+        p = (float(rng.uniform(xmin, xmax)), float(rng.uniform(ymin, ymax)))
+        if all(math.hypot(p[0] - q[0], p[1] - q[1]) >= min_separation for q in points):
+            points.append(p)
+    return np.array(points).reshape(count, 2)
+
+
+@dataclass(frozen=True)
+class Command:
+    duration: float
+    v: float
+    omega: float
+
+
+def command_at(commands: list[Command], t: float, repeat: bool) -> tuple[float, float]:
+    """The (v, omega) commanded at time t of a schedule; (0, 0) after its end unless repeated."""
+    total = sum(c.duration for c in commands)
+    if not commands or total <= 0:
+        return 0.0, 0.0
+    if repeat:
+        t = math.fmod(t, total)
+    for c in commands:
+        if t < c.duration:
+            return c.v, c.omega
+        t -= c.duration
+    return 0.0, 0.0
+
+
+class RobotSim:
+    """A unicycle driven exactly by its commands; odometry reports them with Gaussian noise."""
+
+    def __init__(self, pose, commands: list[Command], repeat: bool, v_std: float, omega_std: float,
+                 rng: np.random.Generator):
+        self.pose = np.array(pose, dtype=float)
+        self.pose[2] = wrap_angle(self.pose[2])
+        self.commands, self.repeat = commands, repeat
+        self.v_std, self.omega_std = v_std, omega_std
+        self.rng = rng
+
+    def step(self, t_start: float, dt: float) -> tuple[float, float]:
+        """Drive over (t_start, t_start + dt]; returns the noisy odometry (v, omega)."""
+        v, omega = command_at(self.commands, t_start, self.repeat)
+        self.pose = motion(self.pose, v, omega, dt)
+        noise = self.rng.normal(0.0, 1.0, 2)
+        return v + self.v_std * noise[0], omega + self.omega_std * noise[1]
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    max_range: float
+    fov: float
+    range_std: float
+    bearing_std: float
+    detection_prob: float = 1.0
+    clutter_rate: float = 0.0
+    min_range: float = 0.05
+
+
+def simulate_scan(model: SensorModel, pose, landmarks: np.ndarray, ids, rng: np.random.Generator):
+    """Observations of one scan as (range, bearing, true_id) with true_id None for clutter.
+
+    Landmarks inside range and field of view are detected with ``detection_prob``; a Poisson
+    number of clutter detections (mean ``clutter_rate``) is uniform in range and field of view.
+    Order: detections by landmark order, then clutter.
+    """
+    out = []
+    half = 0.5 * model.fov
+    for lid, lm in zip(ids, landmarks):
+        r, b = observe(pose, lm)
+        detect = rng.uniform() < model.detection_prob  # drawn for every landmark: stable streams
+        noise = rng.normal(0.0, 1.0, 2)
+        if r > model.max_range or abs(b) > half or not detect:
+            continue
+        rr = r + model.range_std * noise[0]
+        if rr < model.min_range:
+            continue
+        out.append((float(rr), wrap_angle(float(b + model.bearing_std * noise[1])), int(lid)))
+    n_clutter = int(rng.poisson(model.clutter_rate)) if model.clutter_rate > 0 else 0
+    for _ in range(n_clutter):
+        r = float(rng.uniform(model.min_range, model.max_range))
+        b = float(rng.uniform(-half, half))
+        out.append((r, b, None))
+    return out
