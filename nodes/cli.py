@@ -56,6 +56,24 @@ def _parser() -> argparse.ArgumentParser:
     add_zenoh_arguments(ec)
     ec.set_defaults(run=_echo)
 
+    rp = sub.add_parser("replay", help="feed a log's inputs to a fresh estimator and record the result",
+                        description="Takes only the odom and scan channels of LOG; the estimator config comes "
+                                    "from the scenario stored in the log, or --scenario, or the defaults.")
+    rp.add_argument("log")
+    rp.add_argument("--out", help="MCAP to write (default: logs/<LOG stem>.replay.mcap)")
+    rp.add_argument("--rate", type=float, default=0.0, help="pace by stamps at this rate; 0 = as fast as possible")
+    rp.add_argument("--in-process", action="store_true", help="run the estimator code in this process, no Zenoh")
+    rp.add_argument("--scenario", help="scenario file or name whose [estimator] section to use")
+    rp.add_argument("--association", choices=["known", "nn", "jcbb"], help="override the association policy")
+    rp.add_argument("--jitter-window", type=int, default=0, help=argparse.SUPPRESS)  # test hook
+    add_zenoh_arguments(rp)
+    rp.set_defaults(run=_replay, ns=None)
+
+    df = sub.add_parser("diff", help="compare the estimates of two logs byte for byte (exit 0 identical, 1 not)")
+    df.add_argument("a")
+    df.add_argument("b")
+    df.set_defaults(run=_diff)
+
     info = sub.add_parser("info", help="channels, counts, time span and metadata of a log")
     info.add_argument("log")
     info.add_argument("--json", action="store_true", help="machine-readable output")
@@ -122,6 +140,18 @@ def _echo(args) -> int:
     from nodes.echo import echo
 
     return asyncio.run(echo(args))
+
+
+def _replay(args) -> int:
+    from nodes.replay import run
+
+    return run(args)
+
+
+def _diff(args) -> int:
+    from nodes.diff import run
+
+    return run(args)
 
 
 def _info(args) -> int:
