@@ -249,6 +249,7 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     for key, schema in ((keys.estimate_pose, "PoseEstimate"), (keys.estimate_map, "MapEstimate"),
                         (keys.estimate_stats, "FilterStats"), (keys.eos("estimator"), "EndOfStream")):
         ctx.pubs.get(key, schema)
+    await ctx.pubs.wait_matching([keys.estimate_pose], timeout=5.0, required=False)
     ctx.ready()
     answering = asyncio.ensure_future(answer_queries())
     step_us: list[float] = []

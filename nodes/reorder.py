@@ -85,7 +85,10 @@ class ReorderBuffer:
             ev = heapq.heappop(self._heap)
             self._released = (ev.stamp_ns, ev.rank)
             out.append(ev)
-        self._waiting_since = now if self._heap else None
+        if not self._heap:
+            self._waiting_since = None
+        elif out or self._waiting_since is None:
+            self._waiting_since = now  # a new head starts waiting
         return out
 
     def check_stalls(self, now: float) -> list[str]:

@@ -111,16 +111,22 @@ class Publishers:
     def put_bytes(self, key: str, data: bytes, schema: str | None = None) -> None:
         self.get(key, schema).put(data)
 
-    async def wait_matching(self, keys, timeout: float = 10.0) -> None:
-        """Wait until every publisher in ``keys`` has a matching subscriber (routes exist)."""
+    async def wait_matching(self, keys, timeout: float = 10.0, required: bool = True) -> bool:
+        """Wait until every publisher in ``keys`` has a matching subscriber (routes exist).
+
+        A put before that can be lost. Raises on timeout when ``required``, else warns."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout
         for key in keys:
             pub = self.get(key)
             while not pub.matching_status:
                 if loop.time() > deadline:
-                    raise UserError(f"no subscriber for {key} after {timeout:.0f} s")
+                    if required:
+                        raise UserError(f"no subscriber for {key} after {timeout:.0f} s")
+                    log.warning("no subscriber for %s yet after %.0f s: publishing anyway", key, timeout)
+                    return False
                 await asyncio.sleep(0.01)
+        return True
 
     def undeclare(self) -> None:
         for pub in self._pubs.values():

@@ -55,8 +55,7 @@ async def run(ctx, scenario: Scenario) -> int:
     drops = DropCounter(log)
     ctx.subscribe(keys.truth_pose)
     ctx.subscribe(keys.eos("sim"))
-    for key in (keys.scan, keys.truth_associations):
-        ctx.pubs.get(key)
+    await ctx.pubs.wait_matching([keys.scan, keys.truth_associations], required=False)
     ctx.ready()
     last_pose = None
     while True:

@@ -1,0 +1,120 @@
+"""The estimator's pure logic driven without Zenoh: accuracy, determinism, bad input, end of stream."""
+
+import math
+
+import numpy as np
+
+from nodes.estimator import EstimatorLogic
+from schemas import Keys, MapEstimate, Odometry, PoseEstimate, Pose2D, decode, encode
+from tests.helpers import generate_inputs, run_estimator, small_scenario
+
+KEYS = Keys("t")
+
+
+def last(outputs, key, kind):
+    return decode(kind, [d for k, d in outputs if k == key][-1])
+
+
+def test_estimates_track_the_truth_and_map_every_landmark():
+    scenario = small_scenario()
+    inputs = generate_inputs(scenario, KEYS)
+    logic, out = run_estimator(scenario, KEYS, inputs)
+    truth = [decode(Pose2D, d) for k, d in inputs if k == KEYS.truth_pose][-1]
+    est = last(out, KEYS.estimate_pose, PoseEstimate)
+    assert est.stamp_ns == truth.stamp_ns
+    assert math.hypot(est.x - truth.x, est.y - truth.y) < 0.3
+    n_odom = sum(k == KEYS.odom for k, _ in inputs)
+    n_scan = sum(k == KEYS.scan for k, _ in inputs)
+    assert sum(k == KEYS.estimate_pose for k, _ in out) == n_odom + n_scan
+    assert est.input_seq.odom == n_odom - 1 and est.input_seq.scan == n_scan - 1
+    m = last(out, KEYS.estimate_map, MapEstimate)
+    seen = {lid for k, d in inputs if k == KEYS.scan for lid in
+            [o.landmark_id for o in decode(__import__("schemas").RangeBearingScan, d).observations]}
+    assert {lm.id for lm in m.landmarks} == seen
+    assert logic.drops.total == 0 and logic.finished
+
+
+def test_output_bytes_do_not_depend_on_arrival_interleaving():
+    scenario = small_scenario()
+    inputs = [(k, d) for k, d in generate_inputs(scenario, KEYS) if k in (KEYS.odom, KEYS.scan)]
+    _, reference = run_estimator(scenario, KEYS, inputs)
+    rng = np.random.default_rng(5)
+    odom = [x for x in inputs if x[0] == KEYS.odom]
+    scan = [x for x in inputs if x[0] == KEYS.scan]
+    for _ in range(5):
+        i = j = 0
+        shuffled = []
+        while i < len(odom) or j < len(scan):
+            if j >= len(scan) or (i < len(odom) and rng.uniform() < 0.5):
+                shuffled.append(odom[i])
+                i += 1
+            else:
+                shuffled.append(scan[j])
+                j += 1
+        _, out = run_estimator(scenario, KEYS, shuffled)
+        assert out == reference
+
+
+def test_bad_inputs_are_counted_and_do_not_change_the_estimates():
+    scenario = small_scenario()
+    inputs = [(k, d) for k, d in generate_inputs(scenario, KEYS) if k in (KEYS.odom, KEYS.scan)]
+    _, reference = run_estimator(scenario, KEYS, inputs)
+    garbage = [
+        (KEYS.odom, b"\x00\x01garbage"),
+        (KEYS.scan, b'{"hello": "world"}'),
+        (KEYS.odom, b'{"stamp_ns": 1, "seq": 0, "v": null, "omega": 0, "dt": 0.1}'),  # NaN encoded as null
+        (KEYS.scan, b'{"stamp_ns": 1, "seq": 0, "observations": [{"range": NaN, "bearing": 0}]}'),
+        (KEYS.odom, b'{"stamp_ns": 1, "seq": 0, "v": 1, "omega": 0, "dt": -1}'),
+    ]
+    noisy = []
+    for n, item in enumerate(inputs):
+        noisy.append(item)
+        if n % 7 == 3:
+            noisy.append(item)  # duplicate
+        if n % 11 == 5:
+            noisy.append(garbage[n % len(garbage)])
+    logic, out = run_estimator(scenario, KEYS, noisy)
+    assert out == reference
+    assert logic.drops.total == sum(1 for n in range(len(inputs)) if n % 7 == 3) + sum(
+        1 for n in range(len(inputs)) if n % 11 == 5)
+    causes = " ".join(logic.drops.counts)
+    assert "duplicate" in causes and "invalid message" in causes and "malformed JSON" in causes
+
+
+def test_unknown_ids_under_known_association_are_dropped_and_counted():
+    scenario = small_scenario()
+    logic = EstimatorLogic(scenario.estimator, KEYS)
+    logic.on_input(KEYS.odom, encode(Odometry(stamp_ns=100, seq=0, v=1.0, omega=0.0, dt=0.1)))
+    scan = b'{"stamp_ns": 50, "seq": 0, "observations": [{"range": 2.0, "bearing": 0.1, "landmark_id": null}]}'
+    out = logic.on_input(KEYS.scan, scan)
+    assert any(k == KEYS.estimate_stats for k, _ in out)
+    assert any("without landmark id" in c for c in logic.drops.counts)
+
+
+def test_end_of_stream_that_overtakes_data_waits_for_the_last_message():
+    scenario = small_scenario()
+    inputs = generate_inputs(scenario, KEYS)
+    data = [(k, d) for k, d in inputs if k in (KEYS.odom, KEYS.scan)]
+    eos = [(k, d) for k, d in inputs if "/eos/" in k]
+    logic = EstimatorLogic(scenario.estimator, KEYS, scenario.robot.initial_pose)
+    out = []
+    for k, d in data[:-5] + eos:
+        out += logic.on_eos(k, d) if "/eos/" in k else logic.on_input(k, d)
+    assert not logic.finished
+    for k, d in data[-5:]:
+        out += logic.on_input(k, d)
+    assert logic.finished
+    _, reference = run_estimator(scenario, KEYS, inputs)
+    assert out == reference
+
+
+def test_a_missing_stream_is_declared_stalled_after_the_timeout():
+    scenario = small_scenario()
+    logic = EstimatorLogic(scenario.estimator, KEYS)
+    for k in range(1, 4):
+        logic.on_input(KEYS.odom, encode(Odometry(stamp_ns=k * 100, seq=k - 1, v=1.0, omega=0.0, dt=0.1)), now=0.0)
+    assert logic.processed == 0
+    assert logic.poll(now=1.0) == []
+    out = logic.poll(now=scenario.estimator.stall_timeout + 1.0)
+    assert logic.processed == 3 and logic.buffer.stalled_streams() == ["scan"]
+    assert sum(k == KEYS.estimate_pose for k, _ in out) == 3

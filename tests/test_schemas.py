@@ -1,0 +1,135 @@
+"""Schemas: round-trips, strict decoding of bad input, non-finite refusal, JSON Schemas, keys."""
+
+import json
+import math
+
+import msgspec
+import pytest
+
+from nodes.common import resolve_scenario
+from schemas import (
+    MESSAGE_TYPES,
+    EndOfStream,
+    FilterStats,
+    InputSeq,
+    Keys,
+    LandmarkEstimate,
+    LandmarkLayout,
+    LandmarkPoint,
+    MapEstimate,
+    Odometry,
+    Pose2D,
+    PoseEstimate,
+    RangeBearing,
+    RangeBearingScan,
+    SchemaError,
+    StateSnapshot,
+    TruthAssociations,
+    decode,
+    encode,
+    json_schema,
+)
+from schemas.scenario import ScenarioError, load_scenario, parse_scenario
+
+EXAMPLES = [
+    Pose2D(stamp_ns=5, seq=1, x=1.5, y=-2.0, theta=math.pi),
+    LandmarkLayout(stamp_ns=0, seq=0, landmarks=[LandmarkPoint(id=-3, x=1.0, y=2.0)]),
+    Odometry(stamp_ns=10, seq=2, v=0.5, omega=-0.1, dt=0.1, v_std=0.05),
+    RangeBearingScan(stamp_ns=10, seq=0, observations=[RangeBearing(range=3.0, bearing=-0.2, landmark_id=99),
+                                                       RangeBearing(range=1.0, bearing=0.1)], range_std=0.1),
+    PoseEstimate(stamp_ns=1, seq=0, x=0.1, y=0.2, theta=0.3, covariance=[1e-300, 0.0, -0.0] + [5e-324] * 6,
+                 landmark_count=3, input_seq=InputSeq(odom=4, scan=-1)),
+    MapEstimate(stamp_ns=1, seq=0, landmarks=[LandmarkEstimate(id=2, x=1.0, y=2.0, covariance=[1.0, 0.1, 2.0])]),
+    FilterStats(stamp_ns=1, seq=0, nis=2.5, dof=4, accepted=2, rejected=1, new_landmarks=0),
+    StateSnapshot(stamp_ns=1, seq=0, mean=[0.1, 0.2, 0.3], covariance=[1.0] * 9, landmark_ids=[]),
+    EndOfStream(stamp_ns=1, seq=0, stream="odom", last_seq=5, last_stamp_ns=100),
+    TruthAssociations(stamp_ns=1, seq=0, scan_seq=0, landmark_ids=[3, None]),
+]
+
+
+@pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: type(m).__name__)
+def test_round_trip_is_bit_exact(msg):
+    data = encode(msg)
+    back = decode(type(msg), data)
+    assert back == msg
+    assert encode(back) == data
+    assert json.loads(data)["stamp_ns"] == msg.stamp_ns
+
+
+def test_every_message_type_has_an_example():
+    assert {type(m).__name__ for m in EXAMPLES} == set(MESSAGE_TYPES)
+
+
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        (b"\x00\xffgarbage", "malformed"),
+        (b'{"stamp_ns": 1}', "missing required field `seq`"),
+        (b'{"stamp_ns": 1, "seq": 0, "v": "fast", "omega": 0, "dt": 0.1}', "Expected `float`, got `str` - at `$.v`"),
+        (b'{"stamp_ns": 1, "seq": 0, "v": null, "omega": 0, "dt": 0.1}', "got `null`"),
+        (b'{"stamp_ns": 1, "seq": 0, "v": 1e999, "omega": 0, "dt": 0.1}', "out of range"),
+        (b'{"stamp_ns": 1, "seq": 0, "v": NaN, "omega": 0, "dt": 0.1}', "malformed"),
+        (b'{"stamp_ns": 1, "seq": 0, "v": 1, "omega": 0, "dt": 0.1, "zzz": 1}', "unknown field `zzz`"),
+        (b'{"stamp_ns": 1, "seq": 0, "v": 1, "omega": 0, "dt": 0}', "> 0.0"),
+        (b'{"stamp_ns": -5, "seq": 0, "v": 1, "omega": 0, "dt": 0.1}', ">= 0"),
+        (b'[1, 2, 3]', "Expected `object`"),
+    ],
+)
+def test_bad_odometry_is_refused_with_a_clear_reason(payload, reason):
+    with pytest.raises(SchemaError, match=None) as exc:
+        decode(Odometry, payload)
+    assert reason in str(exc.value)
+
+
+def test_non_finite_numbers_are_refused_on_construction_and_encode():
+    with pytest.raises(ValueError, match=r"non-finite number nan at `\$.x`"):
+        Pose2D(stamp_ns=0, seq=0, x=float("nan"), y=0.0, theta=0.0)
+    est = PoseEstimate(stamp_ns=1, seq=0, x=0.0, y=0.0, theta=0.0, covariance=[0.0] * 9, landmark_count=0,
+                       input_seq=InputSeq(odom=0, scan=0))
+    est.covariance[4] = float("inf")  # mutated after construction
+    with pytest.raises(SchemaError, match=r"covariance\[4\]"):
+        encode(est)
+    scan = RangeBearingScan(stamp_ns=0, seq=0, observations=[RangeBearing(range=1.0, bearing=0.0)])
+    scan.observations[0].bearing = float("-inf")
+    with pytest.raises(SchemaError, match=r"observations\[0\].bearing"):
+        encode(scan)
+
+
+def test_json_schemas_are_plain_objects_that_validate_examples():
+    jsonschema = pytest.importorskip("jsonschema")
+    for msg in EXAMPLES:
+        schema = json_schema(type(msg).__name__)
+        assert schema["type"] == "object" and "$ref" not in schema
+        assert {"stamp_ns", "seq"} <= set(schema["required"])
+        jsonschema.validate(json.loads(encode(msg)), schema)
+
+
+def test_keys_and_their_message_types():
+    k = Keys("robot_a/run-1")
+    assert k.odom == "robot_a/run-1/odom" and k.eos("sim") == "robot_a/run-1/eos/sim"
+    assert k.message_type(k.scan) is RangeBearingScan
+    assert k.message_type(k.eos("estimator")) is EndOfStream
+    assert k.message_type(k.diag("estimator")) is None
+    assert k.message_type("other/odom") is None
+    for bad in ["", "a/*", "a//b", "x/**", "/lead", "trail/", "sp ace"]:
+        with pytest.raises(ValueError):
+            Keys(bad)
+
+
+def test_scenario_errors_name_the_key_and_defaults_load():
+    with pytest.raises(ScenarioError, match="unknown field `maxrange` - at `\\$.sensor`"):
+        parse_scenario("[sensor]\nmaxrange = 3.0\n")
+    with pytest.raises(ScenarioError, match="duration must be > 0"):
+        parse_scenario("duration = 0\n")
+    with pytest.raises(ScenarioError, match="Expected `float`, got `str`"):
+        parse_scenario("duration = 'long'\n")
+    scenario, _ = load_scenario(resolve_scenario("default"))
+    assert scenario.world.random.count >= 20 and 50 <= scenario.duration <= 90 and scenario.rate_hz == 10
+
+
+def test_msgspec_float_round_trip_sample():
+    # the property the determinism contract relies on: JSON doubles survive exactly
+    import numpy as np
+
+    vals = np.random.default_rng(0).standard_normal(2000) * 10.0 ** np.random.default_rng(1).integers(-300, 300, 2000)
+    assert msgspec.json.decode(msgspec.json.encode(vals.tolist())) == vals.tolist()

@@ -1,0 +1,225 @@
+"""Multi-process system tests: real node processes over Zenoh on loopback, each test in its own
+namespace and on its own port."""
+
+import json
+import math
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+
+import pytest
+import zenoh
+
+from nodes.diff import compare
+from nodes.info import summarize
+from nodes.mcaplog import McapRecorder, read_log
+from nodes.replay import ReplayInputs, replay_in_process
+from nodes.runtime import free_tcp_endpoint, zenoh_config
+from schemas import Keys, Odometry, PoseEstimate, Pose2D, decode, encode
+from tests.helpers import generate_inputs, run_estimator, small_scenario
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+ZSLAM = [sys.executable, "-m", "nodes"]
+
+
+@pytest.fixture
+def ns():
+    name = f"t{uuid.uuid4().hex[:10]}"
+    yield name
+    # anything of this test still running (nodes are started in their own sessions)
+    subprocess.run(["pkill", "-9", "-f", f"nodes .*--ns {name}( |$)"], check=False)
+
+
+def launch(ns, out, *extra, endpoint=None):
+    endpoint = endpoint or free_tcp_endpoint()
+    argv = [*ZSLAM, "launch", "--ns", ns, "--out", str(out), "--listen", endpoint, *extra]
+    return subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), endpoint
+
+
+def finish(proc, timeout=120):
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        pytest.fail(f"launch did not finish: {err[-2000:]}")
+    return proc.returncode, out, err
+
+
+def counts(path):
+    return {k: v["count"] for k, v in summarize(path)["channels"].items()}
+
+
+def wait_for(predicate, timeout, what):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+def test_launch_records_every_channel_and_an_outside_client_decodes_estimates(ns, tmp_path):
+    out = tmp_path / "run.mcap"
+    proc, endpoint = launch(ns, out, "--rate", "2", "--duration", "12")
+    sub = subprocess.run([sys.executable, str(ROOT / "examples" / "subscribe_estimate.py"), endpoint, ns, "5"],
+                         capture_output=True, text=True, timeout=60)
+    rc, stdout, stderr = finish(proc)
+    assert rc == 0, stderr
+    lines = sub.stdout.splitlines()
+    assert len(lines) == 5 and all(line.startswith("t=") and " x=" in line for line in lines), sub.stderr
+    c = counts(out)
+    k = Keys(ns)
+    assert c[k.odom] == 120 and c[k.truth_pose] == 121 and c[k.scan] == 121
+    assert c[k.estimate_pose] == 241 and c[k.estimate_stats] == 121 and c[k.truth_landmarks] == 1
+    assert c[k.estimate_map] >= 12 and c[k.eos("estimator")] == 3
+    assert "final pose error" in stdout and "landmarks mapped" in stdout
+    assert summarize(out)["metadata"]["zslam"]["seed"] == "7"
+
+
+def test_same_scenario_twice_gives_identical_logs_and_replays(ns, tmp_path):
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    for path in (a, b):
+        rc, _, err = finish(launch(ns, path, "--rate", "0", "--duration", "25")[0])
+        assert rc == 0, err
+    assert compare(a, b) is None
+    ins = lambda p: sorted((k, s, d) for k, _, s, d in read_log(p).messages if k.endswith(("/odom", "/scan")))  # noqa: E731
+    assert ins(a) == ins(b) and len(ins(a)) == 501
+    for extra in ([], ["--in-process"], ["--jitter-window", "25"]):
+        r = tmp_path / f"r{len(extra)}.mcap"
+        res = subprocess.run([*ZSLAM, "replay", str(a), "--out", str(r), *extra], cwd=ROOT, capture_output=True,
+                             text=True, timeout=120)
+        assert res.returncode == 0, res.stderr
+        diff = subprocess.run([*ZSLAM, "diff", str(a), str(r)], cwd=ROOT, capture_output=True, text=True)
+        assert (diff.returncode, diff.stdout.strip()) == (0, "identical"), extra
+
+
+def test_diff_names_the_first_difference(tmp_path):
+    keys = Keys("d")
+    for name, x in (("a", 1.0), ("b", 1.5)):
+        rec = McapRecorder(tmp_path / f"{name}.mcap", keys)
+        for seq in range(3):
+            est = PoseEstimate(stamp_ns=seq, seq=seq, x=x if seq == 2 else 0.0, y=0.0, theta=0.0,
+                               covariance=[0.0] * 9, landmark_count=0,
+                               input_seq={"odom": seq, "scan": -1} and __import__("schemas").InputSeq(odom=seq, scan=-1))
+            rec.write(keys.estimate_pose, encode(est))
+        rec.finish()
+    res = subprocess.run([*ZSLAM, "diff", str(tmp_path / "a.mcap"), str(tmp_path / "b.mcap")], cwd=ROOT,
+                         capture_output=True, text=True)
+    assert res.returncode == 1
+    assert res.stdout.strip() == "estimate/pose, message 2, stamp_ns 2: field $.x: 1.0 != 1.5"
+
+
+def test_garbage_on_the_bus_is_dropped_and_estimates_equal_a_replay_of_the_valid_inputs(ns, tmp_path):
+    out = tmp_path / "run.mcap"
+    proc, endpoint = launch(ns, out, "--rate", "1", "--duration", "8")
+    keys = Keys(ns)
+    stop = threading.Event()
+    sent = {"n": 0}
+
+    def inject():
+        conf = zenoh_config("client", [endpoint], ())
+        conf.insert_json5("connect/timeout_ms", "-1")
+        with zenoh.open(conf) as s:
+            copies = []
+            sub = s.declare_subscriber(keys.odom, lambda sample: copies.append(sample.payload.to_bytes()))
+            pubs = {k: s.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+                    for k in (keys.odom, keys.scan)}
+            bad = [b"\x00\xff not json", b'{"wrong": "schema"}',
+                   b'{"stamp_ns": 1, "seq": 0, "v": NaN, "omega": 0, "dt": 0.1}',
+                   b'{"stamp_ns": 1, "seq": 0, "v": null, "omega": 0, "dt": 0.1}',
+                   b'{"stamp_ns": 1, "seq": 0, "observations": [{"range": -1, "bearing": 0}]}']
+            while not stop.is_set():
+                for i, payload in enumerate(bad):
+                    pubs[keys.odom if i % 2 else keys.scan].put(payload)
+                if copies:
+                    pubs[keys.odom].put(copies[-1])  # a duplicate of a real message
+                sent["n"] += 1
+                time.sleep(0.05)
+            sub.undeclare()
+
+    t = threading.Thread(target=inject)
+    t.start()
+    try:
+        rc, stdout, stderr = finish(proc)
+    finally:
+        stop.set()
+        t.join(10)
+    assert rc == 0, stderr
+    assert sent["n"] > 20
+    contents = read_log(out)
+    diags = [json.loads(d) for k, _, _, d in contents.messages if k == keys.diag("estimator")]
+    drops = diags[-1]["drops"]
+    assert sum(drops.values()) > 50 and any("duplicate" in c for c in drops) and any("malformed" in c for c in drops)
+    assert counts(out)[keys.estimate_pose] == 161  # every valid input was consumed
+    replay_in_process(ReplayInputs(out), tmp_path / "replay.mcap")
+    assert compare(out, tmp_path / "replay.mcap") is None
+    truth = {p.stamp_ns: p for p in (decode(Pose2D, d) for k, _, _, d in contents.messages if k == keys.truth_pose)}
+    est = [decode(PoseEstimate, d) for k, _, _, d in contents.messages if k == keys.estimate_pose][-1]
+    assert math.hypot(est.x - truth[est.stamp_ns].x, est.y - truth[est.stamp_ns].y) < 0.5
+
+
+def _pid_of(ns, node):
+    res = subprocess.run(["pgrep", "-f", f"nodes node {node} --ns {ns}"], capture_output=True, text=True)
+    pids = [int(p) for p in res.stdout.split()]
+    return pids[0] if pids else None
+
+
+@pytest.mark.parametrize("victim", ["estimator", "recorder"])
+def test_a_killed_node_is_named_and_the_log_stays_readable(ns, tmp_path, victim):
+    out = tmp_path / "run.mcap"
+    proc, _ = launch(ns, out, "--rate", "1", "--duration", "60")
+    wait_for(lambda: out.exists() and out.stat().st_size > 20_000 or proc.poll() is not None, 60, "log data")
+    time.sleep(1.5)
+    pid = _pid_of(ns, victim)
+    assert pid, "node process not found"
+    os.kill(pid, signal.SIGKILL)
+    rc, _, stderr = finish(proc, timeout=90)
+    assert rc != 0
+    assert f"node {victim} died" in stderr.splitlines()[-1]
+    info = summarize(out)
+    assert info["channels"][f"{ns}/odom"]["count"] > 5
+    if victim == "recorder":
+        assert info["complete"] is False
+        res = subprocess.run([*ZSLAM, "info", str(out)], cwd=ROOT, capture_output=True, text=True)
+        assert res.returncode == 0 and "cut short" in res.stdout
+        res = subprocess.run([*ZSLAM, "replay", str(out), "--in-process", "--out", str(tmp_path / "r.mcap")],
+                             cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert res.returncode == 0, res.stderr
+        assert counts(tmp_path / "r.mcap")[f"{ns}/odom"] == info["channels"][f"{ns}/odom"]["count"]
+    else:
+        assert info["complete"] is True  # the recorder finished its file after the others stopped
+
+
+def test_replay_over_zenoh_at_full_speed_of_10k_inputs_loses_nothing(ns, tmp_path):
+    scenario = small_scenario(duration=500.0)
+    keys = Keys(ns)
+    inputs = [(k, d) for k, d in generate_inputs(scenario, keys) if k in (keys.odom, keys.scan)]
+    assert len(inputs) >= 10_000
+    _, outputs = run_estimator(scenario, keys, inputs, eos=False)
+    rec = McapRecorder(tmp_path / "big.mcap", keys)
+    for k, d in inputs + outputs:
+        rec.write(k, d)
+    rec.finish()
+    res = subprocess.run([*ZSLAM, "replay", str(tmp_path / "big.mcap"), "--out", str(tmp_path / "r.mcap"),
+                          "--rate", "0", "--ns", ns], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    c = counts(tmp_path / "r.mcap")
+    assert c[keys.odom] + c[keys.scan] == len(inputs) and c[keys.estimate_pose] == len(inputs)
+    assert compare(tmp_path / "big.mcap", tmp_path / "r.mcap") is None
+
+
+def test_cli_errors_are_one_line_with_nonzero_exit(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sensor]\nmaxrange = 3\n")
+    for argv, text in ((["launch", str(bad)], "unknown field `maxrange`"),
+                       (["info", str(tmp_path / "none.mcap")], "no such log"),
+                       (["replay", str(bad)], "not a readable MCAP"),
+                       (["schema", "Nope"], "unknown message type")):
+        res = subprocess.run([*ZSLAM, *argv], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert res.returncode != 0
+        assert res.stderr.strip().count("\n") == 0 and text in res.stderr, res.stderr
