@@ -7,6 +7,7 @@ with --in-process. Either way the new log holds the replayed inputs and the new 
 """
 
 import asyncio
+import contextlib
 import os
 import pathlib
 import subprocess
@@ -195,11 +196,11 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
         argv += ["--zenoh-config", zenoh_config_file]
     proc = subprocess.Popen(argv, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}, stdin=subprocess.DEVNULL,
                             start_new_session=True)
-    t0 = time.perf_counter()
     order = inputs.delivery_order(jitter_window)
     try:
         await _wait(alive, proc, 60.0, "estimator did not come up")
         await pubs.wait_matching([keys.odom, keys.scan])
+        t0 = time.perf_counter()
         rec_task = asyncio.ensure_future(_record(inbox, rec, keys))
         stamps = [decode(Header, d).stamp_ns if _has_header(d) else None for _, d in order] if rate > 0 else []
         wall0, stamp0 = time.monotonic(), next((s for s in stamps if s is not None), 0)
@@ -225,6 +226,8 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
             raise UserError(f"estimator did not finish within {timeout:.0f} s") from None
         seconds = time.perf_counter() - t0
     finally:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            await asyncio.to_thread(proc.wait, 5.0)  # it exits by itself after its end of stream
         if proc.poll() is None:
             proc.send_signal(2)
             try:

@@ -77,8 +77,10 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
         raise UserError(f"cannot open Zenoh session: {exc}") from None
 
 
-def declare_publisher(session: zenoh.Session, key: str, schema: str | None = None):
-    """A lossless publisher: reliable, congestion control BLOCK, JSON encoding with schema name."""
+def declare_publisher(session: zenoh.Session, key: str, schema: str | None = None, express: bool = False):
+    """A lossless publisher: reliable, congestion control BLOCK, JSON encoding with schema name.
+
+    ``express`` sends each message at once instead of batching (lower latency, lower throughput)."""
     encoding = zenoh.Encoding.APPLICATION_JSON
     if schema:
         encoding = encoding.with_schema(schema)
@@ -87,20 +89,22 @@ def declare_publisher(session: zenoh.Session, key: str, schema: str | None = Non
         encoding=encoding,
         congestion_control=zenoh.CongestionControl.BLOCK,
         reliability=zenoh.Reliability.RELIABLE,
+        express=express,
     )
 
 
 class Publishers:
     """Lazily declared lossless publishers, one per key; ``put`` encodes a message."""
 
-    def __init__(self, session: zenoh.Session):
+    def __init__(self, session: zenoh.Session, express: bool = False):
         self.session = session
+        self.express = express
         self._pubs: dict[str, zenoh.Publisher] = {}
 
     def get(self, key: str, schema: str | None = None):
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self._pubs[key] = declare_publisher(self.session, key, schema)
+            pub = self._pubs[key] = declare_publisher(self.session, key, schema, self.express)
         return pub
 
     def put(self, key: str, msg) -> bytes:
@@ -180,13 +184,14 @@ class Inbox:
 class NodeContext:
     """What a node's body gets: its session, keys, inbox, stop event and liveliness switch."""
 
-    def __init__(self, name: str, session: zenoh.Session, keys, loop: asyncio.AbstractEventLoop):
+    def __init__(self, name: str, session: zenoh.Session, keys, loop: asyncio.AbstractEventLoop,
+                 express: bool = False):
         self.name = name
         self.session = session
         self.keys = keys
         self.inbox = Inbox(loop)
         self.stop = asyncio.Event()
-        self.pubs = Publishers(session)
+        self.pubs = Publishers(session, express)
         self._token = None
         self._subs = []
 
@@ -221,6 +226,8 @@ def add_zenoh_arguments(parser) -> None:
     parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                         help="Zenoh endpoint to listen on (peer mode)")
     parser.add_argument("--zenoh-config", metavar="FILE", help="a full Zenoh JSON5 config to start from")
+    parser.add_argument("--express", action="store_true",
+                        help="send every message at once, unbatched (lower latency at low rates)")
 
 
 async def run_node(name: str, args, body) -> int:
@@ -232,7 +239,7 @@ async def run_node(name: str, args, body) -> int:
     conf = zenoh_config(mode, args.connect, args.listen, args.zenoh_config)
     session = await asyncio.to_thread(open_session, conf)
     loop = asyncio.get_running_loop()
-    ctx = NodeContext(name, session, keys, loop)
+    ctx = NodeContext(name, session, keys, loop, express=getattr(args, "express", False))
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, ctx.request_stop)
     try:

@@ -1,0 +1,127 @@
+"""End-to-end pipeline figures.
+
+1. Latency from a scan's publication to the estimate that consumed it (p50, p99), through a
+   real estimator process behind a loopback router, with 50 landmarks: at 10 Hz (real time) and
+   flat out (the fastest sustained rate, back-pressured, lossless).
+2. ``zslam launch --rate 0`` on the default scenario: real-time factor, with every count checked.
+
+Usage: python benchmarks/pipeline.py --json
+"""
+
+import argparse
+import asyncio
+import json
+import os
+import pathlib
+import re
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from nodes.common import load  # noqa: E402
+from nodes.info import summarize  # noqa: E402
+from nodes.runtime import Inbox, Publishers, free_tcp_endpoint, open_session, zenoh_config  # noqa: E402
+from schemas import Keys, PoseEstimate, decode  # noqa: E402
+from schemas.scenario import RandomLandmarks  # noqa: E402
+from tests.helpers import generate_inputs  # noqa: E402
+
+
+async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
+    keys = Keys(ns)
+    inputs = [(k, d) for k, d in generate_inputs(scenario, keys) if k in (keys.odom, keys.scan)]
+    # a robot's order: the odometry up to a stamp, then the scan taken at that stamp
+    inputs.sort(key=lambda kd: (json.loads(kd[1])["stamp_ns"], kd[0] == keys.scan))
+    endpoint = free_tcp_endpoint()
+    session = await asyncio.to_thread(open_session, zenoh_config("router", (), [endpoint]))
+    loop = asyncio.get_running_loop()
+    inbox = Inbox(loop)
+    received: dict[int, float] = {}
+
+    def on_estimate(sample):
+        t = time.perf_counter()
+        est = decode(PoseEstimate, sample.payload.to_bytes())
+        received.setdefault(est.input_seq.scan, t)
+
+    sub = session.declare_subscriber(keys.estimate_pose, on_estimate)
+    pubs = Publishers(session, express=express)
+    proc = subprocess.Popen([sys.executable, "-m", "nodes", "node", "estimator", "--ns", ns, "--connect", endpoint,
+                             *(["--express"] if express else [])],
+                            cwd=ROOT, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}, stderr=subprocess.DEVNULL)
+    sent: dict[int, float] = {}
+    try:
+        await pubs.wait_matching([keys.odom, keys.scan], timeout=60)
+        await asyncio.sleep(0.5)
+        t0 = time.perf_counter()
+        dt = 1.0 / scenario.rate_hz
+        for i, (key, data) in enumerate(inputs):
+            if key == keys.scan:
+                seq = json.loads(data)["seq"]
+                sent[seq] = time.perf_counter()
+            pubs.put_bytes(key, data)
+            if rate > 0 and key == keys.scan:
+                delay = t0 + (seq + 1) * dt / rate - time.perf_counter()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+        elapsed = time.perf_counter() - t0
+        deadline = time.perf_counter() + 30
+        last_scan = max(sent)
+        while last_scan not in received and time.perf_counter() < deadline:
+            await asyncio.sleep(0.01)
+        total = time.perf_counter() - t0
+    finally:
+        proc.terminate()
+        proc.wait()
+        sub.undeclare()
+        pubs.undeclare()
+        session.close()
+    lat = np.array([(received[s] - sent[s]) * 1e3 for s in sent if s in received])
+    return {"rate_x_realtime": rate if rate else "flat out", "express": express, "scans": len(sent), "estimates_for_scans": len(lat),
+            "latency_p50_ms": round(float(np.percentile(lat, 50)), 3),
+            "latency_p99_ms": round(float(np.percentile(lat, 99)), 3),
+            "input_events_per_s": round(len(inputs) / (elapsed if rate == 0 else total)),
+            "lost": len(sent) - len(lat)}
+
+
+def launch_rate0() -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = pathlib.Path(tmp) / "run.mcap"
+        t0 = time.perf_counter()
+        res = subprocess.run([sys.executable, "-m", "nodes", "launch", "--rate", "0", "--out", str(out), "--ns",
+                              "bench_launch", "--listen", free_tcp_endpoint()], cwd=ROOT, capture_output=True,
+                             text=True, timeout=600)
+        wall = time.perf_counter() - t0
+        if res.returncode != 0:
+            return {"error": res.stderr.strip().splitlines()[-1]}
+        factor = float(re.search(r"\(([\d.]+)x real time\)", res.stdout).group(1))
+        c = {k.split("/", 1)[1]: v["count"] for k, v in summarize(out)["channels"].items()}
+        _, scenario, _ = load("default")
+        ticks = int(round(scenario.duration * scenario.rate_hz))
+        complete = (c["odom"] == ticks and c["scan"] == ticks + 1 and c["estimate/pose"] == 2 * ticks + 1
+                    and c["estimate/stats"] == ticks + 1)
+        return {"scenario": "default", "sim_s": scenario.duration, "real_time_factor": factor,
+                "wall_s_including_startup": round(wall, 2), "counts": c, "nothing_lost": complete}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print JSON lines (default)")
+    ap.add_argument("--seconds", type=float, default=30.0, help="sim seconds of the latency runs")
+    args = ap.parse_args()
+    _, scenario, _ = load("default")
+    scenario.duration = args.seconds
+    scenario.world.random = RandomLandmarks(count=50, area=(-4.0, -4.0, 17.0, 17.0), min_separation=1.2)
+    for rate in (1.0, 10.0, 30.0, 100.0, 0.0):
+        scenario.duration = args.seconds * max(1.0, min(rate, 30.0)) if rate else args.seconds * 30
+        r = asyncio.run(latency(scenario, rate, f"bench_lat{int(rate)}", express=rate == 1.0))
+        print(json.dumps({"benchmark": "scan_to_estimate_latency", "landmarks": 50, **r}), flush=True)
+    print(json.dumps({"benchmark": "launch_rate_0", **launch_rate0()}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
