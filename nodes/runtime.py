@@ -20,6 +20,7 @@ from schemas import SchemaError, encode
 log = logging.getLogger("zslam")
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+LINGER_S = 0.5
 
 
 class UserError(Exception):
@@ -245,6 +246,9 @@ async def run_node(name: str, args, body) -> int:
     try:
         return await body(ctx)
     finally:
+        # zenoh-python has no flush: closing right after the last puts was seen to lose the
+        # tail of a stream still queued for sending, so linger briefly first.
+        await asyncio.sleep(LINGER_S)
         ctx.close()
 
 
