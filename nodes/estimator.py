@@ -52,6 +52,8 @@ class EstimatorLogic:
 
     def __init__(self, cfg: EstimatorConfig, keys: Keys, initial_pose=(0.0, 0.0, 0.0),
                  logger: logging.Logger = log):
+        if cfg.association != "known":
+            raise ValueError(f"association policy {cfg.association!r} is not available yet: only 'known' is")
         self.cfg = cfg
         self.keys = keys
         self.log = logger

@@ -118,3 +118,12 @@ def test_a_missing_stream_is_declared_stalled_after_the_timeout():
     out = logic.poll(now=scenario.estimator.stall_timeout + 1.0)
     assert logic.processed == 3 and logic.buffer.stalled_streams() == ["scan"]
     assert sum(k == KEYS.estimate_pose for k, _ in out) == 3
+
+
+def test_an_unavailable_association_policy_is_refused_not_ignored():
+    import pytest
+
+    cfg = small_scenario().estimator
+    cfg.association = "jcbb"
+    with pytest.raises(ValueError, match="only 'known'"):
+        EstimatorLogic(cfg, KEYS)
