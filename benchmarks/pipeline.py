@@ -40,7 +40,7 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
     endpoint = free_tcp_endpoint()
     session = await asyncio.to_thread(open_session, zenoh_config("router", (), [endpoint]))
     loop = asyncio.get_running_loop()
-    inbox = Inbox(loop)
+    Inbox(loop)
     received: dict[int, float] = {}
 
     def on_estimate(sample):

@@ -1,5 +1,5 @@
 # A plain zenoh-python client (nothing from zslam) printing live pose estimates.
-import json, sys, time, zenoh
+import json, sys, zenoh
 
 endpoint = sys.argv[1] if len(sys.argv) > 1 else "tcp/127.0.0.1:7447"
 ns, count = (sys.argv[2] if len(sys.argv) > 2 else "zslam"), int(sys.argv[3] if len(sys.argv) > 3 else 10)

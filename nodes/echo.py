@@ -3,7 +3,6 @@
 import asyncio
 import json
 import signal
-import sys
 
 from nodes.runtime import DEFAULT_ENDPOINT, Inbox, open_session, zenoh_config
 from schemas import Keys, SchemaError, decode

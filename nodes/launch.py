@@ -22,7 +22,7 @@ import zenoh
 
 from nodes import common
 from nodes.mcaplog import read_log
-from nodes.runtime import DEFAULT_ENDPOINT, UserError, log, open_session, zenoh_config
+from nodes.runtime import DEFAULT_ENDPOINT, UserError, open_session, zenoh_config
 from schemas import Keys, LandmarkLayout, MapEstimate, PoseEstimate, Pose2D, SchemaError, decode
 
 NODE_ORDER = ("sim", "sensor", "estimator", "recorder")  # shutdown order
@@ -75,7 +75,6 @@ class Watcher:
         self.keys = keys
         self.alive: set[str] = set()
         self.counts: dict[str, int] = {}
-        self.truth: dict[int, tuple[float, float]] = {}
         self.last_truth_ns = 0
         self.last_estimate: PoseEstimate | None = None
         prefix = keys.ns + "/alive/"

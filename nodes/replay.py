@@ -21,7 +21,6 @@ from nodes import common
 from nodes.estimator import EstimatorLogic
 from nodes.mcaplog import McapRecorder, read_log
 from nodes.runtime import (
-    DEFAULT_ENDPOINT,
     Inbox,
     Publishers,
     UserError,

@@ -20,7 +20,7 @@ from nodes.info import summarize
 from nodes.mcaplog import McapRecorder, read_log
 from nodes.replay import ReplayInputs, replay_in_process
 from nodes.runtime import free_tcp_endpoint, zenoh_config
-from schemas import Keys, Odometry, PoseEstimate, Pose2D, decode, encode
+from schemas import InputSeq, Keys, PoseEstimate, Pose2D, decode, encode
 from tests.helpers import generate_inputs, run_estimator, small_scenario
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -105,7 +105,7 @@ def test_diff_names_the_first_difference(tmp_path):
         for seq in range(3):
             est = PoseEstimate(stamp_ns=seq, seq=seq, x=x if seq == 2 else 0.0, y=0.0, theta=0.0,
                                covariance=[0.0] * 9, landmark_count=0,
-                               input_seq={"odom": seq, "scan": -1} and __import__("schemas").InputSeq(odom=seq, scan=-1))
+                               input_seq=InputSeq(odom=seq, scan=-1))
             rec.write(keys.estimate_pose, encode(est))
         rec.finish()
     res = subprocess.run([*ZSLAM, "diff", str(tmp_path / "a.mcap"), str(tmp_path / "b.mcap")], cwd=ROOT,
