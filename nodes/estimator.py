@@ -285,8 +285,7 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
                 step_us.clear()
         if not logic.finished:
             # stopped: consume what already arrived, then finish in order
-            while (item := ctx.inbox.queue.get_nowait() if not ctx.inbox.queue.empty() else None) is not None:
-                key, data = item
+            for key, data in ctx.inbox.drain():
                 publish(logic.on_eos(key, data) if "/eos/" in key else logic.on_input(key, data))
             ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, 0, step_us))
             publish(logic.finish())

@@ -69,17 +69,16 @@ class Node:
 
 
 class Watcher:
-    """The launcher's own view of the bus: liveliness, message counts, latest truth/estimate."""
+    """The launcher's own view of the bus: liveliness and the latest truth/estimate (progress)."""
 
     def __init__(self, session: zenoh.Session, keys: Keys):
         self.keys = keys
         self.alive: set[str] = set()
-        self.counts: dict[str, int] = {}
         self.last_truth_ns = 0
         self.last_estimate: PoseEstimate | None = None
         prefix = keys.ns + "/alive/"
         self._live = session.liveliness().declare_subscriber(keys.ns + "/alive/*", self._on_live, history=True)
-        self._sub = session.declare_subscriber(keys.all, self._on_sample)
+        self._subs = [session.declare_subscriber(k, self._on_sample) for k in (keys.truth_pose, keys.estimate_pose)]
         self._prefix = prefix
 
     def _on_live(self, sample: zenoh.Sample) -> None:
@@ -91,7 +90,6 @@ class Watcher:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        self.counts[key] = self.counts.get(key, 0) + 1
         if key == self.keys.truth_pose:
             with contextlib.suppress(SchemaError):
                 p = decode(Pose2D, sample.payload.to_bytes())
@@ -101,7 +99,7 @@ class Watcher:
                 self.last_estimate = decode(PoseEstimate, sample.payload.to_bytes())
 
     def close(self) -> None:
-        for s in (self._live, self._sub):
+        for s in (self._live, *self._subs):
             with contextlib.suppress(Exception):
                 s.undeclare()
 

@@ -33,10 +33,8 @@ async def run(ctx, out_path: str, metadata: dict[str, str], attachments, expect_
             item = await ctx.inbox.next(timeout=flush_period)
             if item is None:
                 # stopped: keep what already arrived
-                while not ctx.inbox.queue.empty():
-                    it = ctx.inbox.queue.get_nowait()
-                    if it is not None:
-                        rec.write(*it)
+                for key, data in ctx.inbox.drain():
+                    rec.write(key, data)
                 break
             if item is not TIMEOUT:
                 key, data = item

@@ -201,7 +201,7 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
         await pubs.wait_matching([keys.odom, keys.scan])
         t0 = time.perf_counter()
         rec_task = asyncio.ensure_future(_record(inbox, rec, keys))
-        stamps = [decode(Header, d).stamp_ns if _has_header(d) else None for _, d in order] if rate > 0 else []
+        stamps = [_stamp_or_none(d) for _, d in order] if rate > 0 else []
         wall0, stamp0 = time.monotonic(), next((s for s in stamps if s is not None), 0)
         for i, (stream, data) in enumerate(order):
             key = inputs.key(stream)
@@ -244,12 +244,11 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
     return {"events": len(order), "seconds": seconds, "estimator_exit": proc.returncode}
 
 
-def _has_header(data: bytes) -> bool:
+def _stamp_or_none(data: bytes) -> int | None:
     try:
-        decode(Header, data)
-        return True
+        return decode(Header, data).stamp_ns
     except SchemaError:
-        return False
+        return None
 
 
 async def _wait(event: asyncio.Event, proc, timeout: float, what: str) -> None:

@@ -15,7 +15,7 @@ import sys
 
 import zenoh
 
-from schemas import SchemaError, encode
+from schemas import SchemaError, decode, encode
 
 log = logging.getLogger("zslam")
 
@@ -156,6 +156,15 @@ class Inbox:
     def close(self) -> None:
         self.queue.put_nowait(None)
 
+    def drain(self) -> list:
+        """Everything already queued (sentinels skipped), without waiting."""
+        items = []
+        while not self.queue.empty():
+            item = self.queue.get_nowait()
+            if item is not None:
+                items.append(item)
+        return items
+
     async def next(self, timeout: float | None = None):
         """The next item, ``None`` once closed, or ``TIMEOUT`` if nothing came within timeout."""
         try:
@@ -274,8 +283,6 @@ class DropCounter:
 
 def decode_or_drop(kind, key: str, data: bytes, drops: DropCounter):
     """Decode a message or count and log the drop; returns None when dropped."""
-    from schemas import decode
-
     try:
         return decode(kind, data)
     except SchemaError as exc:
