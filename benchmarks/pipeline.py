@@ -112,15 +112,19 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print JSON lines (default)")
     ap.add_argument("--seconds", type=float, default=30.0, help="sim seconds of the latency runs")
+    ap.add_argument("--rates", type=float, nargs="+", default=[1.0, 10.0, 30.0, 100.0, 0.0],
+                    help="rates (x real time) of the latency runs; 0 = flat out")
+    ap.add_argument("--no-launch", action="store_true", help="skip the launch --rate 0 run")
     args = ap.parse_args()
     _, scenario, _ = load("default")
     scenario.duration = args.seconds
     scenario.world.random = RandomLandmarks(count=50, area=(-4.0, -4.0, 17.0, 17.0), min_separation=1.2)
-    for rate in (1.0, 10.0, 30.0, 100.0, 0.0):
+    for rate in args.rates:
         scenario.duration = args.seconds * max(1.0, min(rate, 30.0)) if rate else args.seconds * 30
         r = asyncio.run(latency(scenario, rate, f"bench_lat{int(rate)}", express=rate == 1.0))
         print(json.dumps({"benchmark": "scan_to_estimate_latency", "landmarks": 50, **r}), flush=True)
-    print(json.dumps({"benchmark": "launch_rate_0", **launch_rate0()}), flush=True)
+    if not args.no_launch:
+        print(json.dumps({"benchmark": "launch_rate_0", **launch_rate0()}), flush=True)
 
 
 if __name__ == "__main__":

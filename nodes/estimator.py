@@ -51,10 +51,14 @@ class EstimatorLogic:
     """Inputs in, encoded estimates out; deterministic in the ordered input events."""
 
     def __init__(self, cfg: EstimatorConfig, keys: Keys, initial_pose=(0.0, 0.0, 0.0),
-                 logger: logging.Logger = log):
+                 logger: logging.Logger = log, sink=None):
+        """``sink(key, data)``, if given, receives each output the moment it is encoded (the live
+        node publishes from it, so a pose goes out before the stats and map of the same input
+        are even built); the methods still return every output in order."""
         if cfg.association != "known":
             raise ValueError(f"association policy {cfg.association!r} is not available yet: only 'known' is")
         self.cfg = cfg
+        self.sink = sink
         self.keys = keys
         self.log = logger
         self.ekf = EkfSlam(filter_config(cfg), initial_pose)
@@ -159,7 +163,10 @@ class EstimatorLogic:
     def _emit(self, key: str, msg) -> tuple[str, bytes]:
         self._seq[key] = self._seq.get(key, 0) + 1
         self._last[key] = (msg.seq, msg.stamp_ns)
-        return key, encode(msg)
+        data = encode(msg)
+        if self.sink is not None:
+            self.sink(key, data)
+        return key, data
 
     def _next_seq(self, key: str) -> int:
         return self._seq.get(key, 0)
@@ -172,6 +179,7 @@ class EstimatorLogic:
         if ev.stream == "odom":
             self.ekf.predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
             self.input_seq["odom"] = msg.seq
+            out.append(self._emit(self.keys.estimate_pose, self._pose_message(msg.stamp_ns)))
         else:
             obs = []
             for o in msg.observations:
@@ -181,13 +189,14 @@ class EstimatorLogic:
                 obs.append(Observation(o.range, o.bearing, o.landmark_id))
             res = self.ekf.update(obs, msg.range_std, msg.bearing_std)
             self.input_seq["scan"] = msg.seq
+            # the pose goes out first: it is what latency-sensitive subscribers wait for
+            out.append(self._emit(self.keys.estimate_pose, self._pose_message(msg.stamp_ns)))
             key = self.keys.estimate_stats
             out.append(self._emit(key, FilterStats(
                 stamp_ns=msg.stamp_ns, seq=self._next_seq(key), nis=res.nis, dof=res.dof,
                 accepted=len(res.accepted), rejected=len(res.rejected),
                 new_landmarks=len(res.new_landmarks), late=self.late,
                 stalled=self.buffer.stalled_streams())))
-        out.append(self._emit(self.keys.estimate_pose, self._pose_message(msg.stamp_ns)))
         if self._next_map_ns is None:
             self._next_map_ns = msg.stamp_ns
         if msg.stamp_ns >= self._next_map_ns:
@@ -204,11 +213,10 @@ class EstimatorLogic:
             input_seq=InputSeq(odom=self.input_seq["odom"], scan=self.input_seq["scan"]))
 
     def _map_message(self) -> MapEstimate:
-        lms = []
-        for lid in self.ekf.landmark_ids:
-            m, c = self.ekf.landmark(lid)
-            lms.append(LandmarkEstimate(id=lid, x=float(m[0]), y=float(m[1]),
-                                        covariance=[float(c[0, 0]), float(c[0, 1]), float(c[1, 1])]))
+        pts = self.ekf.mean[3:].reshape(-1, 2).tolist()
+        covs = self.ekf.landmark_covariances().tolist()
+        lms = [LandmarkEstimate(id=lid, x=p[0], y=p[1], covariance=c)
+               for lid, p, c in zip(self.ekf.landmark_ids, pts, covs)]
         return MapEstimate(stamp_ns=self.stamp_ns, seq=self._next_seq(self.keys.estimate_map), landmarks=lms)
 
     def snapshot(self) -> StateSnapshot:
@@ -225,7 +233,18 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     import zenoh
 
     keys = ctx.keys
-    logic = EstimatorLogic(cfg, keys, initial_pose)
+    eos_key = keys.eos("estimator")
+    step_us: list[float] = []
+    final_diag_sent = False
+
+    def publish(key: str, data: bytes) -> None:
+        nonlocal final_diag_sent
+        if key == eos_key and not final_diag_sent:  # diagnostics go out before the end markers
+            ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, 0, step_us))
+            final_diag_sent = True
+        ctx.pubs.put_bytes(key, data)
+
+    logic = EstimatorLogic(cfg, keys, initial_pose, sink=publish)
     loop = asyncio.get_running_loop()
     queries: asyncio.Queue = asyncio.Queue()
 
@@ -254,13 +273,7 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     await ctx.pubs.wait_matching([keys.estimate_pose], timeout=5.0, required=False)
     ctx.ready()
     answering = asyncio.ensure_future(answer_queries())
-    step_us: list[float] = []
     next_diag = time.monotonic() + diag_period
-
-    def publish(outputs):
-        for key, data in outputs:
-            ctx.pubs.put_bytes(key, data)
-
     try:
         while not logic.finished:
             item = await ctx.inbox.next(timeout=0.2)
@@ -271,14 +284,11 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
                 key, data = item
                 t0 = time.perf_counter()
                 if "/eos/" in key:
-                    out = logic.on_eos(key, data, now)
+                    logic.on_eos(key, data, now)
                 else:
-                    out = logic.on_input(key, data, now)
+                    logic.on_input(key, data, now)
                 step_us.append((time.perf_counter() - t0) * 1e6)
-                if logic.finished:  # diagnostics go out before the end-of-stream markers
-                    ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, 0, step_us))
-                publish(out)
-            publish(logic.poll(now))
+            logic.poll(now)
             if now >= next_diag:
                 next_diag = now + diag_period
                 ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, ctx.inbox.queue.qsize(), step_us))
@@ -286,9 +296,8 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
         if not logic.finished:
             # stopped: consume what already arrived, then finish in order
             for key, data in ctx.inbox.drain():
-                publish(logic.on_eos(key, data) if "/eos/" in key else logic.on_input(key, data))
-            ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, 0, step_us))
-            publish(logic.finish())
+                logic.on_eos(key, data) if "/eos/" in key else logic.on_input(key, data)
+            logic.finish()
         if logic.drops.total:
             log.info("dropped inputs: %s", dict(logic.drops.counts))
         return 0

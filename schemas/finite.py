@@ -22,4 +22,10 @@ def check_finite(value, path: str = "$") -> None:
             check_finite(item, f"{path}[{i}]")
     elif isinstance(value, msgspec.Struct):
         for name in value.__struct_fields__:
-            check_finite(getattr(value, name), f"{path}.{name}")
+            item = getattr(value, name)
+            kind = type(item)
+            if kind is float:
+                if not math.isfinite(item):
+                    raise ValueError(f"non-finite number {item!r} at `{path}.{name}`")
+            elif kind is not int and kind is not str and item is not None:
+                check_finite(item, f"{path}.{name}")

@@ -20,14 +20,12 @@ import math
 
 import numpy as np
 
-from slamcore.angles import wrap_angle
+from slamcore.angles import wrap_angle, wrap_angles
 from slamcore.blas import syr2k_lower, syrk_lower
 from slamcore.models import (
     inverse_observation,
     motion,
     motion_jacobians,
-    observe,
-    observe_jacobians,
     process_noise,
 )
 
@@ -155,8 +153,16 @@ class EkfSlam:
 
     def _block(self, s: int, size: int) -> np.ndarray:
         """Symmetric diagonal block ``P[s:s+size, s:s+size]`` from the stored lower triangle."""
-        low = np.tril(self._P[s : s + size, s : s + size])
-        return low + np.tril(low, -1).T
+        blk = self._P[s : s + size, s : s + size].copy()
+        for i in range(1, size):  # mirror the lower triangle onto the stale upper one
+            blk[:i, i] = blk[i, :i]
+        return blk
+
+    def landmark_covariances(self) -> np.ndarray:
+        """(N, 3) array of [cxx, cxy, cyy] of every landmark, in slot order."""
+        s = np.arange(3, self._n, 2)
+        P = self._P
+        return np.stack([P[s, s], P[s + 1, s], P[s + 1, s + 1]], axis=1)
 
     def _columns(self, slots) -> np.ndarray:
         """Full columns of P for the robot and the given landmark slots: n x (3 + 2 len(slots)).
@@ -241,18 +247,24 @@ class EkfSlam:
             col_of[s] = len(cols)
             cols += [s, s + 1]
         k = len(obs)
+        obs_slots = np.array([self._slot[ob.landmark_id] for ob in obs])
+        obs_cols = np.array([col_of[s] for s in obs_slots])
+        z = np.array([(ob.range, ob.bearing) for ob in obs], dtype=float).reshape(k, 2)
+        # predicted observations and the seed's H_x, H_m for all observations at once
+        dx = mean[obs_slots] - pose[0]
+        dy = mean[obs_slots + 1] - pose[1]
+        q = np.maximum(dx * dx + dy * dy, 1e-12)
+        r = np.sqrt(q)
+        rows_r = 2 * np.arange(k)
+        rows_b = rows_r + 1
         Hc = np.zeros((2 * k, len(cols)))
+        Hc[rows_r, 0], Hc[rows_r, 1] = -dx / r, -dy / r
+        Hc[rows_b, 0], Hc[rows_b, 1], Hc[rows_b, 2] = dy / q, -dx / q, -1.0
+        Hc[rows_r, obs_cols], Hc[rows_r, obs_cols + 1] = dx / r, dy / r
+        Hc[rows_b, obs_cols], Hc[rows_b, obs_cols + 1] = -dy / q, dx / q
         nu = np.empty(2 * k)
-        for i, ob in enumerate(obs):
-            s = self._slot[ob.landmark_id]
-            lm = mean[s : s + 2]
-            zhat = observe(pose, lm)
-            hx, hm = observe_jacobians(pose, lm)
-            Hc[2 * i : 2 * i + 2, :3] = hx
-            c = col_of[s]
-            Hc[2 * i : 2 * i + 2, c : c + 2] = hm
-            nu[2 * i] = ob.range - zhat[0]
-            nu[2 * i + 1] = wrap_angle(ob.bearing - zhat[1])
+        nu[rows_r] = z[:, 0] - np.hypot(dx, dy)
+        nu[rows_b] = wrap_angles(z[:, 1] - wrap_angles(np.arctan2(dy, dx) - pose[2]))
         cols_arr = np.array(cols)
         Pc = self._columns(slots)  # n x c, columns in the order of cols
         Pcc = Pc[cols_arr]
@@ -260,23 +272,18 @@ class EkfSlam:
         S = Hc @ Pcc @ Hc.T
         S[np.diag_indices(2 * k)] += R
 
-        # individual compatibility gate
-        accepted_idx, rejected = [], []
-        threshold = self.config.gate_threshold
-        for i, ob in enumerate(obs):
-            blk = S[2 * i : 2 * i + 2, 2 * i : 2 * i + 2]
-            v = nu[2 * i : 2 * i + 2]
-            d2 = float(v @ np.linalg.solve(blk, v))
-            if d2 <= threshold:
-                accepted_idx += [2 * i, 2 * i + 1]
-            else:
-                rejected.append(ob.landmark_id)
-        accepted = [ob.landmark_id for ob in obs if ob.landmark_id not in rejected]
-        if not accepted_idx:
+        # individual compatibility gate: Mahalanobis distance in each 2x2 diagonal block of S
+        a, b, d = S[rows_r, rows_r], S[rows_r, rows_b], S[rows_b, rows_b]
+        v0, v1 = nu[rows_r], nu[rows_b]
+        d2 = (d * v0 * v0 - 2.0 * b * v0 * v1 + a * v1 * v1) / (a * d - b * b)
+        ok = d2 <= self.config.gate_threshold
+        accepted = [ob.landmark_id for ob, good in zip(obs, ok) if good]
+        rejected = [ob.landmark_id for ob, good in zip(obs, ok) if not good]
+        if not accepted:
             return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0, [], rejected)
         if rejected:
-            a = np.array(accepted_idx)
-            Hc, nu, S, R = Hc[a], nu[a], S[np.ix_(a, a)], R[a]
+            keep = np.flatnonzero(np.repeat(ok, 2))
+            Hc, nu, S, R = Hc[keep], nu[keep], S[np.ix_(keep, keep)], R[keep]
 
         PHt = Pc @ Hc.T  # n x m
         chol = np.linalg.cholesky(S)
