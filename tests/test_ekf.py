@@ -191,6 +191,10 @@ def test_gate_rejects_outliers_and_counts_them():
     good = observe(ekf.pose, ekf.mean[3:5])
     res = ekf.update([Observation(good[0], good[1], 100), Observation(40.0, 2.0, 107)])
     assert res.accepted == [100] and res.rejected == [107] and res.dof == 2
+    # the same landmark seen twice in a scan, once as an outlier: only that observation is rejected
+    good = observe(ekf.pose, ekf.mean[3:5])
+    res = ekf.update([Observation(good[0], good[1], 100), Observation(good[0] + 30.0, good[1], 100)])
+    assert res.accepted == [100] and res.rejected == [100] and res.dof == 2
 
 
 def test_gauge_invariance_under_a_rigid_transform_of_the_world():
