@@ -74,6 +74,29 @@ def _parser() -> argparse.ArgumentParser:
     df.add_argument("b")
     df.set_defaults(run=_diff)
 
+    im = sub.add_parser("import", help="convert a real dataset to a zslam log",
+                        description="Datasets: 'mrclam DIR --robot K' (UTIAS MRCLAM), 'victoria-park FILE' "
+                                    "(GTSAM text format). Malformed input is refused with file, line and reason.")
+    im.add_argument("dataset", choices=["mrclam", "victoria-park"])
+    im.add_argument("path", help="MRCLAM dataset directory, or the Victoria Park text file")
+    im.add_argument("--robot", type=int, default=1, help="mrclam: robot number 1..5")
+    im.add_argument("--step", type=float, default=0.1, help="victoria-park: seconds of logical time per pose")
+    im.add_argument("--odometry-noise-scale", type=float, default=3.0,
+                    help="victoria-park: factor on the file's odometry sigmas (default 3, see the note in --help)")
+    im.add_argument("--out", required=True, help="MCAP file to write")
+    im.add_argument("--ns", default="zslam", help="key namespace of the log (default: zslam)")
+    im.set_defaults(run=_import)
+
+    ev = sub.add_parser("eval", help="score a log against its ground truth (ATE, landmarks, NEES)")
+    ev.add_argument("log")
+    ev.add_argument("--json", action="store_true", help="one JSON object")
+    ev.set_defaults(run=_eval)
+
+    tum = sub.add_parser("export-tum", help="write TUM trajectory files (for evo_ape)")
+    tum.add_argument("log")
+    tum.add_argument("--out-dir", required=True)
+    tum.set_defaults(run=_export_tum)
+
     info = sub.add_parser("info", help="channels, counts, time span and metadata of a log")
     info.add_argument("log")
     info.add_argument("--json", action="store_true", help="machine-readable output")
@@ -152,6 +175,45 @@ def _diff(args) -> int:
     from nodes.diff import run
 
     return run(args)
+
+
+def _import(args) -> int:
+    import pathlib
+
+    from nodes import common, importers
+    from schemas import Keys
+
+    keys = Keys(args.ns)
+    progress = common.Progress(f"reading {pathlib.Path(args.path).name}", 0, " lines")
+    tick = lambda n: progress.update(n)  # noqa: E731
+    try:
+        if args.dataset == "mrclam":
+            if not 1 <= args.robot <= 5:
+                raise UserError("--robot must be 1..5")
+            res = importers.import_mrclam(args.path, args.robot, tick, keys)
+        else:
+            res = importers.import_victoria_park(args.path, args.step, tick, keys, args.odometry_noise_scale)
+    except importers.ImportError_ as exc:
+        raise UserError(str(exc)) from None
+    finally:
+        progress.close()
+    importers.write_import(res, args.out, keys, f"{args.dataset}:{args.path}", " ".join(["zslam", *sys.argv[1:]]))
+    for k, v in res.counts.items():
+        print(f"  {k}: {v}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _eval(args) -> int:
+    from nodes.evaluate import run_eval
+
+    return run_eval(args)
+
+
+def _export_tum(args) -> int:
+    from nodes.evaluate import run_export_tum
+
+    return run_export_tum(args)
 
 
 def _info(args) -> int:

@@ -62,9 +62,11 @@ class Progress:
     def update(self, done: float, extra: str = "") -> None:
         if not self.enabled:
             return
-        frac = min(1.0, done / self.total) if self.total else 0.0
-        bar = "#" * int(frac * 30)
-        line = f"\r{self.label} [{bar:<30}] {done:.1f}/{self.total:.1f}{self.unit} {extra}"
+        if self.total:
+            bar = "#" * int(min(1.0, done / self.total) * 30)
+            line = f"\r{self.label} [{bar:<30}] {done:.1f}/{self.total:.1f}{self.unit} {extra}"
+        else:  # unknown total: a running count
+            line = f"\r{self.label} {done:.0f}{self.unit} {extra}"
         if line != self._last:
             sys.stderr.write(line[:200])
             sys.stderr.flush()

@@ -48,10 +48,13 @@ class ReplayInputs:
         self.scenario, self.scenario_text = _scenario(contents, scenario_override)
         self.metadata = dict(contents.metadata.get("zslam", {}))
         events = []
+        self.truth = []  # (suffix, stamp, seq, data): copied to the output for evaluation, never fed
         for topic, stamp, seq, data in contents.messages:
             stream = topic[len(self.log_ns) + 1:] if topic.startswith(self.log_ns + "/") else None
             if stream in RANK:
                 events.append((stamp, RANK[stream], seq, len(events), stream, data))
+            elif stream is not None and stream.startswith("truth/"):
+                self.truth.append((stream, stamp, seq, data))
         events.sort()
         self.events = [(stream, data) for *_, stream, data in events]
         self.last_seq = {"odom": -1, "scan": -1}
@@ -64,6 +67,11 @@ class ReplayInputs:
                 continue
             if m.seq > self.last_seq[stream]:
                 self.last_seq[stream], self.last_stamp[stream] = m.seq, m.stamp_ns
+
+    def copy_truth(self, rec: McapRecorder) -> None:
+        """Ground truth of the source log into the output, so it can be evaluated on its own."""
+        for suffix, stamp, seq, data in self.truth:
+            rec.write(f"{self.keys.ns}/{suffix}", data, stamp, seq)
 
     def key(self, stream: str) -> str:
         return self.keys.odom if stream == "odom" else self.keys.scan
@@ -138,6 +146,7 @@ def replay_in_process(inputs: ReplayInputs, out_path, command_line: str = "", ji
         cfg.association = association
     logic = EstimatorLogic(cfg, inputs.keys, inputs.scenario.robot.initial_pose)
     rec = McapRecorder(out_path, inputs.keys, _metadata(inputs, command_line, "in-process"))
+    inputs.copy_truth(rec)
     t0 = time.perf_counter()
     order = inputs.delivery_order(jitter_window)
     try:
@@ -182,6 +191,7 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
             inbox.subscribe(session, keys.diag("estimator"))]
     pubs = Publishers(session)
     rec = McapRecorder(out_path, keys, _metadata(inputs, command_line, "zenoh"))
+    inputs.copy_truth(rec)
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
         f.write(inputs.scenario_text)
         scenario_file = f.name

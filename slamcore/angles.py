@@ -8,7 +8,9 @@ _TWO_PI = 2.0 * math.pi
 
 
 def wrap_angle(a: float) -> float:
-    """Return ``a`` wrapped to (-pi, pi] (pi stays pi, -pi becomes pi)."""
+    """Return ``a`` wrapped to (-pi, pi] (pi stays pi, -pi becomes pi); in-range angles unchanged."""
+    if -math.pi < a <= math.pi:
+        return a
     w = math.fmod(a + math.pi, _TWO_PI)
     if w <= 0.0:
         w += _TWO_PI
@@ -17,6 +19,7 @@ def wrap_angle(a: float) -> float:
 
 def wrap_angles(a: np.ndarray) -> np.ndarray:
     """Vectorised :func:`wrap_angle` for an array of angles."""
-    w = np.fmod(np.asarray(a, dtype=float) + math.pi, _TWO_PI)
-    w = np.where(w <= 0.0, w + _TWO_PI, w)
-    return w - math.pi
+    a = np.asarray(a, dtype=float)
+    w = np.fmod(a + math.pi, _TWO_PI)
+    w = np.where(w <= 0.0, w + _TWO_PI, w) - math.pi
+    return np.where((a > -math.pi) & (a <= math.pi), a, w)

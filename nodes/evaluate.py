@@ -1,0 +1,154 @@
+"""``zslam eval LOG`` and ``zslam export-tum LOG``: scores a log against its ground truth.
+
+Trajectory error (ATE, RMSE of position) of the estimates against ``truth/pose`` interpolated at
+each estimate's stamp, raw and after the best-fit SE(2) alignment (rotation + translation, no
+scale, as ``evo_ape -a``); the same for dead reckoning (the log's odometry integrated from the
+estimator's initial pose); landmark error of the final map against ``truth/landmarks``; pose NEES.
+"""
+
+import json
+import math
+import pathlib
+
+import numpy as np
+from scipy.stats import chi2
+
+from nodes.mcaplog import read_log
+from nodes.runtime import UserError
+from schemas import LandmarkLayout, MapEstimate, Odometry, Pose2D, PoseEstimate, SchemaError, decode
+from schemas.scenario import Scenario, parse_scenario
+from slamcore.angles import wrap_angles
+from slamcore.models import motion
+
+
+def _decoded(contents, suffix, kind):
+    out = []
+    for topic, _, _, data in contents.messages:
+        if topic.endswith("/" + suffix):
+            try:
+                out.append(decode(kind, data))
+            except SchemaError:
+                pass
+    return out
+
+
+def align_se2(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation R (2x2) and translation t minimising sum |R src_i + t - dst_i|^2 (Umeyama, no scale)."""
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    H = (src - ms).T @ (dst - md)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, md - R @ ms
+
+
+def _rmse(err: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(err * err, axis=1)))) if len(err) else float("nan")
+
+
+def _truth_at(t: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    th = np.unwrap(truth[:, 3])
+    return np.stack([np.interp(t, truth[:, 0], truth[:, 1]), np.interp(t, truth[:, 0], truth[:, 2]),
+                     wrap_angles(np.interp(t, truth[:, 0], th))], axis=1)
+
+
+def _scenario_of(contents) -> Scenario:
+    text = contents.metadata.get("zslam", {}).get("scenario_toml")
+    if text is None:
+        text = next((d.decode() for n, d in contents.attachments.items() if n.endswith(".toml")), "")
+    return parse_scenario(text, "scenario stored in the log") if text else Scenario()
+
+
+class Evaluation:
+    """Everything eval and export-tum need, extracted from one log."""
+
+    def __init__(self, path):
+        contents = read_log(path)
+        self.complete = contents.complete
+        truth = _decoded(contents, "truth/pose", Pose2D)
+        if len(truth) < 2:
+            raise UserError(f"{path} has no truth/pose channel to evaluate against")
+        self.truth = np.array(sorted((p.stamp_ns, p.x, p.y, p.theta) for p in truth), dtype=float)
+        by_stamp = {}
+        for e in _decoded(contents, "estimate/pose", PoseEstimate):
+            by_stamp[e.stamp_ns] = e  # the last estimate at a stamp
+        lo, hi = self.truth[0, 0], self.truth[-1, 0]
+        ests = [by_stamp[s] for s in sorted(by_stamp) if lo <= s <= hi]
+        if not ests:
+            raise UserError(f"{path} has no estimate/pose inside the truth's time span")
+        self.est_t = np.array([e.stamp_ns for e in ests], dtype=float)
+        self.est = np.array([(e.x, e.y, e.theta) for e in ests])
+        self.est_cov = np.array([e.covariance for e in ests]).reshape(-1, 3, 3)
+        self.est_truth = _truth_at(self.est_t, self.truth)
+        scenario = _scenario_of(contents)
+        odom = sorted(_decoded(contents, "odom", Odometry), key=lambda m: m.stamp_ns)
+        pose = np.array(scenario.robot.initial_pose, dtype=float)
+        dr = []
+        for m in odom:
+            pose = motion(pose, m.v, m.omega, m.dt)
+            if lo <= m.stamp_ns <= hi:
+                dr.append((m.stamp_ns, *pose))
+        self.dr = np.array(dr, dtype=float).reshape(-1, 4)
+        self.dr_truth = _truth_at(self.dr[:, 0], self.truth) if len(self.dr) else np.zeros((0, 3))
+        layouts = _decoded(contents, "truth/landmarks", LandmarkLayout)
+        self.true_landmarks = {lm.id: (lm.x, lm.y) for lm in layouts[-1].landmarks} if layouts else {}
+        maps = _decoded(contents, "estimate/map", MapEstimate)
+        self.map = {lm.id: (lm.x, lm.y) for lm in maps[-1].landmarks} if maps else {}
+
+    def tum_lines(self, which: str) -> list[str]:
+        """TUM lines (t x y z qx qy qz qw) of 'estimate', 'truth' (at the estimate stamps) or 'dead_reckoning'."""
+        t, p = {"estimate": (self.est_t, self.est), "truth": (self.est_t, self.est_truth),
+                "dead_reckoning": (self.dr[:, 0], self.dr[:, 1:])}[which]
+        return [f"{ti / 1e9:.9f} {x!r} {y!r} 0.0 0.0 0.0 {math.sin(th / 2)!r} {math.cos(th / 2)!r}"
+                for ti, (x, y, th) in zip(t.tolist(), p.tolist())]
+
+    def report(self) -> dict:
+        est_xy, gt_xy = self.est[:, :2], self.est_truth[:, :2]
+        R, t = align_se2(est_xy, gt_xy)
+        aligned = est_xy @ R.T + t
+        out = {
+            "estimates": len(self.est),
+            "ate_rmse_m": _rmse(est_xy - gt_xy),
+            "ate_aligned_rmse_m": _rmse(aligned - gt_xy),
+            "final_position_error_m": float(np.hypot(*(est_xy[-1] - gt_xy[-1]))),
+        }
+        if len(self.dr):
+            dxy, dgt = self.dr[:, 1:3], self.dr_truth[:, :2]
+            Rd, td = align_se2(dxy, dgt)
+            out["dead_reckoning_ate_rmse_m"] = _rmse(dxy - dgt)
+            out["dead_reckoning_ate_aligned_rmse_m"] = _rmse(dxy @ Rd.T + td - dgt)
+            out["improvement_over_dead_reckoning"] = out["dead_reckoning_ate_aligned_rmse_m"] / out["ate_aligned_rmse_m"]
+        err = self.est - self.est_truth
+        err[:, 2] = wrap_angles(err[:, 2])
+        nees = np.einsum("ni,ni->n", err, np.linalg.solve(self.est_cov, err[:, :, None])[:, :, 0])
+        out["nees_mean"] = float(nees.mean())
+        out["nees_within_95_percent"] = float(np.mean(nees <= chi2.ppf(0.95, 3)))
+        common = sorted(set(self.map) & set(self.true_landmarks))
+        out["landmarks_mapped"] = len(self.map)
+        out["landmarks_true"] = len(self.true_landmarks)
+        if common:
+            m = np.array([self.map[i] for i in common])
+            g = np.array([self.true_landmarks[i] for i in common])
+            out["landmark_rmse_m"] = _rmse(m - g)
+            out["landmark_aligned_rmse_m"] = _rmse(m @ R.T + t - g)
+        return out
+
+
+def run_eval(args) -> int:
+    rep = Evaluation(args.log).report()
+    if args.json:
+        print(json.dumps(rep))
+        return 0
+    for k, v in rep.items():
+        print(f"{k:<36} {v:.4f}" if isinstance(v, float) else f"{k:<36} {v}")
+    return 0
+
+
+def run_export_tum(args) -> int:
+    ev = Evaluation(args.log)
+    out = pathlib.Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for which in ("estimate", "truth", "dead_reckoning"):
+        (out / f"{which}.tum").write_text("\n".join(ev.tum_lines(which)) + "\n")
+    print(f"wrote estimate.tum, truth.tum (at the estimate stamps), dead_reckoning.tum to {out}")
+    return 0

@@ -1,0 +1,389 @@
+"""``zslam import``: real datasets converted to the project's messages and MCAP layout.
+
+- UTIAS MRCLAM (one robot): commanded (v, omega) rows become Odometry covering the interval up to
+  the next row, split at measurement times so every scan sees the odometry up to its stamp;
+  measurement rows at one time become one RangeBearingScan (barcodes mapped to subjects through
+  Barcodes.dat; other robots and unknown barcodes dropped and counted); Vicon ground truth goes to
+  ``truth/pose`` and the landmark ground truth to ``truth/landmarks``. Stamps are the dataset's
+  times in ns. Odometry scale, range offset and the declared noise are calibrated from the data
+  itself against its ground truth (as a lab calibrates a robot), and recorded in the metadata.
+- Victoria Park (GTSAM text format): pose increments become unicycle Odometry (one pose step =
+  ``step`` seconds of logical time), each landmark sighting a one-observation scan whose range and
+  bearing sigmas come from the sighting's own covariance.
+"""
+
+import math
+import pathlib
+from dataclasses import dataclass, field
+from decimal import Decimal, InvalidOperation
+
+import numpy as np
+
+from nodes.mcaplog import McapRecorder
+from schemas import (
+    Keys,
+    LandmarkLayout,
+    LandmarkPoint,
+    Odometry,
+    Pose2D,
+    RangeBearing,
+    RangeBearingScan,
+    encode,
+)
+from slamcore.angles import wrap_angle, wrap_angles
+from slamcore.models import motion
+
+
+class ImportError_(ValueError):
+    """Malformed dataset input: names the file, the line and the reason."""
+
+
+@dataclass
+class ImportResult:
+    messages: list = field(default_factory=list)  # (key, message), in stamp order per stream
+    counts: dict = field(default_factory=dict)
+    scenario_toml: str = ""
+
+    def count(self, what: str, n: int = 1) -> None:
+        self.counts[what] = self.counts.get(what, 0) + n
+
+
+def _rows(path: pathlib.Path, ncols: int, progress=None):
+    """Numeric rows of a whitespace table (``#`` comments skipped): (line number, raw strings)."""
+    try:
+        f = open(path)
+    except OSError as exc:
+        raise ImportError_(f"cannot read {path}: {exc.strerror}") from None
+    with f:
+        for lineno, line in enumerate(f, 1):
+            s = line.strip()
+            if not s or s.startswith("#"):
+                continue
+            parts = s.split()
+            if len(parts) != ncols:
+                raise ImportError_(f"{path.name}:{lineno}: expected {ncols} columns, got {len(parts)}")
+            for p in parts:
+                try:
+                    if not math.isfinite(float(p)):
+                        raise ValueError
+                except ValueError:
+                    raise ImportError_(f"{path.name}:{lineno}: not a finite number: {p!r}") from None
+            if progress and lineno % 20000 == 0:
+                progress(lineno)
+            yield lineno, parts
+
+
+def _ns(text: str, path, lineno) -> int:
+    try:
+        return int(Decimal(text) * 1_000_000_000)
+    except InvalidOperation:
+        raise ImportError_(f"{path.name}:{lineno}: bad time {text!r}") from None
+
+
+def _interp_pose(t_ns: np.ndarray, gt_t: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Ground-truth poses at times t (linear in x, y and in unwrapped heading)."""
+    th = np.unwrap(gt[:, 2])
+    return np.stack([np.interp(t_ns, gt_t, gt[:, 0]), np.interp(t_ns, gt_t, gt[:, 1]),
+                     wrap_angles(np.interp(t_ns, gt_t, th))], axis=1)
+
+
+def _trimmed_std(x, k: float = 5.0) -> float:
+    """Standard deviation of the samples within k robust sigmas of the median (outliers that the
+    filter's gate rejects anyway do not inflate it; heavy but genuine tails are kept)."""
+    x = np.asarray(x, dtype=float)
+    med = np.median(x)
+    mad = 1.4826 * np.median(np.abs(x - med))
+    inside = x[np.abs(x - med) <= k * mad] if mad > 0 else x
+    return float(np.std(inside))
+
+
+def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam")) -> ImportResult:
+    d = pathlib.Path(directory)
+    if not d.is_dir():
+        raise ImportError_(f"not a directory: {d}")
+    res = ImportResult()
+    barcode_to_subject = {int(float(b)): int(float(s)) for _, (s, b) in _rows(d / "Barcodes.dat", 2)}
+    landmarks = {}
+    for _, (s, x, y, _sx, _sy) in _rows(d / "Landmark_Groundtruth.dat", 5):
+        landmarks[int(float(s))] = (float(x), float(y))
+    robot_subjects = set(barcode_to_subject.values()) - set(landmarks)
+
+    def table(name, ncols):
+        path = d / f"Robot{robot}_{name}.dat"
+        return path, list(_rows(path, ncols, progress))
+
+    gt_path, gt_rows = table("Groundtruth", 4)
+    od_path, od_rows = table("Odometry", 3)
+    ms_path, ms_rows = table("Measurement", 4)
+
+    # ground truth, strictly increasing stamps
+    gt_t, gt = [], []
+    for lineno, (t, x, y, th) in gt_rows:
+        ns = _ns(t, gt_path, lineno)
+        if gt_t and ns <= gt_t[-1]:
+            res.count("ground truth rows with a repeated time (dropped)")
+            continue
+        gt_t.append(ns)
+        gt.append((float(x), float(y), wrap_angle(float(th))))
+    gt_t, gt = np.array(gt_t), np.array(gt)
+
+    # measurements grouped by time
+    scans: dict[int, list[tuple[float, float, int]]] = {}
+    for lineno, (t, code, r, b) in ms_rows:
+        ns = _ns(t, ms_path, lineno)
+        subject = barcode_to_subject.get(int(float(code)))
+        if subject is None:
+            res.count("measurements of an unknown barcode (misread, dropped)")
+            continue
+        if subject in robot_subjects:
+            res.count("measurements of another robot (dropped)")
+            continue
+        if subject not in landmarks:
+            res.count("measurements of a subject with no ground truth (dropped)")
+            continue
+        rr, bb = float(r), float(b)
+        if rr <= 0:
+            res.count("measurements with range <= 0 (dropped)")
+            continue
+        scans.setdefault(ns, []).append((rr, wrap_angle(bb), subject))
+    scan_times = sorted(scans)
+
+    # odometry rows -> intervals (a, b] split at scan times
+    od_t, od_u = [], []
+    for lineno, (t, v, w) in od_rows:
+        ns = _ns(t, od_path, lineno)
+        if od_t and ns <= od_t[-1]:
+            res.count("odometry rows with a repeated time (dropped)")
+            continue
+        od_t.append(ns)
+        od_u.append((float(v), float(w)))
+    if len(od_t) < 2:
+        raise ImportError_(f"{od_path.name}: fewer than two odometry rows")
+    bounds = sorted(set(od_t) | {t for t in scan_times if od_t[0] < t < od_t[-1]})
+    intervals = []
+    j = 0
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        while j + 1 < len(od_t) and od_t[j + 1] <= a:
+            j += 1
+        intervals.append((a, b, od_u[j]))
+
+    v_scale, omega_scale = _odometry_scales(gt_t, gt, intervals)
+    intervals = [(a, b, (v * v_scale, w * omega_scale)) for a, b, (v, w) in intervals]
+    cal = _calibrate(gt_t, gt, intervals, scans, landmarks)
+    cal.update(v_scale=v_scale, omega_scale=omega_scale)
+    # the rangefinder reads long by a constant offset (median residual against Vicon): remove it
+    scans = {t: [(r - cal["range_bias"], b, s) for r, b, s in obs] for t, obs in scans.items()}
+    res.counts.update({f"calibrated {k}": round(v, 5) for k, v in cal.items()})
+
+    start = _interp_pose(np.array([od_t[0]]), gt_t, gt)[0]
+    res.messages.append((keys.truth_landmarks, LandmarkLayout(
+        stamp_ns=int(gt_t[0]), seq=0,
+        landmarks=[LandmarkPoint(id=s, x=x, y=y) for s, (x, y) in sorted(landmarks.items())])))
+    for i, (t, p) in enumerate(zip(gt_t, gt)):
+        res.messages.append((keys.truth_pose, Pose2D(stamp_ns=int(t), seq=i, x=float(p[0]), y=float(p[1]),
+                                                      theta=float(p[2]))))
+    for i, (a, b, (v, w)) in enumerate(intervals):
+        res.messages.append((keys.odom, Odometry(stamp_ns=b, seq=i, v=v, omega=w, dt=(b - a) / 1e9,
+                                                 v_std=cal["v_std"], omega_std=cal["omega_std"])))
+    for i, t in enumerate(scan_times):
+        res.messages.append((keys.scan, RangeBearingScan(
+            stamp_ns=t, seq=i, observations=[RangeBearing(range=r, bearing=b, landmark_id=s) for r, b, s in scans[t]],
+            range_std=cal["range_std"], bearing_std=cal["bearing_std"])))
+    res.count("odometry messages", len(intervals))
+    res.count("scans", len(scan_times))
+    res.count("observations", sum(len(v) for v in scans.values()))
+    res.count("ground truth poses", len(gt_t))
+    res.scenario_toml = _scenario_toml(f"mrclam6-robot{robot}", start, cal)
+    return res
+
+
+def _windows(intervals, window_s: float):
+    """Index ranges [start, end) of the odometry intervals grouped into windows of window_s."""
+    a = np.array([iv[0] for iv in intervals])
+    win = ((a - a[0]) // int(window_s * 1e9)).astype(int)
+    starts = np.r_[0, np.flatnonzero(np.diff(win)) + 1]
+    return starts, np.r_[starts[1:], len(a)]
+
+
+def _odometry_scales(gt_t, gt, intervals, window_s: float = 1.0) -> tuple[float, float]:
+    """Systematic scale of the commanded (v, omega) against Vicon, by least squares over windows.
+
+    The MRCLAM robots drive and turn about 10% less than commanded; left in, that scale error
+    is a bias no white-noise model covers. Windows with almost no motion are skipped."""
+    a = np.array([iv[0] for iv in intervals])
+    b = np.array([iv[1] for iv in intervals])
+    u = np.array([iv[2] for iv in intervals])
+    dt = (b - a) / 1e9
+    starts, ends = _windows(intervals, window_s)
+    cmd_s = np.add.reduceat(u[:, 0] * dt, starts)
+    cmd_th = np.add.reduceat(u[:, 1] * dt, starts)
+    p0 = _interp_pose(a[starts], gt_t, gt)
+    p1 = _interp_pose(b[ends - 1], gt_t, gt)
+    true_s = np.hypot(p1[:, 0] - p0[:, 0], p1[:, 1] - p0[:, 1])
+    true_th = wrap_angles(p1[:, 2] - p0[:, 2])
+    ms, mt = cmd_s > 0.02, np.abs(cmd_th) > 0.02
+    if ms.sum() < 10 or mt.sum() < 10:
+        return 1.0, 1.0
+    v_scale = float(np.sum(true_s[ms] * cmd_s[ms]) / np.sum(cmd_s[ms] ** 2))
+    omega_scale = float(np.sum(true_th[mt] * cmd_th[mt]) / np.sum(cmd_th[mt] ** 2))
+    return v_scale, omega_scale
+
+
+def _calibrate(gt_t, gt, intervals, scans, landmarks, window_s: float = 1.0) -> dict:
+    """Noise sigmas from the data against its ground truth.
+
+    Sensor: robust spread of range and bearing residuals. Odometry: residuals of travelled
+    distance and turned angle accumulated over ``window_s`` windows (slip and command lag are
+    correlated in time, so per-row differences would understate them), scaled back to the
+    per-message sigmas that give the same variance over the window when accumulated.
+    """
+    ts = np.array(sorted(scans))
+    poses = _interp_pose(ts, gt_t, gt)
+    dr, db = [], []
+    for t, p in zip(ts, poses):
+        for r, b, s in scans[t]:
+            lx, ly = landmarks[s]
+            dr.append(r - math.hypot(lx - p[0], ly - p[1]))
+            db.append(wrap_angle(b - (math.atan2(ly - p[1], lx - p[0]) - p[2])))
+    a = np.array([iv[0] for iv in intervals])
+    b = np.array([iv[1] for iv in intervals])
+    u = np.array([iv[2] for iv in intervals])
+    dt = (b - a) / 1e9
+    starts, ends = _windows(intervals, window_s)
+    ds_res, dth_res, n_per = [], [], []
+    for s0, e0 in zip(starts, ends):
+        t0, t1 = a[s0], b[e0 - 1]
+        p0, p1 = _interp_pose(np.array([t0, t1]), gt_t, gt)
+        pose = p0.copy()
+        for k in range(s0, e0):
+            pose = motion(pose, u[k, 0], u[k, 1], dt[k])
+        # residual in the frame of the window's start: along-track and heading
+        c, sn = math.cos(p0[2]), math.sin(p0[2])
+        ex, ey = pose[0] - p1[0], pose[1] - p1[1]
+        ds_res.append(c * ex + sn * ey)
+        dth_res.append(wrap_angle(pose[2] - p1[2]))
+        n_per.append(e0 - s0)
+    mean_dt = float(np.mean(dt))
+    n = float(np.mean(n_per))
+    # accumulated over n messages of length dt: var = n * (sigma * dt)^2. Slips make these
+    # residuals heavy-tailed; a Gaussian filter must cover their full variance, so plain std.
+    v_std = float(np.std(ds_res)) / (math.sqrt(n) * mean_dt)
+    omega_std = float(np.std(dth_res)) / (math.sqrt(n) * mean_dt)
+    return {"range_bias": float(np.median(dr)), "range_std": _trimmed_std(dr), "bearing_std": _trimmed_std(db),
+            "v_std": v_std, "omega_std": omega_std}
+
+
+def _scenario_toml(name: str, start, cal: dict, gate_prob: float = 0.999) -> str:
+    return f"""# written by zslam import: estimator settings for this dataset
+name = "{name}"
+
+[robot]
+initial_pose = [{float(start[0])!r}, {float(start[1])!r}, {float(start[2])!r}]
+
+[estimator]
+v_std = {cal['v_std']!r}
+omega_std = {cal['omega_std']!r}
+range_std = {cal['range_std']!r}
+bearing_std = {cal['bearing_std']!r}
+initial_pose_std = [0.01, 0.01, 0.01]
+gate_prob = {gate_prob!r}
+"""
+
+
+def import_victoria_park(path, step_s: float = 0.1, progress=None, keys: Keys = Keys("zslam"),
+                         odometry_noise_scale: float = 3.0) -> ImportResult:
+    """``odometry_noise_scale`` multiplies the file's odometry sigmas. They are a smoother's
+    (0.01 m and 0.002 rad per step); with them as they are the EKF diverges after ~70 s and its gate
+    then rejects 78% of all sightings; at 3x it keeps 99.7% and its NIS stays below 1."""
+    path = pathlib.Path(path)
+    res = ImportResult()
+    try:
+        f = open(path)
+    except OSError as exc:
+        raise ImportError_(f"cannot read {path}: {exc.strerror}") from None
+    step_ns = int(round(step_s * 1e9))
+    odom_seq = scan_seq = at_pose = 0  # at_pose: sightings so far from the current pose
+    last_pose = 0
+    with f:
+        for lineno, line in enumerate(f, 1):
+            parts = line.split()
+            if not parts or parts[0].startswith("#"):
+                continue
+            kind = parts[0]
+            try:
+                if kind == "ODOMETRY":
+                    if len(parts) != 12:
+                        raise ValueError(f"ODOMETRY needs 11 fields, got {len(parts) - 1}")
+                    i, j = int(parts[1]), int(parts[2])
+                    dx, dy, dth, cxx, _cxy, _cxt, cyy, _cyt, ctt = map(float, parts[3:])
+                    if i != last_pose:  # pose and landmark ids share one space: j need not be i + 1
+                        raise ValueError(f"odometry {i}->{j} does not continue from pose {last_pose}")
+                    if not all(map(math.isfinite, (dx, dy, dth, cxx, cyy, ctt))):
+                        raise ValueError("non-finite number")
+                    # exact arc with chord (dx, dy) at half the turn: v dt = |chord| / sinc(dth/2)
+                    h = 0.5 * dth
+                    sinc = 1.0 - h * h / 6.0 if abs(h) < 1e-4 else math.sin(h) / h
+                    dist = math.copysign(math.hypot(dx, dy), dx) / sinc
+                    res.messages.append((keys.odom, Odometry(
+                        stamp_ns=(odom_seq + 1) * step_ns, seq=odom_seq, v=dist / step_s, omega=dth / step_s, dt=step_s,
+                        v_std=odometry_noise_scale * math.sqrt(max(cxx, cyy)) / step_s,
+                        omega_std=odometry_noise_scale * math.sqrt(ctt) / step_s)))
+                    odom_seq += 1
+                    last_pose = j
+                    at_pose = 0
+                elif kind == "LANDMARK":
+                    if len(parts) != 8:
+                        raise ValueError(f"LANDMARK needs 7 fields, got {len(parts) - 1}")
+                    i, lid = int(parts[1]), int(parts[2])
+                    x, y, cxx, _cxy, cyy = map(float, parts[3:])
+                    if i != last_pose:
+                        raise ValueError(f"sighting from pose {i} but the last pose is {last_pose}")
+                    r = math.hypot(x, y)
+                    if not (r > 0 and math.isfinite(r)):
+                        raise ValueError("range must be > 0")
+                    # one observation per scan, 1 ns apart, so each carries its own sigmas
+                    res.messages.append((keys.scan, RangeBearingScan(
+                        stamp_ns=odom_seq * step_ns + 1 + at_pose, seq=scan_seq,
+                        observations=[RangeBearing(range=r, bearing=math.atan2(y, x), landmark_id=lid)],
+                        range_std=math.sqrt(max(cxx, cyy)), bearing_std=math.sqrt(max(cxx, cyy)) / r)))
+                    scan_seq += 1
+                    at_pose += 1
+                else:
+                    raise ValueError(f"unknown record {kind!r}")
+            except ValueError as exc:
+                raise ImportError_(f"{path.name}:{lineno}: {exc}") from None
+            if progress and lineno % 2000 == 0:
+                progress(lineno)
+    res.count("odometry messages", odom_seq)
+    res.count("scans", scan_seq)
+    res.count("odometry noise scale", odometry_noise_scale)
+    res.scenario_toml = """# written by zslam import: Victoria Park (noise declared per message)
+name = "victoria-park"
+
+[estimator]
+gate_prob = 0.9999
+map_period = 10.0
+"""
+    return res
+
+
+def write_import(res: ImportResult, out, keys: Keys, source: str, command_line: str) -> None:
+    """Write an import as an MCAP log in the project's layout, streams in stamp order."""
+    from nodes.common import run_metadata
+    from schemas.scenario import parse_scenario
+
+    meta = run_metadata(parse_scenario(res.scenario_toml), res.scenario_toml, command_line, keys.ns)
+    meta["source"] = source
+    meta["import_counts"] = ";".join(f"{k}={v}" for k, v in res.counts.items())
+    rec = McapRecorder(out, keys, meta, [("scenario.toml", "application/toml", res.scenario_toml.encode())])
+    try:
+        rank = {keys.truth_landmarks: 0, keys.truth_pose: 1, keys.odom: 2, keys.scan: 3}
+        order = sorted(range(len(res.messages)),
+                       key=lambda i: (res.messages[i][1].stamp_ns, rank[res.messages[i][0]], res.messages[i][1].seq))
+        for n, i in enumerate(order):
+            key, msg = res.messages[i]
+            rec.write(key, encode(msg), msg.stamp_ns, msg.seq)
+            if n % 5000 == 4999:
+                rec.flush()
+    finally:
+        rec.finish()

@@ -1,0 +1,137 @@
+"""Importers on small slices of the real datasets, and the evaluator against evo."""
+
+import json
+import pathlib
+import shutil
+import subprocess
+import sys
+import zipfile
+
+import numpy as np
+import pytest
+
+from nodes.evaluate import Evaluation, align_se2
+from nodes.importers import ImportError_, import_mrclam, import_victoria_park, write_import
+from nodes.mcaplog import read_log
+from nodes.replay import ReplayInputs, replay_in_process
+from schemas import Keys, LandmarkLayout, Odometry, Pose2D, RangeBearingScan
+
+DATA = pathlib.Path(__file__).parent / "data"
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+MRCLAM = DATA / "mrclam_slice"
+
+
+def table(path):
+    return [line.split() for line in open(path) if line.strip() and not line.startswith("#")]
+
+
+def test_mrclam_import_counts_and_first_messages():
+    res = import_mrclam(MRCLAM, 1)
+    subject_of = {int(b): int(s) for s, b in table(MRCLAM / "Barcodes.dat")}
+    rows = table(MRCLAM / "Robot1_Measurement.dat")
+    robots = sum(1 for r in rows if subject_of.get(int(r[1]), 0) in range(1, 6))
+    assert res.counts["measurements of another robot (dropped)"] == robots == 24
+    assert res.counts["observations"] == len(rows) - robots
+    by_kind = {}
+    for key, msg in res.messages:
+        by_kind.setdefault(type(msg), []).append(msg)
+    assert len(by_kind[LandmarkLayout][0].landmarks) == 15
+    assert {lm.id for lm in by_kind[LandmarkLayout][0].landmarks} == set(range(6, 21))
+    odom = by_kind[Odometry]
+    first = table(MRCLAM / "Robot1_Odometry.dat")[:2]
+    assert odom[0].stamp_ns == 1248444187186000000 and odom[0].dt == pytest.approx(0.030)
+    scale_v, scale_w = res.counts["calibrated v_scale"], res.counts["calibrated omega_scale"]
+    assert odom[0].v == pytest.approx(float(first[0][1]) * scale_v, rel=1e-3)
+    assert odom[0].omega == pytest.approx(float(first[0][2]) * scale_w, rel=1e-3)
+    assert all(b.stamp_ns > a.stamp_ns for a, b in zip(odom, odom[1:]))
+    scans = by_kind[RangeBearingScan]
+    assert scans[0].stamp_ns == 1248444189599000000
+    # the first row (barcode 14) is robot 2, dropped; barcode 90 is subject 15
+    assert [o.landmark_id for o in scans[0].observations] == [15]
+    assert scans[0].observations[0].bearing == -0.005
+    assert sum(len(s.observations) for s in scans) == res.counts["observations"]
+    # every scan time inside the odometry span is an odometry stamp: the scan sees odometry up to it
+    odom_stamps = {o.stamp_ns for o in odom}
+    assert all(s.stamp_ns in odom_stamps for s in scans if odom[0].stamp_ns < s.stamp_ns < odom[-1].stamp_ns)
+    assert len(by_kind[Pose2D]) == len(table(MRCLAM / "Robot1_Groundtruth.dat"))
+
+
+def test_mrclam_misreads_and_malformed_lines(tmp_path):
+    d = tmp_path / "m"
+    shutil.copytree(MRCLAM, d)
+    with open(d / "Robot1_Measurement.dat", "a") as f:
+        f.write("1248444200.000 \t  99 \t  3.0 \t 0.1 \n")
+    assert import_mrclam(d, 1).counts["measurements of an unknown barcode (misread, dropped)"] == 1
+    lines = open(d / "Robot1_Odometry.dat").read().splitlines()
+    lines[10] = "1248444187.3 0.086 oops"
+    (d / "Robot1_Odometry.dat").write_text("\n".join(lines) + "\n")
+    with pytest.raises(ImportError_, match=r"Robot1_Odometry.dat:11: not a finite number: 'oops'"):
+        import_mrclam(d, 1)
+    lines[10] = "1248444187.3 0.086"
+    (d / "Robot1_Odometry.dat").write_text("\n".join(lines) + "\n")
+    with pytest.raises(ImportError_, match=r"Robot1_Odometry.dat:11: expected 3 columns, got 2"):
+        import_mrclam(d, 1)
+
+
+def test_victoria_park_import_and_bad_lines(tmp_path):
+    res = import_victoria_park(DATA / "victoria_park_slice.txt")
+    rows = table(DATA / "victoria_park_slice.txt")
+    odo = [r for r in rows if r[0] == "ODOMETRY"]
+    lms = [r for r in rows if r[0] == "LANDMARK"]
+    assert res.counts["odometry messages"] == len(odo) and res.counts["scans"] == len(lms)
+    first_scan = next(m for k, m in res.messages if isinstance(m, RangeBearingScan))
+    x, y = float(lms[0][3]), float(lms[0][4])
+    ob = first_scan.observations[0]
+    assert ob.landmark_id == int(lms[0][2]) and ob.range == pytest.approx(np.hypot(x, y))
+    assert ob.bearing == pytest.approx(np.arctan2(y, x))
+    first_odom = next(m for k, m in res.messages if isinstance(m, Odometry))
+    assert first_odom.v * first_odom.dt == pytest.approx(float(odo[0][3]), rel=1e-6)
+    bad = tmp_path / "vp.txt"
+    text = open(DATA / "victoria_park_slice.txt").read().splitlines()
+    text[7] = "ODOMETRY 6 7 0.1 0.0"
+    bad.write_text("\n".join(text) + "\n")
+    with pytest.raises(ImportError_, match=r"vp.txt:8: ODOMETRY needs 11 fields, got 4"):
+        import_victoria_park(bad)
+
+
+def test_se2_alignment_recovers_a_rigid_transform():
+    rng = np.random.default_rng(0)
+    src = rng.uniform(-5, 5, (50, 2))
+    a = 0.7
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    R2, t2 = align_se2(src, src @ R.T + [1.0, -2.0])
+    np.testing.assert_allclose(R2, R, atol=1e-12)
+    np.testing.assert_allclose(t2, [1.0, -2.0], atol=1e-12)
+
+
+def evo_rmse(tmp_path, ref, est, align):
+    out = tmp_path / f"evo_{align}.zip"
+    argv = [str(pathlib.Path(sys.executable).parent / "evo_ape"), "tum", str(ref), str(est), "--save_results", str(out),
+            "--no_warnings"] + (["-a"] if align else [])
+    env = {"MPLBACKEND": "Agg", "HOME": str(tmp_path), "PATH": "/usr/bin:/bin"}
+    subprocess.run(argv, check=True, capture_output=True, env=env, timeout=120)
+    with zipfile.ZipFile(out) as z:
+        return json.loads(z.read("stats.json"))["rmse"]
+
+
+def test_eval_on_a_real_slice_matches_evo(tmp_path):
+    pytest.importorskip("evo")
+    src = tmp_path / "slice.mcap"
+    res = import_mrclam(MRCLAM, 1)
+    write_import(res, src, Keys("zslam"), "slice", "test")
+    replay_in_process(ReplayInputs(src), tmp_path / "est.mcap")
+    rep = Evaluation(tmp_path / "est.mcap").report()
+    assert rep["landmarks_true"] == 15 and rep["estimates"] > 800
+    assert 0 < rep["ate_aligned_rmse_m"] <= rep["ate_rmse_m"] < 0.5
+    assert rep["dead_reckoning_ate_rmse_m"] > 0
+    res_cli = subprocess.run([sys.executable, "-m", "nodes", "export-tum", str(tmp_path / "est.mcap"),
+                              "--out-dir", str(tmp_path / "tum")], cwd=ROOT, capture_output=True, text=True)
+    assert res_cli.returncode == 0, res_cli.stderr
+    ref, est = tmp_path / "tum" / "truth.tum", tmp_path / "tum" / "estimate.tum"
+    assert evo_rmse(tmp_path, ref, est, align=True) == pytest.approx(rep["ate_aligned_rmse_m"], rel=1e-6)
+    assert evo_rmse(tmp_path, ref, est, align=False) == pytest.approx(rep["ate_rmse_m"], rel=1e-6)
+    # the same log through the CLI
+    res_cli = subprocess.run([sys.executable, "-m", "nodes", "eval", str(tmp_path / "est.mcap"), "--json"],
+                             cwd=ROOT, capture_output=True, text=True)
+    assert json.loads(res_cli.stdout)["ate_aligned_rmse_m"] == pytest.approx(rep["ate_aligned_rmse_m"])
+    assert read_log(tmp_path / "est.mcap").complete
