@@ -159,6 +159,8 @@ def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam
         od_u.append((float(v), float(w)))
     if len(od_t) < 2:
         raise ImportError_(f"{od_path.name}: fewer than two odometry rows")
+    lag_ns = _command_lag(gt_t, gt, od_t, od_u)
+    od_t = [t + lag_ns for t in od_t]  # a command moves the robot lag_ns after it was logged
     bounds = sorted(set(od_t) | {t for t in scan_times if od_t[0] < t < od_t[-1]})
     intervals = []
     j = 0
@@ -170,7 +172,7 @@ def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam
     v_scale, omega_scale = _odometry_scales(gt_t, gt, intervals)
     intervals = [(a, b, (v * v_scale, w * omega_scale)) for a, b, (v, w) in intervals]
     cal = _calibrate(gt_t, gt, intervals, scans, landmarks)
-    cal.update(v_scale=v_scale, omega_scale=omega_scale)
+    cal.update(v_scale=v_scale, omega_scale=omega_scale, command_lag_s=lag_ns / 1e9)
     # the rangefinder reads long by a constant offset (median residual against Vicon): remove it
     scans = {t: [(r - cal["range_bias"], b, s) for r, b, s in obs] for t, obs in scans.items()}
     res.counts.update({f"calibrated {k}": round(v, 5) for k, v in cal.items()})
@@ -203,6 +205,29 @@ def _windows(intervals, window_s: float):
     win = ((a - a[0]) // int(window_s * 1e9)).astype(int)
     starts = np.r_[0, np.flatnonzero(np.diff(win)) + 1]
     return starts, np.r_[starts[1:], len(a)]
+
+
+def _heading_residual_std(gt_t, gt, intervals, window_s: float = 1.0) -> float:
+    """Spread of (true - commanded, scale-corrected) heading change over windows."""
+    _, omega_scale = _odometry_scales(gt_t, gt, intervals, window_s)
+    a = np.array([iv[0] for iv in intervals])
+    b = np.array([iv[1] for iv in intervals])
+    w = np.array([iv[2][1] for iv in intervals]) * omega_scale
+    starts, ends = _windows(intervals, window_s)
+    cmd = np.add.reduceat(w * (b - a) / 1e9, starts)
+    p0 = _interp_pose(a[starts], gt_t, gt)
+    p1 = _interp_pose(b[ends - 1], gt_t, gt)
+    return float(np.std(wrap_angles(p1[:, 2] - p0[:, 2] - cmd)))
+
+
+def _command_lag(gt_t, gt, od_t, od_u, max_s: float = 0.6, step_s: float = 0.05) -> int:
+    """Delay [ns] between a logged command and the motion it causes, from the data: the shift of
+    the odometry times that best explains the Vicon heading (about 0.2-0.3 s on these robots,
+    halving the heading residual). Searched on a grid of ``step_s`` up to ``max_s``."""
+    base = [(a, b, u) for a, b, u in zip(od_t[:-1], od_t[1:], od_u[:-1])]
+    best = min((_heading_residual_std(gt_t, gt, [(a + lag, b + lag, u) for a, b, u in base]), lag)
+               for lag in (int(k * step_s * 1e9) for k in range(int(round(max_s / step_s)) + 1)))
+    return best[1]
 
 
 def _odometry_scales(gt_t, gt, intervals, window_s: float = 1.0) -> tuple[float, float]:

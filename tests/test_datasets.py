@@ -39,7 +39,10 @@ def test_mrclam_import_counts_and_first_messages():
     assert {lm.id for lm in by_kind[LandmarkLayout][0].landmarks} == set(range(6, 21))
     odom = by_kind[Odometry]
     first = table(MRCLAM / "Robot1_Odometry.dat")[:2]
-    assert odom[0].stamp_ns == 1248444187186000000 and odom[0].dt == pytest.approx(0.030)
+    lag_ns = round(res.counts["calibrated command_lag_s"] * 1e9)
+    assert 0 <= lag_ns <= 600_000_000
+    # the first command covers the interval up to the second row, shifted by the command lag
+    assert odom[0].stamp_ns == 1248444187186000000 + lag_ns and odom[0].dt == pytest.approx(0.030)
     scale_v, scale_w = res.counts["calibrated v_scale"], res.counts["calibrated omega_scale"]
     assert odom[0].v == pytest.approx(float(first[0][1]) * scale_v, rel=1e-3)
     assert odom[0].omega == pytest.approx(float(first[0][2]) * scale_w, rel=1e-3)
