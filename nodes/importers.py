@@ -207,27 +207,25 @@ def _windows(intervals, window_s: float):
     return starts, np.r_[starts[1:], len(a)]
 
 
-def _heading_residual_std(gt_t, gt, intervals, window_s: float = 1.0) -> float:
-    """Spread of (true - commanded, scale-corrected) heading change over windows."""
-    _, omega_scale = _odometry_scales(gt_t, gt, intervals, window_s)
+def _window_motion(gt_t, gt, intervals, window_s: float = 1.0):
+    """Per window of the odometry: commanded distance and turn, and Vicon's distance and turn."""
     a = np.array([iv[0] for iv in intervals])
     b = np.array([iv[1] for iv in intervals])
-    w = np.array([iv[2][1] for iv in intervals]) * omega_scale
+    u = np.array([iv[2] for iv in intervals])
+    dt = (b - a) / 1e9
     starts, ends = _windows(intervals, window_s)
-    cmd = np.add.reduceat(w * (b - a) / 1e9, starts)
     p0 = _interp_pose(a[starts], gt_t, gt)
     p1 = _interp_pose(b[ends - 1], gt_t, gt)
-    return float(np.std(wrap_angles(p1[:, 2] - p0[:, 2] - cmd)))
+    return (np.add.reduceat(u[:, 0] * dt, starts), np.add.reduceat(u[:, 1] * dt, starts),
+            np.hypot(p1[:, 0] - p0[:, 0], p1[:, 1] - p0[:, 1]), wrap_angles(p1[:, 2] - p0[:, 2]))
 
 
-def _command_lag(gt_t, gt, od_t, od_u, max_s: float = 0.6, step_s: float = 0.05) -> int:
-    """Delay [ns] between a logged command and the motion it causes, from the data: the shift of
-    the odometry times that best explains the Vicon heading (about 0.2-0.3 s on these robots,
-    halving the heading residual). Searched on a grid of ``step_s`` up to ``max_s``."""
-    base = [(a, b, u) for a, b, u in zip(od_t[:-1], od_t[1:], od_u[:-1])]
-    best = min((_heading_residual_std(gt_t, gt, [(a + lag, b + lag, u) for a, b, u in base]), lag)
-               for lag in (int(k * step_s * 1e9) for k in range(int(round(max_s / step_s)) + 1)))
-    return best[1]
+def _scales(cmd_s, cmd_th, true_s, true_th) -> tuple[float, float]:
+    ms, mt = cmd_s > 0.02, np.abs(cmd_th) > 0.02
+    if ms.sum() < 10 or mt.sum() < 10:
+        return 1.0, 1.0
+    return (float(np.sum(true_s[ms] * cmd_s[ms]) / np.sum(cmd_s[ms] ** 2)),
+            float(np.sum(true_th[mt] * cmd_th[mt]) / np.sum(cmd_th[mt] ** 2)))
 
 
 def _odometry_scales(gt_t, gt, intervals, window_s: float = 1.0) -> tuple[float, float]:
@@ -235,23 +233,23 @@ def _odometry_scales(gt_t, gt, intervals, window_s: float = 1.0) -> tuple[float,
 
     The MRCLAM robots drive and turn about 10% less than commanded; left in, that scale error
     is a bias no white-noise model covers. Windows with almost no motion are skipped."""
-    a = np.array([iv[0] for iv in intervals])
-    b = np.array([iv[1] for iv in intervals])
-    u = np.array([iv[2] for iv in intervals])
-    dt = (b - a) / 1e9
-    starts, ends = _windows(intervals, window_s)
-    cmd_s = np.add.reduceat(u[:, 0] * dt, starts)
-    cmd_th = np.add.reduceat(u[:, 1] * dt, starts)
-    p0 = _interp_pose(a[starts], gt_t, gt)
-    p1 = _interp_pose(b[ends - 1], gt_t, gt)
-    true_s = np.hypot(p1[:, 0] - p0[:, 0], p1[:, 1] - p0[:, 1])
-    true_th = wrap_angles(p1[:, 2] - p0[:, 2])
-    ms, mt = cmd_s > 0.02, np.abs(cmd_th) > 0.02
-    if ms.sum() < 10 or mt.sum() < 10:
-        return 1.0, 1.0
-    v_scale = float(np.sum(true_s[ms] * cmd_s[ms]) / np.sum(cmd_s[ms] ** 2))
-    omega_scale = float(np.sum(true_th[mt] * cmd_th[mt]) / np.sum(cmd_th[mt] ** 2))
-    return v_scale, omega_scale
+    return _scales(*_window_motion(gt_t, gt, intervals, window_s))
+
+
+def _command_lag(gt_t, gt, od_t, od_u, max_s: float = 0.6, step_s: float = 0.05) -> int:
+    """Delay [ns] between a logged command and the motion it causes, from the data: the shift of
+    the odometry times that best explains the Vicon heading change (scale-corrected) over 1 s
+    windows; about 0.2-0.25 s on these robots, where it cuts the heading residual by 30-45%.
+    Searched on a grid of ``step_s`` up to ``max_s``."""
+    base = [(a, b, u) for a, b, u in zip(od_t[:-1], od_t[1:], od_u[:-1])]
+
+    def heading_residual(lag: int) -> float:
+        cmd_s, cmd_th, true_s, true_th = _window_motion(gt_t, gt, [(a + lag, b + lag, u) for a, b, u in base])
+        _, omega_scale = _scales(cmd_s, cmd_th, true_s, true_th)
+        return float(np.std(wrap_angles(true_th - omega_scale * cmd_th)))
+
+    lags = [int(k * step_s * 1e9) for k in range(int(round(max_s / step_s)) + 1)]
+    return min(lags, key=heading_residual)
 
 
 def _calibrate(gt_t, gt, intervals, scans, landmarks, window_s: float = 1.0) -> dict:
