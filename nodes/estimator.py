@@ -28,6 +28,7 @@ from schemas import (
 )
 from schemas.scenario import Estimator as EstimatorConfig
 from slamcore import EkfSlam, FilterConfig, Observation
+from slamcore.mapping import ManagedMap, MapPolicy
 
 log = logging.getLogger("zslam.estimator")
 
@@ -55,13 +56,14 @@ class EstimatorLogic:
         """``sink(key, data)``, if given, receives each output the moment it is encoded (the live
         node publishes from it, so a pose goes out before the stats and map of the same input
         are even built); the methods still return every output in order."""
-        if cfg.association != "known":
-            raise ValueError(f"association policy {cfg.association!r} is not available yet: only 'known' is")
         self.cfg = cfg
         self.sink = sink
         self.keys = keys
         self.log = logger
         self.ekf = EkfSlam(filter_config(cfg), initial_pose)
+        self.managed = None if cfg.association == "known" else ManagedMap(self.ekf, MapPolicy(
+            cfg.association, cfg.gate_prob if cfg.gate_prob is not None else 0.999, cfg.new_landmark_gate_prob,
+            cfg.promote_after, cfg.delete_after, cfg.provisional_lifetime, cfg.max_range, cfg.fov))
         self.buffer = ReorderBuffer(INPUT_STREAMS, cfg.stall_timeout)
         self.drops = DropCounter(logger)
         self.input_seq = {"odom": -1, "scan": -1}
@@ -181,13 +183,7 @@ class EstimatorLogic:
             self.input_seq["odom"] = msg.seq
             out.append(self._emit(self.keys.estimate_pose, self._pose_message(msg.stamp_ns)))
         else:
-            obs = []
-            for o in msg.observations:
-                if o.landmark_id is None:
-                    self.drops.drop(self.keys.scan, "observation without landmark id (association: known)")
-                    continue
-                obs.append(Observation(o.range, o.bearing, o.landmark_id))
-            res = self.ekf.update(obs, msg.range_std, msg.bearing_std)
+            res, assoc, ignored = self._update(msg)
             self.input_seq["scan"] = msg.seq
             # the pose goes out first: it is what latency-sensitive subscribers wait for
             out.append(self._emit(self.keys.estimate_pose, self._pose_message(msg.stamp_ns)))
@@ -196,7 +192,7 @@ class EstimatorLogic:
                 stamp_ns=msg.stamp_ns, seq=self._next_seq(key), nis=res.nis, dof=res.dof,
                 accepted=len(res.accepted), rejected=len(res.rejected),
                 new_landmarks=len(res.new_landmarks), late=self.late,
-                stalled=self.buffer.stalled_streams())))
+                stalled=self.buffer.stalled_streams(), ignored=ignored, associations=assoc)))
         if self._next_map_ns is None:
             self._next_map_ns = msg.stamp_ns
         if msg.stamp_ns >= self._next_map_ns:
@@ -204,19 +200,41 @@ class EstimatorLogic:
             self._next_map_ns = msg.stamp_ns + self._map_period_ns
         return out
 
+    def _update(self, msg):
+        """The scan update: ids from the message (known) or from association (nn, jcbb)."""
+        cfg = self.cfg
+        if self.managed is not None:
+            r_std = msg.range_std if msg.range_std is not None else cfg.range_std
+            b_std = msg.bearing_std if msg.bearing_std is not None else cfg.bearing_std
+            return self.managed.update([(o.range, o.bearing) for o in msg.observations], r_std ** 2, b_std ** 2)
+        obs, assoc = [], []
+        for o in msg.observations:
+            assoc.append(o.landmark_id)
+            if o.landmark_id is None:
+                self.drops.drop(self.keys.scan, "observation without landmark id (association: known)")
+                continue
+            obs.append(Observation(o.range, o.bearing, o.landmark_id))
+        res = self.ekf.update(obs, msg.range_std, msg.bearing_std)
+        rejected = set(res.rejected)
+        return res, [None if a in rejected else a for a in assoc], 0
+
+    def _published_ids(self) -> list[int]:
+        return self.ekf.landmark_ids if self.managed is None else self.managed.landmark_ids
+
     def _pose_message(self, stamp_ns: int) -> PoseEstimate:
         x, y, th = (float(v) for v in self.ekf.pose)
         return PoseEstimate(
             stamp_ns=stamp_ns, seq=self._next_seq(self.keys.estimate_pose), x=x, y=y, theta=th,
             covariance=self.ekf.pose_cov.ravel().tolist(),
-            landmark_count=len(self.ekf.landmark_ids),
+            landmark_count=len(self._published_ids()),
             input_seq=InputSeq(odom=self.input_seq["odom"], scan=self.input_seq["scan"]))
 
     def _map_message(self) -> MapEstimate:
         pts = self.ekf.mean[3:].reshape(-1, 2).tolist()
         covs = self.ekf.landmark_covariances().tolist()
+        published = set(self._published_ids())
         lms = [LandmarkEstimate(id=lid, x=p[0], y=p[1], covariance=c)
-               for lid, p, c in zip(self.ekf.landmark_ids, pts, covs)]
+               for lid, p, c in zip(self.ekf.landmark_ids, pts, covs) if lid in published]
         return MapEstimate(stamp_ns=self.stamp_ns, seq=self._next_seq(self.keys.estimate_map), landmarks=lms)
 
     def snapshot(self) -> StateSnapshot:

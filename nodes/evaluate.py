@@ -15,7 +15,17 @@ from scipy.stats import chi2
 
 from nodes.mcaplog import read_log
 from nodes.runtime import UserError
-from schemas import LandmarkLayout, MapEstimate, Odometry, Pose2D, PoseEstimate, SchemaError, decode
+from schemas import (
+    FilterStats,
+    LandmarkLayout,
+    MapEstimate,
+    Odometry,
+    Pose2D,
+    PoseEstimate,
+    SchemaError,
+    TruthAssociations,
+    decode,
+)
 from schemas.scenario import Scenario, parse_scenario
 from slamcore.angles import wrap_angles
 from slamcore.models import motion
@@ -94,6 +104,52 @@ class Evaluation:
         self.true_landmarks = {lm.id: (lm.x, lm.y) for lm in layouts[-1].landmarks} if layouts else {}
         maps = _decoded(contents, "estimate/map", MapEstimate)
         self.map = {lm.id: (lm.x, lm.y) for lm in maps[-1].landmarks} if maps else {}
+        truth_assoc = {a.stamp_ns: a.landmark_ids for a in _decoded(contents, "truth/associations", TruthAssociations)}
+        self.scans = [(st.associations, truth_assoc[st.stamp_ns])
+                      for st in sorted(_decoded(contents, "estimate/stats", FilterStats), key=lambda m: m.stamp_ns)
+                      if st.stamp_ns in truth_assoc and len(st.associations) == len(truth_assoc[st.stamp_ns])]
+        self.identity = self._majority_identity()
+
+    def _majority_identity(self) -> dict[int, int]:
+        """Estimated landmark id -> the true id it was most often given to (ties: smaller id)."""
+        if not self.scans:  # no association truth: ids are taken as they are (known association)
+            return {i: i for i in self.map}
+        votes: dict[int, dict[int, int]] = {}
+        for est, true in self.scans:
+            for a, t in zip(est, true):
+                if a is not None and t is not None:
+                    v = votes.setdefault(a, {})
+                    v[t] = v.get(t, 0) + 1
+        return {a: min(v, key=lambda t: (-v[t], t)) for a, v in votes.items()}
+
+    def association_report(self) -> dict:
+        """Precision and recall of the associations made to already-mapped landmarks."""
+        if not self.scans:
+            return {}
+        known_before: set[int] = set()
+        mapped_true: set[int] = set()
+        matches = correct = possible = 0
+        for est, true in self.scans:
+            for a, t in zip(est, true):
+                if t is not None and t in mapped_true:
+                    possible += 1
+                if a is not None and a in known_before:
+                    matches += 1
+                    if t is not None and self.identity.get(a) == t:
+                        correct += 1
+            for a in est:
+                if a is not None:
+                    known_before.add(a)
+                    if a in self.identity:
+                        mapped_true.add(self.identity[a])
+        mapped = [self.identity.get(i) for i in self.map]
+        return {
+            "association_precision": correct / matches if matches else float("nan"),
+            "association_recall": correct / possible if possible else float("nan"),
+            "associations_made": matches,
+            "duplicated_landmarks": len(mapped) - len({m for m in mapped if m is not None}),
+            "spurious_landmarks": sum(1 for m in mapped if m is None),
+        }
 
     def tum_lines(self, which: str) -> list[str]:
         """TUM lines (t x y z qx qy qz qw) of 'estimate', 'truth' (at the estimate stamps) or 'dead_reckoning'."""
@@ -123,12 +179,13 @@ class Evaluation:
         nees = np.einsum("ni,ni->n", err, np.linalg.solve(self.est_cov, err[:, :, None])[:, :, 0])
         out["nees_mean"] = float(nees.mean())
         out["nees_within_95_percent"] = float(np.mean(nees <= chi2.ppf(0.95, 3)))
-        common = sorted(set(self.map) & set(self.true_landmarks))
         out["landmarks_mapped"] = len(self.map)
         out["landmarks_true"] = len(self.true_landmarks)
-        if common:
-            m = np.array([self.map[i] for i in common])
-            g = np.array([self.true_landmarks[i] for i in common])
+        out.update(self.association_report())
+        pairs = sorted((i, self.identity[i]) for i in self.map if self.identity.get(i) in self.true_landmarks)
+        if pairs:
+            m = np.array([self.map[i] for i, _ in pairs])
+            g = np.array([self.true_landmarks[t] for _, t in pairs])
             out["landmark_rmse_m"] = _rmse(m - g)
             out["landmark_aligned_rmse_m"] = _rmse(m @ R.T + t - g)
         return out

@@ -117,7 +117,8 @@ class MapEstimate(Message):
 
 
 class FilterStats(Message):
-    """Per scan update. ``late`` counts inputs consumed after their stream was declared stalled."""
+    """Per scan update. ``late`` counts inputs consumed after their stream was declared stalled;
+    ``ignored`` observations matched nothing but were too close to a landmark to found one."""
 
     stamp_ns: NonNegInt
     seq: NonNegInt
@@ -128,6 +129,8 @@ class FilterStats(Message):
     new_landmarks: NonNegInt
     late: NonNegInt = 0
     stalled: list[str] = []
+    ignored: NonNegInt = 0
+    associations: list[int | None] = []  # landmark id given to each observation of the scan, or null
 
 
 class StateSnapshot(Message):

@@ -77,6 +77,14 @@ class Estimator(Strict):
     map_period: float = 1.0
     stall_timeout: float = 5.0
     association: str = "known"
+    # unknown association (nn, jcbb): the gate beyond which an observation founds a new landmark,
+    # sightings to promote a provisional landmark, and misses (predicted visible, not seen) to drop it
+    new_landmark_gate_prob: float = 0.9999999
+    promote_after: int = 3
+    delete_after: int = 3
+    provisional_lifetime: int = 10
+    max_range: float = 6.0  # the sensor's range and field of view, to predict what should be seen
+    fov: float = math.pi
 
 
 class Scenario(Strict):

@@ -158,6 +158,28 @@ class EkfSlam:
             blk[:i, i] = blk[i, :i]
         return blk
 
+    def robot_columns(self) -> np.ndarray:
+        """Full columns of P for the robot: n x 3."""
+        return self._columns([])
+
+    def columns_for(self, slots) -> np.ndarray:
+        """Full columns of P for the robot and the given landmark slots: n x (3 + 2 len(slots))."""
+        return self._columns(list(slots))
+
+    def remove_landmark(self, landmark_id: int) -> None:
+        """Drop a landmark from the state (its rows and columns; later slots move down)."""
+        s = self._slot.pop(landmark_id)
+        n = self._n
+        P, mean = self._P, self._mean
+        mean[s:n - 2] = mean[s + 2:n]
+        P[s:n - 2, :n] = P[s + 2:n, :n]
+        P[:n - 2, s:n - 2] = P[:n - 2, s + 2:n]
+        self._n = n - 2
+        self._ids.remove(landmark_id)
+        for lid, slot in self._slot.items():
+            if slot > s:
+                self._slot[lid] = slot - 2
+
     def landmark_covariances(self) -> np.ndarray:
         """(N, 3) array of [cxx, cxy, cyy] of every landmark, in slot order."""
         s = np.arange(3, self._n, 2)

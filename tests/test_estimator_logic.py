@@ -120,10 +120,10 @@ def test_a_missing_stream_is_declared_stalled_after_the_timeout():
     assert sum(k == KEYS.estimate_pose for k, _ in out) == 3
 
 
-def test_an_unavailable_association_policy_is_refused_not_ignored():
+def test_an_unknown_association_policy_is_refused_not_ignored():
     import pytest
 
     cfg = small_scenario().estimator
-    cfg.association = "jcbb"
-    with pytest.raises(ValueError, match="only 'known'"):
+    cfg.association = "magic"
+    with pytest.raises(ValueError, match="unknown association policy 'magic'"):
         EstimatorLogic(cfg, KEYS)

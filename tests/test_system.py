@@ -223,3 +223,17 @@ def test_cli_errors_are_one_line_with_nonzero_exit(tmp_path):
         res = subprocess.run([*ZSLAM, *argv], cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert res.returncode != 0
         assert res.stderr.strip().count("\n") == 0 and text in res.stderr, res.stderr
+
+
+def test_jcbb_with_clutter_replays_byte_identical(ns, tmp_path):
+    out = tmp_path / "clutter.mcap"
+    rc, _, err = finish(launch(ns, out, "clutter", "--rate", "0", "--duration", "20")[0])
+    assert rc == 0, err
+    stats = [json.loads(d) for k, _, _, d in read_log(out).messages if k.endswith("/estimate/stats")]
+    assert any(None in s["associations"] for s in stats) or any(s["new_landmarks"] for s in stats)
+    for extra in ([], ["--in-process"]):
+        r = tmp_path / f"r{len(extra)}.mcap"
+        res = subprocess.run([*ZSLAM, "replay", str(out), "--out", str(r), *extra], cwd=ROOT, capture_output=True,
+                             text=True, timeout=120)
+        assert res.returncode == 0, res.stderr
+        assert compare(out, r) is None, extra

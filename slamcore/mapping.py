@@ -1,0 +1,98 @@
+"""Map management for unknown data association: associate a scan, update the filter, found new
+landmarks, promote a provisional one once it has been seen ``promote_after`` times, and delete it
+if it was predicted visible but not seen ``delete_after`` times before that, or not promoted within
+``provisional_lifetime`` scans (an M-of-N track confirmation, so clutter does not grow the map). World frame, SI units, radians; deterministic.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from slamcore.angles import wrap_angles
+from slamcore.association import IGNORED, NEW, jcbb, nearest_neighbour, predict_all
+from slamcore.ekf import EkfSlam, Observation, UpdateResult
+
+
+@dataclass(frozen=True)
+class MapPolicy:
+    association: str = "jcbb"  # "nn" or "jcbb"
+    gate_prob: float = 0.999
+    new_landmark_gate_prob: float = 0.9999999
+    promote_after: int = 3
+    delete_after: int = 3
+    provisional_lifetime: int = 10  # scans a provisional landmark has to get promoted
+    max_range: float = 6.0
+    fov: float = np.pi
+
+
+class ManagedMap:
+    """Owns the landmark ids of an :class:`EkfSlam` whose observations carry no ids."""
+
+    def __init__(self, ekf: EkfSlam, policy: MapPolicy):
+        if policy.association not in ("nn", "jcbb"):
+            raise ValueError(f"unknown association policy {policy.association!r}")
+        self.ekf = ekf
+        self.policy = policy
+        self.next_id = 0
+        self.sightings: dict[int, int] = {}
+        self.misses: dict[int, int] = {}
+        self.age: dict[int, int] = {}
+        self.promoted: set[int] = set()
+        self.deleted = 0
+
+    @property
+    def landmark_ids(self) -> list[int]:
+        """Promoted (published) landmark ids in slot order."""
+        return [i for i in self.ekf.landmark_ids if i in self.promoted]
+
+    def update(self, z, r_var: float, b_var: float) -> tuple[UpdateResult, list, int]:
+        """Fuse one scan of (range, bearing) pairs; returns the update result, the landmark id
+        given to each observation (None: ignored or rejected) and the number ignored."""
+        p = self.policy
+        z = np.asarray(z, dtype=float).reshape(-1, 2)
+        pred = predict_all(self.ekf, r_var, b_var)
+        if p.association == "nn":
+            labels = nearest_neighbour(pred, z, p.gate_prob, p.new_landmark_gate_prob)
+        else:
+            labels = jcbb(pred, z, p.gate_prob, p.new_landmark_gate_prob, r_var, b_var)
+        obs, assoc, ignored = [], [], 0
+        for (r, b), label in zip(z.tolist(), labels):
+            if label == IGNORED:
+                assoc.append(None)
+                ignored += 1
+                continue
+            if label == NEW:
+                label = self.next_id
+                self.next_id += 1
+                self.sightings[label] = 0
+                self.misses[label] = 0
+                self.age[label] = 0
+            obs.append(Observation(r, b, label))
+            assoc.append(label)
+        res = self.ekf.update(obs, np.sqrt(r_var), np.sqrt(b_var))
+        rejected = set(res.rejected)
+        assoc = [None if a in rejected else a for a in assoc]
+        self._manage(set(res.accepted) | set(res.new_landmarks))
+        return res, assoc, ignored
+
+    def _manage(self, seen: set[int]) -> None:
+        p = self.policy
+        pose = self.ekf.pose
+        for lid in [i for i in self.ekf.landmark_ids if i not in self.promoted]:
+            self.age[lid] += 1
+            if lid in seen:  # misses are not reset: promote_after hits before delete_after misses
+                self.sightings[lid] += 1
+                if self.sightings[lid] >= p.promote_after:
+                    self.promoted.add(lid)
+                    del self.sightings[lid], self.misses[lid], self.age[lid]
+                    continue
+            else:
+                m, _ = self.ekf.landmark(lid)
+                d = m - pose[:2]
+                bearing = float(wrap_angles(np.arctan2(d[1], d[0]) - pose[2]))
+                if np.hypot(*d) < p.max_range and abs(bearing) <= 0.5 * p.fov:
+                    self.misses[lid] += 1
+            if self.misses[lid] >= p.delete_after or self.age[lid] > p.provisional_lifetime:
+                self.ekf.remove_landmark(lid)
+                del self.sightings[lid], self.misses[lid], self.age[lid]
+                self.deleted += 1

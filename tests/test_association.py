@@ -1,0 +1,100 @@
+"""Unknown data association: JCBB vs nearest neighbour, revisits, clutter, map management."""
+
+import math
+
+import numpy as np
+
+from nodes.evaluate import Evaluation
+from nodes.mcaplog import McapRecorder
+from schemas import Keys
+from slamcore import EkfSlam, FilterConfig, observe
+from slamcore.association import IGNORED, NEW, jcbb, nearest_neighbour, predict_all
+from slamcore.mapping import ManagedMap, MapPolicy
+from tests.helpers import generate_inputs, run_estimator, small_scenario
+
+R_VAR, B_VAR = 0.1**2, 0.02**2
+
+
+def two_landmarks_uncertain_heading():
+    mean = np.array([0.0, 0.0, 0.0, 5.0, 1.0, 5.0, -1.0])
+    cov = np.eye(7) * 1e-4
+    cov[2, 2] = 0.05**2
+    return EkfSlam.from_prior(FilterConfig(), mean, cov, [10, 20])
+
+
+def test_jcbb_rejects_a_jointly_incompatible_pairing_that_individual_gating_accepts():
+    ekf = two_landmarks_uncertain_heading()
+    za, zb = observe(ekf.pose, [5.0, 1.0]), observe(ekf.pose, [5.0, -1.0])
+    # each bearing alone says the heading is off by 0.08 rad, but in opposite directions
+    z = np.array([[za[0], za[1] + 0.08], [zb[0], zb[1] - 0.08]])
+    pred = predict_all(ekf, R_VAR, B_VAR)
+    assert nearest_neighbour(pred, z, 0.999, 0.9999999) == [10, 20]
+    labels = jcbb(pred, z, 0.999, 0.9999999, R_VAR, B_VAR)
+    # only one of the two pairings survives the joint test; the other observation stays unmatched
+    # (ignored: it is too close to a landmark to found a new one)
+    assert labels in ([10, IGNORED], [IGNORED, 20])
+
+
+def test_nn_and_jcbb_agree_on_an_easy_scan():
+    rng = np.random.default_rng(3)
+    lms = rng.uniform(-8, 8, (12, 2))
+    mean = np.concatenate([[0.0, 0.0, 0.3], lms.ravel()])
+    ekf = EkfSlam.from_prior(FilterConfig(), mean, np.eye(mean.size) * 1e-4, range(100, 112))
+    visible = [j for j in range(12) if np.hypot(*lms[j]) < 7]
+    z = np.array([observe(ekf.pose, lms[j]) + rng.normal(0, [0.02, 0.005]) for j in visible])
+    z = np.vstack([z, [[3.0, 2.5]]])  # plus one detection far from every landmark
+    pred = predict_all(ekf, R_VAR, B_VAR)
+    nn = nearest_neighbour(pred, z, 0.999, 0.9999999)
+    jc = jcbb(pred, z, 0.999, 0.9999999, R_VAR, B_VAR)
+    assert nn == jc == [100 + j for j in visible] + [NEW]
+
+
+def simulate(scenario, tmp_path, name):
+    keys = Keys("a")
+    inputs = generate_inputs(scenario, keys)
+    _, outputs = run_estimator(scenario, keys, inputs)
+    rec = McapRecorder(tmp_path / f"{name}.mcap", keys)
+    for k, d in inputs + outputs:
+        rec.write(k, d)
+    rec.finish()
+    return Evaluation(tmp_path / f"{name}.mcap").report(), outputs
+
+
+def test_a_revisited_landmark_is_matched_not_duplicated_after_a_long_loop(tmp_path):
+    scenario = small_scenario(duration=60.0)  # four laps of the 14 s loop
+    scenario.sensor.unknown_ids = True
+    scenario.estimator.association = "jcbb"
+    rep, _ = simulate(scenario, tmp_path, "loop")
+    assert rep["duplicated_landmarks"] == 0 and rep["spurious_landmarks"] == 0
+    assert rep["association_precision"] >= 0.99 and rep["association_recall"] >= 0.99
+    known = small_scenario(duration=60.0)
+    rep_known, _ = simulate(known, tmp_path, "known")
+    assert rep["landmarks_mapped"] == rep_known["landmarks_mapped"]
+    assert rep["ate_rmse_m"] < 1.5 * rep_known["ate_rmse_m"] + 0.02
+
+
+def test_clutter_only_scans_do_not_create_permanent_landmarks():
+    rng = np.random.default_rng(8)
+    ekf = EkfSlam(FilterConfig(v_std=0.02, omega_std=0.01))
+    # the clutter scenario's policy: 4 sightings before 3 predicted misses, within 10 scans
+    mapped = ManagedMap(ekf, MapPolicy("jcbb", promote_after=4, delete_after=3, max_range=6.0, fov=math.pi))
+    for _ in range(300):
+        ekf.predict(0.5, 0.2, 0.1)
+        n = rng.poisson(1.5)
+        z = np.stack([rng.uniform(0.5, 6.0, n), rng.uniform(-math.pi / 2, math.pi / 2, n)], axis=1)
+        mapped.update(z, R_VAR, B_VAR)
+    assert mapped.landmark_ids == []
+    assert mapped.deleted > 100 and len(ekf.landmark_ids) < 10
+
+
+def test_map_management_promotes_real_landmarks_and_removes_state_cleanly():
+    ekf = EkfSlam(FilterConfig())
+    mapped = ManagedMap(ekf, MapPolicy("nn", promote_after=3))
+    z = np.array([observe(ekf.pose, [3.0, 1.0]), observe(ekf.pose, [4.0, -2.0])])
+    for _ in range(3):
+        _, assoc, ignored = mapped.update(z, R_VAR, B_VAR)
+    assert assoc == [0, 1] and ignored == 0 and mapped.landmark_ids == [0, 1]
+    ekf.remove_landmark(0)
+    m, c = ekf.landmark(1)
+    np.testing.assert_allclose(m, [4.0, -2.0], atol=0.05)
+    assert np.linalg.eigvalsh(ekf.cov).min() > 0 and ekf.n == 5
