@@ -30,6 +30,8 @@ def _parser() -> argparse.ArgumentParser:
     la.add_argument("--duration", type=float, help="sim seconds to run (default: the scenario's)")
     la.add_argument("--rate", type=float, default=1.0, help="sim time per real time; 0 = as fast as possible")
     la.add_argument("--out", help="MCAP file to write (default: logs/<UTC timestamp>.mcap)")
+    la.add_argument("--association", choices=["known", "nn", "jcbb"],
+                    help="estimator's data association (default: the scenario's)")
     add_zenoh_arguments(la)
     la.set_defaults(run=_launch)
 

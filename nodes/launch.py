@@ -150,7 +150,8 @@ async def launch(args) -> int:
         scen = ["--scenario", str(path)]
         nodes["recorder"] = Node("recorder", node_argv("recorder", args, endpoint_args, scen + [
             "--out", str(out), "--command-line", command_line, *sum((["--expect-eos", e] for e in EXPECTED_EOS), [])]), env)
-        nodes["estimator"] = Node("estimator", node_argv("estimator", args, endpoint_args, scen), env)
+        assoc = ["--association", args.association] if args.association else []
+        nodes["estimator"] = Node("estimator", node_argv("estimator", args, endpoint_args, scen + assoc), env)
         nodes["sensor"] = Node("sensor", node_argv("sensor", args, endpoint_args, scen), env)
         failure = await _wait_alive(nodes, watcher, ("recorder", "estimator", "sensor"), stop, timeout=60.0)
         if failure is None and not stop.is_set():

@@ -35,11 +35,11 @@ class SensorLogic:
         scan = RangeBearingScan(
             stamp_ns=pose.stamp_ns, seq=self.seq,
             observations=[RangeBearing(range=r, bearing=b, landmark_id=None if s.unknown_ids else lid)
-                          for r, b, lid in raw],
+                          for r, b, lid, _ in raw],
             range_std=s.range_std if s.declare_noise else None,
             bearing_std=s.bearing_std if s.declare_noise else None)
         truth = TruthAssociations(stamp_ns=pose.stamp_ns, seq=self.seq, scan_seq=self.seq,
-                                  landmark_ids=[lid for _, _, lid in raw])
+                                  landmark_ids=[true_id for _, _, _, true_id in raw])
         self.seq += 1
         self.last_stamp = pose.stamp_ns
         return [(self.keys.scan, scan), (self.keys.truth_associations, truth)]

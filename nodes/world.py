@@ -36,7 +36,8 @@ def robot(scenario: Scenario) -> RobotSim:
 
 def sensor_model(scenario: Scenario) -> SensorModel:
     s = scenario.sensor
-    return SensorModel(s.max_range, s.fov, s.range_std, s.bearing_std, s.detection_prob, s.clutter_rate)
+    return SensorModel(s.max_range, s.fov, s.range_std, s.bearing_std, s.detection_prob, s.clutter_rate,
+                       s.outlier_prob)
 
 
 def sensor_rng(scenario: Scenario) -> np.random.Generator:

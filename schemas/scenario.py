@@ -59,7 +59,8 @@ class Sensor(Strict):
     bearing_std: float = 0.02
     detection_prob: float = 1.0
     unknown_ids: bool = False
-    clutter_rate: float = 0.0
+    clutter_rate: float = 0.0  # mean false detections per scan (Poisson, uniform in range and fov)
+    outlier_prob: float = 0.0  # chance a detection is a gross error instead
     declare_noise: bool = True
 
 

@@ -78,15 +78,18 @@ class SensorModel:
     bearing_std: float
     detection_prob: float = 1.0
     clutter_rate: float = 0.0
+    outlier_prob: float = 0.0
     min_range: float = 0.05
 
 
 def simulate_scan(model: SensorModel, pose, landmarks: np.ndarray, ids, rng: np.random.Generator):
-    """Observations of one scan as (range, bearing, true_id) with true_id None for clutter.
+    """Observations of one scan as (range, bearing, sensed_id, true_id): the id the sensor reports
+    (None for clutter) and the truth (None for clutter and gross errors).
 
     Landmarks inside range and field of view are detected with ``detection_prob``; a Poisson
-    number of clutter detections (mean ``clutter_rate``) is uniform in range and field of view.
-    Order: detections by landmark order, then clutter.
+    number of clutter detections (mean ``clutter_rate``) is uniform in range and field of view. With
+    ``outlier_prob`` a detection is a gross error instead (range uniform, bearing noise x10) and
+    counts as a false detection (true id None). Order: detections by landmark order, then clutter.
     """
     out = []
     half = 0.5 * model.fov
@@ -99,10 +102,15 @@ def simulate_scan(model: SensorModel, pose, landmarks: np.ndarray, ids, rng: np.
         rr = r + model.range_std * noise[0]
         if rr < model.min_range:
             continue
-        out.append((float(rr), wrap_angle(float(b + model.bearing_std * noise[1])), int(lid)))
+        true_id = int(lid)
+        if model.outlier_prob > 0 and rng.uniform() < model.outlier_prob:
+            rr = float(rng.uniform(model.min_range, model.max_range))
+            noise[1] *= 10.0
+            true_id = None
+        out.append((float(rr), wrap_angle(float(b + model.bearing_std * noise[1])), int(lid), true_id))
     n_clutter = int(rng.poisson(model.clutter_rate)) if model.clutter_rate > 0 else 0
     for _ in range(n_clutter):
         r = float(rng.uniform(model.min_range, model.max_range))
         b = float(rng.uniform(-half, half))
-        out.append((r, b, None))
+        out.append((r, b, None, None))
     return out
