@@ -56,6 +56,11 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
     sent: dict[int, float] = {}
     try:
         await pubs.wait_matching([keys.odom, keys.scan], timeout=60)
+        # the estimator declares its liveliness once its own publishers have routes to us
+        deadline = time.perf_counter() + 60
+        while not list(session.liveliness().get(keys.alive("estimator"), timeout=1.0)):
+            if time.perf_counter() > deadline:
+                raise RuntimeError("estimator did not come up")
         await asyncio.sleep(0.5)
         t0 = time.perf_counter()
         dt = 1.0 / scenario.rate_hz
@@ -85,7 +90,7 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
             "latency_p50_ms": round(float(np.percentile(lat, 50)), 3),
             "latency_p99_ms": round(float(np.percentile(lat, 99)), 3),
             "input_events_per_s": round(len(inputs) / (elapsed if rate == 0 else total)),
-            "lost": len(sent) - len(lat)}
+            "lost": len(sent) - len(lat), "lost_seqs": sorted(set(sent) - set(received))[:10]}
 
 
 def launch_rate0() -> dict:
