@@ -30,13 +30,17 @@ def _parser() -> argparse.ArgumentParser:
     la.add_argument("--duration", type=float, help="sim seconds to run (default: the scenario's)")
     la.add_argument("--rate", type=float, default=1.0, help="sim time per real time; 0 = as fast as possible")
     la.add_argument("--out", help="MCAP file to write (default: logs/<UTC timestamp>.mcap)")
+    la.add_argument("--view", action="store_true", help="also stream the run live to Rerun (viz extra)")
+    la.add_argument("--rrd", help="with --view: save the live recording here instead of spawning the viewer")
+    la.add_argument("--no-foxglove", action="store_true",
+                    help="do not add the trajectory/map channels in Foxglove's schemas to the log")
     la.add_argument("--association", choices=["known", "nn", "jcbb"],
                     help="estimator's data association (default: the scenario's)")
     add_zenoh_arguments(la)
     la.set_defaults(run=_launch)
 
     nd = sub.add_parser("node", help="run one node process (what launch starts)")
-    nd.add_argument("name", choices=["sim", "sensor", "estimator", "recorder"])
+    nd.add_argument("name", choices=["sim", "sensor", "estimator", "recorder", "viewer"])
     nd.add_argument("--scenario", help="scenario file or name (default: default)")
     nd.add_argument("--rate", type=float, default=1.0, help="sim: sim time per real time (0: flat out)")
     nd.add_argument("--duration", type=float, help="sim: override the scenario duration")
@@ -44,6 +48,8 @@ def _parser() -> argparse.ArgumentParser:
     nd.add_argument("--expect-eos", action="append", default=[], metavar="NODE:STREAM",
                     help="recorder: finish once these end-of-stream markers arrived")
     nd.add_argument("--command-line", default="", help="recorder: command line to store in the metadata")
+    nd.add_argument("--foxglove", action="store_true", help="recorder: add channels in Foxglove's schemas")
+    nd.add_argument("--rrd", help="viewer: save to this .rrd instead of spawning the Rerun viewer")
     nd.add_argument("--association", choices=["known", "nn", "jcbb"], help="estimator: association policy")
     add_zenoh_arguments(nd)
     nd.set_defaults(run=_node)
@@ -99,6 +105,22 @@ def _parser() -> argparse.ArgumentParser:
     tum.add_argument("--out-dir", required=True)
     tum.set_defaults(run=_export_tum)
 
+    vw = sub.add_parser("view", help="a Rerun recording of a log (opens the viewer, or writes .rrd)",
+                        description="Map with true/estimated trajectories, landmarks and 2-sigma ellipses, "
+                                    "the observations of each step as rays, and NIS, NEES, position error "
+                                    "and landmark count over sim time. Needs the viz extra (rerun-sdk).")
+    vw.add_argument("log")
+    vw.add_argument("--rrd", help="write this .rrd instead of opening the viewer")
+    vw.set_defaults(run=_view)
+
+    pl = sub.add_parser("plot", help="a static PNG: map, trajectories, ellipses, error and NEES")
+    pl.add_argument("log")
+    pl.add_argument("--out", required=True, help="PNG file to write")
+    pl.add_argument("--width", type=int, default=1600, help="pixels (default 1600)")
+    pl.add_argument("--height", type=int, default=900, help="pixels (default 900)")
+    pl.add_argument("--dpi", type=int, default=100)
+    pl.set_defaults(run=_plot)
+
     info = sub.add_parser("info", help="channels, counts, time span and metadata of a log")
     info.add_argument("log")
     info.add_argument("--json", action="store_true", help="machine-readable output")
@@ -137,6 +159,12 @@ def _node(args) -> int:
         if args.association:
             cfg.association = args.association
         body = lambda ctx: estimator.run(ctx, cfg, scenario.robot.initial_pose)  # noqa: E731
+    elif args.name == "viewer":
+        try:
+            from nodes import viewer
+        except ImportError:
+            raise UserError("the viewer needs rerun-sdk: pip install 'zslam[viz]'") from None
+        body = lambda ctx: viewer.run(ctx, args.rrd)  # noqa: E731
     else:
         from nodes import recorder
 
@@ -144,7 +172,8 @@ def _node(args) -> int:
             raise UserError("recorder needs --out FILE.mcap")
         meta = common.run_metadata(scenario, text, args.command_line, args.ns)
         attachments = [(path.name, "application/toml", text.encode())]
-        body = lambda ctx: recorder.run(ctx, args.out, meta, attachments, args.expect_eos)  # noqa: E731
+        body = lambda ctx: recorder.run(ctx, args.out, meta, attachments, args.expect_eos,  # noqa: E731
+                                        foxglove=args.foxglove)
     return asyncio.run(run_node(args.name, args, body))
 
 
@@ -216,6 +245,25 @@ def _export_tum(args) -> int:
     from nodes.evaluate import run_export_tum
 
     return run_export_tum(args)
+
+
+def _view(args) -> int:
+    try:
+        from nodes.visual import run_view
+        import rerun  # noqa: F401
+    except ImportError:
+        raise UserError("zslam view needs rerun-sdk: pip install 'zslam[viz]'") from None
+    return run_view(args)
+
+
+def _plot(args) -> int:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise UserError("zslam plot needs matplotlib: pip install 'zslam[viz]'") from None
+    from nodes.visual import run_plot
+
+    return run_plot(args)
 
 
 def _info(args) -> int:

@@ -25,7 +25,7 @@ from nodes.mcaplog import read_log
 from nodes.runtime import DEFAULT_ENDPOINT, UserError, open_session, zenoh_config
 from schemas import Keys, LandmarkLayout, MapEstimate, PoseEstimate, Pose2D, SchemaError, decode
 
-NODE_ORDER = ("sim", "sensor", "estimator", "recorder")  # shutdown order
+NODE_ORDER = ("sim", "sensor", "estimator", "viewer", "recorder")  # shutdown order
 EXPECTED_EOS = ["sim:truth/pose", "sim:odom", "sensor:scan", "estimator:estimate/pose",
                 "estimator:estimate/map", "estimator:estimate/stats"]
 
@@ -149,11 +149,15 @@ async def launch(args) -> int:
     try:
         scen = ["--scenario", str(path)]
         nodes["recorder"] = Node("recorder", node_argv("recorder", args, endpoint_args, scen + [
-            "--out", str(out), "--command-line", command_line, *sum((["--expect-eos", e] for e in EXPECTED_EOS), [])]), env)
+            "--out", str(out), "--command-line", command_line, *([] if args.no_foxglove else ["--foxglove"]),
+            *sum((["--expect-eos", e] for e in EXPECTED_EOS), [])]), env)
         assoc = ["--association", args.association] if args.association else []
         nodes["estimator"] = Node("estimator", node_argv("estimator", args, endpoint_args, scen + assoc), env)
         nodes["sensor"] = Node("sensor", node_argv("sensor", args, endpoint_args, scen), env)
-        failure = await _wait_alive(nodes, watcher, ("recorder", "estimator", "sensor"), stop, timeout=60.0)
+        if args.view:
+            rrd = ["--rrd", args.rrd or str(out.with_suffix(".rrd"))] if (args.rrd or not _display()) else []
+            nodes["viewer"] = Node("viewer", node_argv("viewer", args, endpoint_args, scen + rrd), env)
+        failure = await _wait_alive(nodes, watcher, tuple(n for n in nodes), stop, timeout=60.0)
         if failure is None and not stop.is_set():
             nodes["sim"] = Node("sim", node_argv("sim", args, endpoint_args, scen + [
                 "--rate", str(args.rate), "--duration", str(scenario.duration)]), env)
@@ -176,6 +180,10 @@ async def launch(args) -> int:
     if failure:
         raise UserError(failure)
     return 130 if interrupts else 0
+
+
+def _display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 async def _wait_alive(nodes, watcher, names, stop, timeout) -> str | None:

@@ -28,7 +28,9 @@ class McapRecorder:
     """Writes messages as received, one channel per key, log/publish time = stamp, sequence = seq."""
 
     def __init__(self, path: str | pathlib.Path, keys: Keys, metadata: dict[str, str] | None = None,
-                 attachments: list[tuple[str, str, bytes]] = ()):
+                 attachments: list[tuple[str, str, bytes]] = (), foxglove=None):
+        """``foxglove``: a :class:`nodes.foxglove.FoxgloveChannels` whose derived messages are
+        written beside the originals (channels in Foxglove's well-known schemas)."""
         self.path = pathlib.Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.keys = keys
@@ -40,6 +42,7 @@ class McapRecorder:
         self.counts: dict[str, int] = {}
         self.dropped = 0
         self._pending = 0
+        self.foxglove = foxglove
         for name, media, data in attachments:
             self._writer.add_attachment(create_time=0, log_time=0, name=name, media_type=media, data=data)
         if metadata:
@@ -79,7 +82,25 @@ class McapRecorder:
                                  sequence=seq, data=data)
         self.counts[key] = self.counts.get(key, 0) + 1
         self._pending += 1
+        if self.foxglove is not None:
+            for topic, schema, stamp, payload, schema_data in self.foxglove.on_message(key, data):
+                self.write_with_schema(topic, schema, schema_data, stamp, self.foxglove.seq, payload)
         return seq
+
+    def write_with_schema(self, topic: str, schema_name: str, schema: bytes, stamp_ns: int, seq: int,
+                          data: bytes) -> None:
+        """Record a message on a channel whose JSON Schema is given (e.g. a Foxglove schema)."""
+        ch = self._channels.get(topic)
+        if ch is None:
+            sid = self._schemas.get(schema_name)
+            if sid is None:
+                sid = self._schemas[schema_name] = self._writer.register_schema(
+                    name=schema_name, encoding="jsonschema", data=schema)
+            ch = self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=sid)
+        self._writer.add_message(channel_id=ch, log_time=stamp_ns, publish_time=stamp_ns, sequence=seq, data=data)
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+        self._pending += 1
 
     def flush(self) -> None:
         """Finish the chunk in progress so a crash loses nothing written so far."""

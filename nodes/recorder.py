@@ -5,6 +5,7 @@ markers have arrived."""
 import logging
 import time
 
+from nodes.foxglove import FoxgloveChannels
 from nodes.mcaplog import McapRecorder
 from nodes.runtime import TIMEOUT
 from schemas import EndOfStream, SchemaError, decode
@@ -13,10 +14,11 @@ log = logging.getLogger("zslam.recorder")
 
 
 async def run(ctx, out_path: str, metadata: dict[str, str], attachments, expect_eos: list[str],
-              flush_period: float = 0.5) -> int:
-    """``expect_eos`` holds ``node:stream`` pairs; once all were recorded the file is finished."""
+              flush_period: float = 0.5, foxglove: bool = False) -> int:
+    """``expect_eos`` holds ``node:stream`` pairs; once all were recorded the file is finished.
+    ``foxglove`` adds trajectory and map channels in Foxglove's schemas."""
     keys = ctx.keys
-    rec = McapRecorder(out_path, keys, metadata, attachments)
+    rec = McapRecorder(out_path, keys, metadata, attachments, FoxgloveChannels(keys) if foxglove else None)
     pending = set(expect_eos)
     eos_prefix = keys.ns + "/eos/"
     max_seq: dict[str, int] = {}  # key -> highest seq recorded

@@ -237,3 +237,17 @@ def test_jcbb_with_clutter_replays_byte_identical(ns, tmp_path):
                              text=True, timeout=120)
         assert res.returncode == 0, res.stderr
         assert compare(out, r) is None, extra
+
+
+def test_launch_view_streams_live_to_a_rerun_file(ns, tmp_path):
+    pytest.importorskip("rerun")
+    out, rrd = tmp_path / "run.mcap", tmp_path / "live.rrd"
+    rc, _, err = finish(launch(ns, out, "--rate", "0", "--duration", "10", "--view", "--rrd", str(rrd))[0])
+    assert rc == 0, err
+    from rerun.chunk import RrdReader
+
+    rows = {}
+    for chunk in RrdReader(rrd).store().stream():
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    assert rows["/plots/landmarks"] == counts(out)[f"{ns}/estimate/pose"]
+    assert "/world/estimate/landmark_ellipses" in rows and "/world/truth/trajectory" in rows

@@ -1,0 +1,146 @@
+"""Extra MCAP channels in Foxglove's well-known JSON schemas, so a log opens in Foxglove's 3D
+panel with no conversion: the estimated and true trajectories as ``foxglove.PosesInFrame`` and the
+map (estimated landmarks with 2-sigma ellipses, true landmarks) as ``foxglove.SceneUpdate``.
+Frame ``world``; z = 0; written at each map estimate and at the end.
+"""
+
+import json
+import math
+
+import msgspec
+
+from schemas import Keys, LandmarkLayout, MapEstimate, Pose2D, PoseEstimate, SchemaError, decode
+
+_TIME = {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
+                                          "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
+         "required": ["sec", "nsec"]}
+_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}, "required": list("xyz")}
+_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}, "required": list("xyzw")}
+_POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT},
+         "required": ["position", "orientation"]}
+_COLOR = {"type": "object", "properties": {k: {"type": "number", "minimum": 0, "maximum": 1} for k in "rgba"},
+          "required": list("rgba")}
+
+POSES_IN_FRAME = {
+    "title": "foxglove.PosesInFrame",
+    "description": "An array of timestamped poses for an object or reference frame in 3D space",
+    "type": "object",
+    "properties": {"timestamp": _TIME, "frame_id": {"type": "string"}, "poses": {"type": "array", "items": _POSE}},
+    "required": ["timestamp", "frame_id", "poses"],
+}
+_SPHERE = {"type": "object", "properties": {"pose": _POSE, "size": _VEC3, "color": _COLOR},
+           "required": ["pose", "size", "color"]}
+_LINE = {"type": "object", "properties": {
+    "type": {"type": "integer", "enum": [0, 1, 2], "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
+    "pose": _POSE, "thickness": {"type": "number", "minimum": 0}, "scale_invariant": {"type": "boolean"},
+    "points": {"type": "array", "items": _VEC3}, "color": _COLOR, "colors": {"type": "array", "items": _COLOR},
+    "indices": {"type": "array", "items": {"type": "integer", "minimum": 0}}},
+    "required": ["type", "pose", "thickness", "scale_invariant", "points", "color", "colors", "indices"]}
+SCENE_UPDATE = {
+    "title": "foxglove.SceneUpdate",
+    "description": "An update to the entities displayed in a 3D scene",
+    "type": "object",
+    "properties": {
+        "deletions": {"type": "array", "items": {"type": "object"}},
+        "entities": {"type": "array", "items": {"type": "object", "properties": {
+            "timestamp": _TIME, "frame_id": {"type": "string"}, "id": {"type": "string"},
+            "lifetime": _TIME, "frame_locked": {"type": "boolean"},
+            "metadata": {"type": "array", "items": {"type": "object"}},
+            "arrows": {"type": "array"}, "cubes": {"type": "array"}, "spheres": {"type": "array", "items": _SPHERE},
+            "cylinders": {"type": "array"}, "lines": {"type": "array", "items": _LINE},
+            "triangles": {"type": "array"}, "texts": {"type": "array"}, "models": {"type": "array"}},
+            "required": ["timestamp", "frame_id", "id", "lifetime", "frame_locked", "metadata", "arrows", "cubes",
+                         "spheres", "cylinders", "lines", "triangles", "texts", "models"]}},
+    },
+    "required": ["deletions", "entities"],
+}
+SCHEMAS = {"foxglove.PosesInFrame": POSES_IN_FRAME, "foxglove.SceneUpdate": SCENE_UPDATE}
+
+_IDENTITY = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+
+
+def _time(stamp_ns: int) -> dict:
+    return {"sec": stamp_ns // 1_000_000_000, "nsec": stamp_ns % 1_000_000_000}
+
+
+def _pose(x: float, y: float, theta: float) -> dict:
+    return {"position": {"x": x, "y": y, "z": 0.0},
+            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(theta / 2), "w": math.cos(theta / 2)}}
+
+
+def _color(r, g, b, a=1.0) -> dict:
+    return {"r": r, "g": g, "b": b, "a": a}
+
+
+def _entity(stamp_ns: int, ident: str, spheres=(), lines=()) -> dict:
+    return {"timestamp": _time(stamp_ns), "frame_id": "world", "id": ident,
+            "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": [], "arrows": [], "cubes": [],
+            "spheres": list(spheres), "cylinders": [], "lines": list(lines), "triangles": [], "texts": [],
+            "models": []}
+
+
+class FoxgloveChannels:
+    """Turns the zslam messages a recorder sees into Foxglove messages (topic, schema, stamp, bytes)."""
+
+    def __init__(self, keys: Keys, max_poses: int = 5000):
+        self.keys = keys
+        self.topic_estimate = f"{keys.ns}/foxglove/trajectory_estimate"
+        self.topic_truth = f"{keys.ns}/foxglove/trajectory_truth"
+        self.topic_map = f"{keys.ns}/foxglove/map"
+        self.max_poses = max_poses
+        self.estimate: list[tuple[float, float, float]] = []
+        self.truth: list[tuple[float, float, float]] = []
+        self.true_landmarks: list[tuple[int, float, float]] = []
+        self.seq = 0
+
+    def on_message(self, key: str, data: bytes) -> list[tuple[str, str, int, bytes, bytes]]:
+        """Foxglove messages due after this zslam message: (topic, schema name, stamp, data, schema)."""
+        try:
+            if key == self.keys.estimate_pose:
+                e = decode(PoseEstimate, data)
+                self.estimate.append((e.x, e.y, e.theta))
+            elif key == self.keys.truth_pose:
+                p = decode(Pose2D, data)
+                self.truth.append((p.x, p.y, p.theta))
+            elif key == self.keys.truth_landmarks:
+                self.true_landmarks = [(lm.id, lm.x, lm.y) for lm in decode(LandmarkLayout, data).landmarks]
+            elif key == self.keys.estimate_map:
+                return self._snapshot(decode(MapEstimate, data))
+        except SchemaError:
+            pass
+        return []
+
+    def _poses(self, poses) -> list[dict]:
+        step = max(1, len(poses) // self.max_poses)
+        return [_pose(*p) for p in poses[::step]]
+
+    def _snapshot(self, m: MapEstimate) -> list[tuple[str, str, int, bytes, bytes]]:
+        stamp = m.stamp_ns
+        out = []
+        for topic, poses in ((self.topic_estimate, self.estimate), (self.topic_truth, self.truth)):
+            if poses:
+                msg = {"timestamp": _time(stamp), "frame_id": "world", "poses": self._poses(poses)}
+                out.append((topic, "foxglove.PosesInFrame", stamp, msgspec.json.encode(msg),
+                            schema_bytes("foxglove.PosesInFrame")))
+        from nodes.visual import ellipse
+
+        spheres = [{"pose": _pose(lm.x, lm.y, 0.0), "size": {"x": 0.15, "y": 0.15, "z": 0.15},
+                    "color": _color(0.86, 0.16, 0.16)} for lm in m.landmarks]
+        lines = [{"type": 0, "pose": _IDENTITY, "thickness": 0.02, "scale_invariant": False,
+                  "points": [{"x": float(x), "y": float(y), "z": 0.0} for x, y in
+                             ellipse((lm.x, lm.y), [[lm.covariance[0], lm.covariance[1]],
+                                                    [lm.covariance[1], lm.covariance[2]]]).tolist()],
+                  "color": _color(0.86, 0.16, 0.16), "colors": [], "indices": []} for lm in m.landmarks]
+        entities = [_entity(stamp, "estimated_landmarks", spheres, lines)]
+        if self.true_landmarks:
+            entities.append(_entity(stamp, "true_landmarks", [
+                {"pose": _pose(x, y, 0.0), "size": {"x": 0.1, "y": 0.1, "z": 0.3}, "color": _color(0.3, 0.3, 0.3)}
+                for _, x, y in self.true_landmarks]))
+        out.append((self.topic_map, "foxglove.SceneUpdate", stamp,
+                    msgspec.json.encode({"deletions": [], "entities": entities}), schema_bytes("foxglove.SceneUpdate")))
+        self.seq += 1
+        return out
+
+
+def schema_bytes(name: str) -> bytes:
+    return json.dumps(SCHEMAS[name]).encode()

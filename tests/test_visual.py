@@ -1,0 +1,138 @@
+"""Pictures: the Rerun recording read back, Foxglove channels against Foxglove's own message
+definitions, and the PNG plot."""
+
+import json
+import os
+import pathlib
+import struct
+import subprocess
+import sys
+
+import jsonschema
+import pytest
+
+from nodes.foxglove import FoxgloveChannels
+from nodes.mcaplog import McapRecorder, read_log
+from schemas import Keys
+from tests.helpers import generate_inputs, run_estimator, small_scenario
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+KEYS = Keys("v")
+
+
+@pytest.fixture(scope="module")
+def run_log(tmp_path_factory):
+    """A small simulated run with truth, written with the Foxglove channels."""
+    path = tmp_path_factory.mktemp("viz") / "run.mcap"
+    scenario = small_scenario()
+    inputs = generate_inputs(scenario, KEYS)
+    _, outputs = run_estimator(scenario, KEYS, inputs)
+    rec = McapRecorder(path, KEYS, foxglove=FoxgloveChannels(KEYS))
+    for k, d in sorted(inputs + outputs, key=lambda kd: json.loads(kd[1])["stamp_ns"]):
+        rec.write(k, d)
+    rec.finish()
+    counts = {}
+    for k, d in inputs + outputs:
+        counts[k] = counts.get(k, 0) + 1
+    scans_with_dof = sum(1 for k, d in outputs if k == KEYS.estimate_stats and json.loads(d)["dof"] > 0)
+    return path, counts, scans_with_dof
+
+
+def test_rerun_recording_has_the_entities_and_counts(run_log, tmp_path):
+    rerun_chunk = pytest.importorskip("rerun.chunk")
+    path, counts, scans_with_dof = run_log
+    rrd = tmp_path / "run.rrd"
+    res = subprocess.run([sys.executable, "-m", "nodes", "view", str(path), "--rrd", str(rrd)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    reader = rerun_chunk.RrdReader(rrd)
+    assert [r.recording_id for r in reader.recordings()] == ["run"] and reader.blueprints()
+    rows: dict[str, int] = {}
+    static: set[str] = set()
+    for chunk in reader.store().stream():
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+        if chunk.is_static:
+            static.add(chunk.entity_path)
+    n_est = counts[KEYS.estimate_pose]
+    assert rows["/plots/landmarks"] == n_est and rows["/world/estimate/robot_ellipse"] == n_est
+    assert rows["/plots/nees"] == n_est and rows["/plots/position_error"] == n_est
+    assert rows["/plots/nis"] == scans_with_dof
+    assert rows["/world/estimate/observations"] == counts[KEYS.scan]
+    assert rows["/world/estimate/landmarks"] == rows["/world/estimate/landmark_ellipses"] >= counts[KEYS.estimate_map] - 1
+    assert "/world/truth/landmarks" in static
+    assert rows["/world/estimate/trajectory"] >= 10 and rows["/world/truth/trajectory"] >= 10
+    env = {**os.environ, "XDG_CONFIG_HOME": str(tmp_path), "XDG_DATA_HOME": str(tmp_path), "HOME": str(tmp_path)}
+    rerun_bin = pathlib.Path(sys.executable).parent / "rerun"
+    verify = subprocess.run([str(rerun_bin), "rrd", "verify", str(rrd)], capture_output=True, text=True, env=env,
+                            timeout=120)
+    assert verify.returncode == 0, verify.stderr
+
+
+FIELD_TYPES = {
+    "timestamp": "Timestamp", "lifetime": "Duration", "poses": "Pose", "pose": "Pose", "position": "Vector3",
+    "orientation": "Quaternion", "entities": "SceneEntity", "spheres": "SpherePrimitive", "size": "Vector3",
+    "color": "Color", "lines": "LinePrimitive", "points": "Point3",
+}
+
+
+def build(messages, name: str, value: dict):
+    """A foxglove-sdk message from our JSON: its constructors refuse unknown fields and wrong types."""
+    kwargs = {}
+    for field, v in value.items():
+        kind = FIELD_TYPES.get(field)
+        if field == "type":  # the line type enum, by its protobuf number
+            enum = messages.LinePrimitiveLineType
+            v = {int(e): e for e in (enum.LineStrip, enum.LineLoop, enum.LineList)}[v]
+        elif kind and isinstance(v, list):
+            v = [build(messages, kind, x) for x in v]
+        elif kind and isinstance(v, dict):
+            v = build(messages, kind, v)
+        kwargs[field] = v
+    return getattr(messages, name)(**kwargs)
+
+
+def test_foxglove_channels_follow_foxglove_schemas(run_log):
+    messages = pytest.importorskip("foxglove.messages")
+    path, counts, _ = run_log
+    contents = read_log(path)
+    fox = {t: s for t, s in contents.channels.items() if "/foxglove/" in t}
+    assert fox == {"v/foxglove/trajectory_estimate": "foxglove.PosesInFrame",
+                   "v/foxglove/trajectory_truth": "foxglove.PosesInFrame",
+                   "v/foxglove/map": "foxglove.SceneUpdate"}
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    schemas = {c.topic: json.loads(summary.schemas[c.schema_id].data) for c in summary.channels.values()}
+    seen = 0
+    for topic, stamp, _, data in contents.messages:
+        if topic not in fox:
+            continue
+        msg = json.loads(data)
+        jsonschema.validate(msg, schemas[topic])
+        built = build(messages, fox[topic].split(".")[1], msg)
+        assert len(built.encode()) > 0
+        if fox[topic] == "foxglove.SceneUpdate":
+            assert {e["id"] for e in msg["entities"]} == {"estimated_landmarks", "true_landmarks"}
+        else:
+            assert msg["frame_id"] == "world" and msg["poses"]
+        seen += 1
+    assert seen == 3 * counts[KEYS.estimate_map]
+
+
+def png_size(path):
+    with open(path, "rb") as f:
+        head = f.read(24)
+    assert head[:8] == b"\x89PNG\r\n\x1a\n"
+    return struct.unpack(">II", head[16:24])
+
+
+def test_plot_writes_a_png_of_the_requested_size(run_log, tmp_path):
+    pytest.importorskip("matplotlib")
+    path, _, _ = run_log
+    out = tmp_path / "run.png"
+    res = subprocess.run([sys.executable, "-m", "nodes", "plot", str(path), "--out", str(out), "--width", "1200",
+                          "--height", "700"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert png_size(out) == (1200, 700)
+    assert out.stat().st_size > 30_000  # a drawn figure, not an empty canvas
