@@ -213,7 +213,7 @@ class EstimatorLogic:
             if o.landmark_id is None:
                 self.drops.drop(self.keys.scan, "observation without landmark id (association: known)")
                 continue
-            obs.append(Observation(o.range, o.bearing, o.landmark_id))
+            obs.append(Observation(o.range, o.bearing, o.landmark_id, o.range_std, o.bearing_std))
         res = self.ekf.update(obs, msg.range_std, msg.bearing_std)
         rejected = set(res.rejected)
         return res, [None if a in rejected else a for a in assoc], 0

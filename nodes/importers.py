@@ -189,7 +189,10 @@ def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam
                                                  v_std=cal["v_std"], omega_std=cal["omega_std"])))
     for i, t in enumerate(scan_times):
         res.messages.append((keys.scan, RangeBearingScan(
-            stamp_ns=t, seq=i, observations=[RangeBearing(range=r, bearing=b, landmark_id=s) for r, b, s in scans[t]],
+            stamp_ns=t, seq=i, observations=[
+                RangeBearing(range=r, bearing=b, landmark_id=s,
+                             range_std=math.hypot(cal["range_std_at_0m"], cal["range_std_per_m"] * r))
+                for r, b, s in scans[t]],
             range_std=cal["range_std"], bearing_std=cal["bearing_std"])))
     res.count("odometry messages", len(intervals))
     res.count("scans", len(scan_times))
@@ -262,11 +265,12 @@ def _calibrate(gt_t, gt, intervals, scans, landmarks, window_s: float = 1.0) -> 
     """
     ts = np.array(sorted(scans))
     poses = _interp_pose(ts, gt_t, gt)
-    dr, db = [], []
+    dr, db, true_r = [], [], []
     for t, p in zip(ts, poses):
         for r, b, s in scans[t]:
             lx, ly = landmarks[s]
-            dr.append(r - math.hypot(lx - p[0], ly - p[1]))
+            true_r.append(math.hypot(lx - p[0], ly - p[1]))
+            dr.append(r - true_r[-1])
             db.append(wrap_angle(b - (math.atan2(ly - p[1], lx - p[0]) - p[2])))
     a = np.array([iv[0] for iv in intervals])
     b = np.array([iv[1] for iv in intervals])
@@ -292,8 +296,27 @@ def _calibrate(gt_t, gt, intervals, scans, landmarks, window_s: float = 1.0) -> 
     # residuals heavy-tailed; a Gaussian filter must cover their full variance, so plain std.
     v_std = float(np.std(ds_res)) / (math.sqrt(n) * mean_dt)
     omega_std = float(np.std(dth_res)) / (math.sqrt(n) * mean_dt)
+    r0, r1 = _range_noise_model(np.array(true_r), np.array(dr) - np.median(dr))
     return {"range_bias": float(np.median(dr)), "range_std": _trimmed_std(dr), "bearing_std": _trimmed_std(db),
-            "v_std": v_std, "omega_std": omega_std}
+            "v_std": v_std, "omega_std": omega_std, "range_std_at_0m": r0, "range_std_per_m": r1}
+
+
+def _range_noise_model(true_range: np.ndarray, residual: np.ndarray, bin_m: float = 0.5) -> tuple[float, float]:
+    """Range sigma as sqrt(s0^2 + (k r)^2): the residual spread grows with range on these robots
+    (about 0.05 m at 1 m to 0.2-0.3 m at 6 m), so one constant sigma is overconfident far away and
+    wastes close sightings. Fitted by least squares on the per-bin trimmed variances."""
+    rows = []
+    for lo in np.arange(0.0, float(true_range.max()) + bin_m, bin_m):
+        sel = (true_range >= lo) & (true_range < lo + bin_m)
+        if sel.sum() >= 20:
+            rows.append((float(np.mean(true_range[sel])) ** 2, _trimmed_std(residual[sel]) ** 2, float(sel.sum())))
+    if len(rows) < 2:
+        s = _trimmed_std(residual)
+        return s, 0.0
+    r2, var, w = (np.array(c) for c in zip(*rows))
+    A = np.stack([np.ones_like(r2), r2], axis=1) * np.sqrt(w)[:, None]
+    (a, b), *_ = np.linalg.lstsq(A, var * np.sqrt(w), rcond=None)
+    return float(math.sqrt(max(a, 1e-6))), float(math.sqrt(max(b, 0.0)))
 
 
 def _scenario_toml(name: str, start, cal: dict, gate_prob: float = 0.999) -> str:

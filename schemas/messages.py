@@ -70,11 +70,14 @@ class Odometry(Message):
 
 
 class RangeBearing(Part):
-    """One observation: range [m], bearing [rad] from the heading, landmark id or null if unknown."""
+    """One observation: range [m], bearing [rad] from the heading, landmark id or null if unknown;
+    optional 1-sigma noise of this observation (null: the scan's, or the estimator's)."""
 
     range: PosFloat
     bearing: float
     landmark_id: int | None = None
+    range_std: PosFloat | None = None
+    bearing_std: PosFloat | None = None
 
 
 class RangeBearingScan(Message):

@@ -57,11 +57,18 @@ class FilterConfig:
 
 @dataclass(frozen=True)
 class Observation:
-    """One range-bearing observation of the landmark with the given (any int) id."""
+    """One range-bearing observation of the landmark with the given (any int) id; its own
+    1-sigma noise, if given, overrides the scan's."""
 
     range: float
     bearing: float
     landmark_id: int
+    range_std: float | None = None
+    bearing_std: float | None = None
+
+    def variances(self, r_var: float, b_var: float) -> tuple[float, float]:
+        return (r_var if self.range_std is None else self.range_std ** 2,
+                b_var if self.bearing_std is None else self.bearing_std ** 2)
 
 
 @dataclass
@@ -290,7 +297,7 @@ class EkfSlam:
         cols_arr = np.array(cols)
         Pc = self._columns(slots)  # n x c, columns in the order of cols
         Pcc = Pc[cols_arr]
-        R = np.tile([r_var, b_var], k)
+        R = np.array([v for ob in obs for v in ob.variances(r_var, b_var)])
         S = Hc @ Pcc @ Hc.T
         S[np.diag_indices(2 * k)] += R
 
@@ -334,7 +341,7 @@ class EkfSlam:
         m, gx, gz = inverse_observation(pose, (ob.range, ob.bearing))
         robot = self._columns([])  # n x 3
         P[n : n + 2, :n] = gx @ robot.T
-        mm = gx @ robot[:3] @ gx.T + (gz * np.array([r_var, b_var])) @ gz.T
+        mm = gx @ robot[:3] @ gx.T + (gz * np.array(ob.variances(r_var, b_var))) @ gz.T
         P[n : n + 2, n : n + 2] = 0.5 * (mm + mm.T)
         self._mean[n : n + 2] = m
         self._slot[ob.landmark_id] = n
