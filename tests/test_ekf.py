@@ -251,3 +251,17 @@ def test_monte_carlo_nees_and_nis_within_95_percent_bounds():
     # and the whole horizon's average NEES is inside its bounds as well
     lo_all, hi_all = chi2_bounds(3, runs)
     assert lo_all <= avg_nees.mean() <= hi_all
+
+
+def test_per_observation_noise_overrides_the_scans():
+    rng = np.random.default_rng(21)
+    a = random_filter(rng, 3, FilterConfig(gate_prob=None))
+    b = EkfSlam.from_prior(a.config, a.mean.copy(), a.cov.copy(), a.landmark_ids)
+    c = EkfSlam.from_prior(a.config, a.mean.copy(), a.cov.copy(), a.landmark_ids)
+    z = [observe(a.pose, a.mean[3 + 2 * i:5 + 2 * i]) + [0.05, 0.01] for i in range(2)]
+    a.update([Observation(z[0][0], z[0][1], 100, range_std=0.3), Observation(z[1][0], z[1][1], 107, range_std=0.3)],
+             range_std=0.1)
+    b.update([Observation(z[0][0], z[0][1], 100), Observation(z[1][0], z[1][1], 107)], range_std=0.3)
+    c.update([Observation(z[0][0], z[0][1], 100), Observation(z[1][0], z[1][1], 107)], range_std=0.1)
+    np.testing.assert_allclose(a.cov, b.cov, atol=1e-15)
+    assert not np.allclose(a.cov, c.cov)
