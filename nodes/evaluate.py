@@ -103,7 +103,8 @@ class Evaluation:
         layouts = _decoded(contents, "truth/landmarks", LandmarkLayout)
         self.true_landmarks = {lm.id: (lm.x, lm.y) for lm in layouts[-1].landmarks} if layouts else {}
         maps = _decoded(contents, "estimate/map", MapEstimate)
-        self.map = {lm.id: (lm.x, lm.y) for lm in maps[-1].landmarks} if maps else {}
+        self.final_map = maps[-1].landmarks if maps else []
+        self.map = {lm.id: (lm.x, lm.y) for lm in self.final_map}
         truth_assoc = {a.stamp_ns: a.landmark_ids for a in _decoded(contents, "truth/associations", TruthAssociations)}
         self.scans = [(st.associations, truth_assoc[st.stamp_ns])
                       for st in sorted(_decoded(contents, "estimate/stats", FilterStats), key=lambda m: m.stamp_ns)
@@ -158,6 +159,15 @@ class Evaluation:
         return [f"{ti / 1e9:.9f} {x!r} {y!r} 0.0 0.0 0.0 {math.sin(th / 2)!r} {math.cos(th / 2)!r}"
                 for ti, (x, y, th) in zip(t.tolist(), p.tolist())]
 
+    def nees(self) -> np.ndarray:
+        """Pose NEES of every estimate against the interpolated truth."""
+        err = self.est - self.est_truth
+        err[:, 2] = wrap_angles(err[:, 2])
+        return np.einsum("ni,ni->n", err, np.linalg.solve(self.est_cov, err[:, :, None])[:, :, 0])
+
+    def position_errors(self) -> np.ndarray:
+        return np.hypot(*(self.est[:, :2] - self.est_truth[:, :2]).T)
+
     def report(self) -> dict:
         est_xy, gt_xy = self.est[:, :2], self.est_truth[:, :2]
         R, t = align_se2(est_xy, gt_xy)
@@ -174,9 +184,7 @@ class Evaluation:
             out["dead_reckoning_ate_rmse_m"] = _rmse(dxy - dgt)
             out["dead_reckoning_ate_aligned_rmse_m"] = _rmse(dxy @ Rd.T + td - dgt)
             out["improvement_over_dead_reckoning"] = out["dead_reckoning_ate_aligned_rmse_m"] / out["ate_aligned_rmse_m"]
-        err = self.est - self.est_truth
-        err[:, 2] = wrap_angles(err[:, 2])
-        nees = np.einsum("ni,ni->n", err, np.linalg.solve(self.est_cov, err[:, :, None])[:, :, 0])
+        nees = self.nees()
         out["nees_mean"] = float(nees.mean())
         out["nees_within_95_percent"] = float(np.mean(nees <= chi2.ppf(0.95, 3)))
         out["landmarks_mapped"] = len(self.map)

@@ -1,8 +1,7 @@
-"""Pictures of a run: ``zslam view`` (a Rerun recording) and ``zslam plot`` (a static PNG).
-
-Both read a log once into :class:`RunSeries`: world frame, metres, radians, sim time in seconds.
-Covariance ellipses are 2-sigma outlines of the 2x2 position covariance (correlated, so rotated).
-"""
+"""Pictures of a run: ``zslam view`` (a Rerun recording) and ``zslam plot`` (a static PNG, from
+the same :class:`~nodes.evaluate.Evaluation` as ``zslam eval``). World frame, metres, radians,
+time in seconds. Covariance ellipses are 2-sigma outlines of the 2x2 position covariance
+(correlated, so rotated)."""
 
 import math
 import os
@@ -32,70 +31,6 @@ def ellipse(mean, cov2, sigma: float = 2.0, points: int = 36) -> np.ndarray:
     t = np.linspace(0.0, 2.0 * math.pi, points + 1)
     circle = np.stack([np.cos(t), np.sin(t)], axis=1)
     return np.asarray(mean, dtype=float) + sigma * (circle * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T
-
-
-class RunSeries:
-    """Time series of one log: truth, estimates, maps, scans and filter statistics."""
-
-    def __init__(self, path):
-        contents = read_log(path)
-        self.name = pathlib.Path(path).stem
-        truth, est, maps, scans, stats, layout = [], [], [], [], [], None
-        for topic, _, _, data in contents.messages:
-            suffix = topic.rsplit("/", 2)
-            key = "/".join(suffix[-2:]) if len(suffix) >= 2 else topic
-            try:
-                if key.endswith("truth/pose"):
-                    truth.append(decode(Pose2D, data))
-                elif key.endswith("estimate/pose"):
-                    est.append(decode(PoseEstimate, data))
-                elif key.endswith("estimate/map"):
-                    maps.append(decode(MapEstimate, data))
-                elif topic.endswith("/scan"):
-                    scans.append(decode(RangeBearingScan, data))
-                elif key.endswith("estimate/stats"):
-                    stats.append(decode(FilterStats, data))
-                elif key.endswith("truth/landmarks"):
-                    layout = decode(LandmarkLayout, data)
-            except SchemaError:
-                continue
-        if not est:
-            raise UserError(f"{path} has no estimate/pose messages to show")
-        self.truth = sorted(truth, key=lambda m: m.stamp_ns)
-        self.est = sorted(est, key=lambda m: m.seq)
-        self.maps = sorted(maps, key=lambda m: m.seq)
-        self.scans = {s.stamp_ns: s for s in scans}
-        self.stats = sorted(stats, key=lambda m: m.seq)
-        self.true_landmarks = [(lm.id, lm.x, lm.y) for lm in layout.landmarks] if layout else []
-        self.t0 = min([self.est[0].stamp_ns] + [p.stamp_ns for p in self.truth[:1]])
-        if self.truth:
-            tt = np.array([p.stamp_ns for p in self.truth], dtype=float)
-            tx = np.array([(p.x, p.y, p.theta) for p in self.truth])
-            self._truth_t, self._truth = tt, tx
-
-    def seconds(self, stamp_ns: int) -> float:
-        return (stamp_ns - self.t0) / 1e9
-
-    def truth_at(self, stamp_ns) -> np.ndarray | None:
-        """Truth pose interpolated at a stamp (None without truth or outside its span)."""
-        if not self.truth or not self._truth_t[0] <= stamp_ns <= self._truth_t[-1]:
-            return None
-        th = np.unwrap(self._truth[:, 2])
-        return np.array([np.interp(stamp_ns, self._truth_t, self._truth[:, 0]),
-                         np.interp(stamp_ns, self._truth_t, self._truth[:, 1]),
-                         float(wrap_angles(np.interp(stamp_ns, self._truth_t, th)))])
-
-    def errors(self):
-        """(t_s, position error, NEES) per estimate inside the truth's span."""
-        rows = []
-        for e in self.est:
-            tr = self.truth_at(e.stamp_ns)
-            if tr is None:
-                continue
-            err = np.array([e.x - tr[0], e.y - tr[1], float(wrap_angles(e.theta - tr[2]))])
-            nees = float(err @ np.linalg.solve(np.array(e.covariance).reshape(3, 3), err))
-            rows.append((self.seconds(e.stamp_ns), float(np.hypot(err[0], err[1])), nees))
-        return np.array(rows).reshape(-1, 3)
 
 
 def _decimate(points: np.ndarray, max_points: int = 2000) -> np.ndarray:
@@ -286,48 +221,48 @@ def run_plot(args) -> int:
     import matplotlib.pyplot as plt
     from matplotlib.gridspec import GridSpec
 
-    s = RunSeries(args.log)
+    from nodes.evaluate import Evaluation
+
+    ev = Evaluation(args.log)
+    name = pathlib.Path(args.log).stem
     fig = plt.figure(figsize=(args.width / args.dpi, args.height / args.dpi), dpi=args.dpi)
     gs = GridSpec(2, 2, width_ratios=[3, 2], figure=fig)
     ax = fig.add_subplot(gs[:, 0])
-    if s.truth:
-        ax.plot([p.x for p in s.truth], [p.y for p in s.truth], color="tab:green", lw=1.2, label="truth")
-    ax.plot([e.x for e in s.est], [e.y for e in s.est], color="tab:blue", lw=1.2, label="estimate")
-    if s.true_landmarks:
-        ax.scatter([x for _, x, _ in s.true_landmarks], [y for _, _, y in s.true_landmarks], marker="x",
-                   color="0.3", s=30, label="true landmarks", zorder=3)
-    if s.maps:
-        lms = s.maps[-1].landmarks
+    ax.plot(ev.truth[:, 1], ev.truth[:, 2], color="tab:green", lw=1.2, label="truth")
+    ax.plot(ev.est[:, 0], ev.est[:, 1], color="tab:blue", lw=1.2, label="estimate")
+    if len(ev.dr):
+        ax.plot(ev.dr[:, 1], ev.dr[:, 2], color="0.6", lw=0.8, ls="--", label="dead reckoning")
+    if ev.true_landmarks:
+        xy = np.array(list(ev.true_landmarks.values()))
+        ax.scatter(xy[:, 0], xy[:, 1], marker="x", color="0.3", s=30, label="true landmarks", zorder=3)
+    lms = ev.final_map
+    if lms:
         ax.scatter([lm.x for lm in lms], [lm.y for lm in lms], color="tab:red", s=12, label="estimated landmarks",
                    zorder=4)
         for lm in lms:
             ring = ellipse((lm.x, lm.y), [[lm.covariance[0], lm.covariance[1]], [lm.covariance[1], lm.covariance[2]]])
             ax.plot(ring[:, 0], ring[:, 1], color="tab:red", lw=0.6)
-    last = s.est[-1]
-    ring = ellipse((last.x, last.y), np.array(last.covariance).reshape(3, 3)[:2, :2])
+    ring = ellipse(ev.est[-1, :2], ev.est_cov[-1, :2, :2])
     ax.plot(ring[:, 0], ring[:, 1], color="tab:blue", lw=1.0)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(f"{s.name}: map and trajectories (ellipses 2 sigma)")
+    ax.set_title(f"{name}: map and trajectories (ellipses 2 sigma)")
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
-    err = s.errors()
+    t = (ev.est_t - ev.est_t[0]) / 1e9
     ax_e = fig.add_subplot(gs[0, 1])
     ax_n = fig.add_subplot(gs[1, 1], sharex=ax_e)
-    if len(err):
-        ax_e.plot(err[:, 0], err[:, 1], color="tab:blue", lw=0.8)
-        ax_n.semilogy(err[:, 0], np.maximum(err[:, 2], 1e-6), color="tab:purple", lw=0.6, label="NEES")
-        lo, hi = chi2_bounds(3, 1)
-        ax_n.axhspan(lo, hi, color="tab:green", alpha=0.15, label="95% bounds (3 dof)")
-        ax_n.set_ylim(bottom=1e-2)
-        ax_n.legend(loc="upper right", fontsize=8)
-    else:
-        ax_e.text(0.5, 0.5, "no ground truth in this log", ha="center", transform=ax_e.transAxes)
+    ax_e.plot(t, ev.position_errors(), color="tab:blue", lw=0.8)
+    ax_n.semilogy(t, np.maximum(ev.nees(), 1e-6), color="tab:purple", lw=0.6, label="NEES")
+    lo, hi = chi2_bounds(3, 1)
+    ax_n.axhspan(lo, hi, color="tab:green", alpha=0.15, label="95% bounds (3 dof)")
+    ax_n.set_ylim(bottom=1e-2)
+    ax_n.legend(loc="upper right", fontsize=8)
     ax_e.set_ylabel("position error [m]")
     ax_e.grid(alpha=0.3)
     ax_n.set_ylabel("pose NEES")
-    ax_n.set_xlabel("sim time [s]")
+    ax_n.set_xlabel("time [s]")
     ax_n.grid(alpha=0.3)
     fig.tight_layout()
     out = pathlib.Path(args.out)
