@@ -9,6 +9,7 @@ import pathlib
 
 import numpy as np
 
+from nodes.common import Progress
 from nodes.mcaplog import read_log
 from nodes.runtime import UserError
 from schemas import (
@@ -55,10 +56,14 @@ class RerunLogger:
     on the ``sim_time`` timeline: trajectories, landmarks with 2-sigma ellipses, the robot and
     its ellipse, the observations of each scan as rays, and NIS, NEES, error, landmark count."""
 
-    def __init__(self, rec, ns: str, path_period_s: float = 1.0):
+    def __init__(self, rec, ns: str, path_period_s: float = 1.0, pose_rate_hz: float = 10.0):
+        """The robot, its ellipse and the plots are logged at most ``pose_rate_hz`` (sim time),
+        so a 67 Hz odometry log stays light; every scan's rays and every map are logged."""
         import rerun as rr
 
         self.rr, self.rec, self.ns = rr, rec, ns
+        self._pose_period_ns = int(1e9 / pose_rate_hz)
+        self._next_pose_ns: int | None = None
         self.t0: int | None = None
         self.est_xy: list[tuple[float, float]] = []
         self.truth_xy: list[tuple[float, float]] = []
@@ -120,12 +125,7 @@ class RerunLogger:
         rr = self.rr
         e = decode(PoseEstimate, data)
         self._time(e.stamp_ns)
-        cov = np.array(e.covariance).reshape(3, 3)
         self.est_xy.append((e.x, e.y))
-        self._log("world/estimate/robot", rr.Points2D([(e.x, e.y)], colors=[30, 110, 250], radii=0.12))
-        self._log("world/estimate/robot_ellipse", rr.LineStrips2D([ellipse((e.x, e.y), cov[:2, :2])],
-                                                                  colors=[30, 110, 250]))
-        self._log("plots/landmarks", rr.Scalars(e.landmark_count))
         scan = self.scans.pop(e.input_seq.scan, None)
         if scan is not None and scan.stamp_ns == e.stamp_ns:
             rays = [[(e.x, e.y), (e.x + o.range * math.cos(e.theta + o.bearing),
@@ -133,16 +133,24 @@ class RerunLogger:
             self._log("world/estimate/observations", rr.LineStrips2D(rays, colors=[250, 160, 30], radii=0.01))
         for seq in [s for s in self.scans if s < e.input_seq.scan]:
             del self.scans[seq]
+        t = (e.stamp_ns - self.t0) / 1e9
+        if t >= self._next_path:
+            self._next_path = t + self.path_period_s
+            self.paths()
+        if self._next_pose_ns is not None and e.stamp_ns < self._next_pose_ns:
+            return
+        self._next_pose_ns = e.stamp_ns + self._pose_period_ns
+        cov = np.array(e.covariance).reshape(3, 3)
+        self._log("world/estimate/robot", rr.Points2D([(e.x, e.y)], colors=[30, 110, 250], radii=0.12))
+        self._log("world/estimate/robot_ellipse", rr.LineStrips2D([ellipse((e.x, e.y), cov[:2, :2])],
+                                                                  colors=[30, 110, 250]))
+        self._log("plots/landmarks", rr.Scalars(e.landmark_count))
         tr = self.truth.get(e.stamp_ns, self.last_truth)
         if tr is not None:
             err = np.array([e.x - tr[0], e.y - tr[1], float(wrap_angles(e.theta - tr[2]))])
             self._log("plots/position_error", rr.Scalars(float(np.hypot(err[0], err[1]))))
             self._log("plots/nees", rr.Scalars(float(err @ np.linalg.solve(cov, err))))
             self._log("world/truth/robot", rr.Points2D([tr[:2]], colors=[40, 180, 60], radii=0.12))
-        t = (e.stamp_ns - self.t0) / 1e9
-        if t >= self._next_path:
-            self._next_path = t + self.path_period_s
-            self.paths()
 
     def paths(self) -> None:
         """The trajectories so far (logged once per path period and at the end)."""
@@ -193,8 +201,12 @@ def write_rerun(path, rrd: pathlib.Path | None) -> dict[str, int]:
         raise UserError(f"{path} has no estimate/pose channel to show")
     rec = open_recording(pathlib.Path(path).stem, rrd)
     logger = RerunLogger(rec, ns)
-    for topic, _, _, data in sorted(contents.messages, key=lambda m: (m[1], m[2])):
+    progress = Progress("view", len(contents.messages), " messages")
+    for i, (topic, _, _, data) in enumerate(sorted(contents.messages, key=lambda m: (m[1], m[2]))):
         logger.on_message(topic, data)
+        if i % 2000 == 0:
+            progress.update(i)
+    progress.close()
     logger.paths()
     rec.flush()
     if rrd is not None:

@@ -249,5 +249,6 @@ def test_launch_view_streams_live_to_a_rerun_file(ns, tmp_path):
     rows = {}
     for chunk in RrdReader(rrd).store().stream():
         rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
-    assert rows["/plots/landmarks"] == counts(out)[f"{ns}/estimate/pose"]
+    stamps = {json.loads(d)["stamp_ns"] for k, _, _, d in read_log(out).messages if k == f"{ns}/estimate/pose"}
+    assert rows["/plots/landmarks"] == len(stamps)
     assert "/world/estimate/landmark_ellipses" in rows and "/world/truth/trajectory" in rows

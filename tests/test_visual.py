@@ -53,9 +53,10 @@ def test_rerun_recording_has_the_entities_and_counts(run_log, tmp_path):
         rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
         if chunk.is_static:
             static.add(chunk.entity_path)
-    n_est = counts[KEYS.estimate_pose]
-    assert rows["/plots/landmarks"] == n_est and rows["/world/estimate/robot_ellipse"] == n_est
-    assert rows["/plots/nees"] == n_est and rows["/plots/position_error"] == n_est
+    # the robot and the plots once per estimate stamp (10 Hz here, the logger's cap)
+    n_stamps = len({json.loads(d)["stamp_ns"] for d in stamps_of(path, KEYS.estimate_pose)})
+    assert rows["/plots/landmarks"] == n_stamps and rows["/world/estimate/robot_ellipse"] == n_stamps
+    assert rows["/plots/nees"] == n_stamps and rows["/plots/position_error"] == n_stamps
     assert rows["/plots/nis"] == scans_with_dof
     assert rows["/world/estimate/observations"] == counts[KEYS.scan]
     assert rows["/world/estimate/landmarks"] == rows["/world/estimate/landmark_ellipses"] >= counts[KEYS.estimate_map] - 1
@@ -66,6 +67,10 @@ def test_rerun_recording_has_the_entities_and_counts(run_log, tmp_path):
     verify = subprocess.run([str(rerun_bin), "rrd", "verify", str(rrd)], capture_output=True, text=True, env=env,
                             timeout=120)
     assert verify.returncode == 0, verify.stderr
+
+
+def stamps_of(path, key):
+    return [d for k, _, _, d in read_log(path).messages if k == key]
 
 
 FIELD_TYPES = {
