@@ -224,7 +224,7 @@ def _import(args) -> int:
             res = importers.import_mrclam(args.path, args.robot, tick, keys)
         else:
             res = importers.import_victoria_park(args.path, args.step, tick, keys, args.odometry_noise_scale)
-    except importers.ImportError_ as exc:
+    except importers.DatasetError as exc:
         raise UserError(str(exc)) from None
     finally:
         progress.close()

@@ -9,6 +9,7 @@ import math
 
 import msgspec
 
+from nodes.visual import ellipse
 from schemas import Keys, LandmarkLayout, MapEstimate, Pose2D, PoseEstimate, SchemaError, decode
 
 _TIME = {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
@@ -122,8 +123,6 @@ class FoxgloveChannels:
                 msg = {"timestamp": _time(stamp), "frame_id": "world", "poses": self._poses(poses)}
                 out.append((topic, "foxglove.PosesInFrame", stamp, msgspec.json.encode(msg),
                             schema_bytes("foxglove.PosesInFrame")))
-        from nodes.visual import ellipse
-
         spheres = [{"pose": _pose(lm.x, lm.y, 0.0), "size": {"x": 0.15, "y": 0.15, "z": 0.15},
                     "color": _color(0.86, 0.16, 0.16)} for lm in m.landmarks]
         lines = [{"type": 0, "pose": _IDENTITY, "thickness": 0.02, "scale_invariant": False,

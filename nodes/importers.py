@@ -34,7 +34,7 @@ from slamcore.angles import wrap_angle, wrap_angles
 from slamcore.models import motion
 
 
-class ImportError_(ValueError):
+class DatasetError(ValueError):
     """Malformed dataset input: names the file, the line and the reason."""
 
 
@@ -53,7 +53,7 @@ def _rows(path: pathlib.Path, ncols: int, progress=None):
     try:
         f = open(path)
     except OSError as exc:
-        raise ImportError_(f"cannot read {path}: {exc.strerror}") from None
+        raise DatasetError(f"cannot read {path}: {exc.strerror}") from None
     with f:
         for lineno, line in enumerate(f, 1):
             s = line.strip()
@@ -61,13 +61,13 @@ def _rows(path: pathlib.Path, ncols: int, progress=None):
                 continue
             parts = s.split()
             if len(parts) != ncols:
-                raise ImportError_(f"{path.name}:{lineno}: expected {ncols} columns, got {len(parts)}")
+                raise DatasetError(f"{path.name}:{lineno}: expected {ncols} columns, got {len(parts)}")
             for p in parts:
                 try:
                     if not math.isfinite(float(p)):
                         raise ValueError
                 except ValueError:
-                    raise ImportError_(f"{path.name}:{lineno}: not a finite number: {p!r}") from None
+                    raise DatasetError(f"{path.name}:{lineno}: not a finite number: {p!r}") from None
             if progress and lineno % 20000 == 0:
                 progress(lineno)
             yield lineno, parts
@@ -77,7 +77,7 @@ def _ns(text: str, path, lineno) -> int:
     try:
         return int(Decimal(text) * 1_000_000_000)
     except InvalidOperation:
-        raise ImportError_(f"{path.name}:{lineno}: bad time {text!r}") from None
+        raise DatasetError(f"{path.name}:{lineno}: bad time {text!r}") from None
 
 
 def _interp_pose(t_ns: np.ndarray, gt_t: np.ndarray, gt: np.ndarray) -> np.ndarray:
@@ -100,7 +100,7 @@ def _trimmed_std(x, k: float = 5.0) -> float:
 def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam")) -> ImportResult:
     d = pathlib.Path(directory)
     if not d.is_dir():
-        raise ImportError_(f"not a directory: {d}")
+        raise DatasetError(f"not a directory: {d}")
     res = ImportResult()
     barcode_to_subject = {int(float(b)): int(float(s)) for _, (s, b) in _rows(d / "Barcodes.dat", 2)}
     landmarks = {}
@@ -158,7 +158,7 @@ def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam
         od_t.append(ns)
         od_u.append((float(v), float(w)))
     if len(od_t) < 2:
-        raise ImportError_(f"{od_path.name}: fewer than two odometry rows")
+        raise DatasetError(f"{od_path.name}: fewer than two odometry rows")
     lag_ns = _command_lag(gt_t, gt, od_t, od_u)
     od_t = [t + lag_ns for t in od_t]  # a command moves the robot lag_ns after it was logged
     bounds = sorted(set(od_t) | {t for t in scan_times if od_t[0] < t < od_t[-1]})
@@ -346,7 +346,7 @@ def import_victoria_park(path, step_s: float = 0.1, progress=None, keys: Keys = 
     try:
         f = open(path)
     except OSError as exc:
-        raise ImportError_(f"cannot read {path}: {exc.strerror}") from None
+        raise DatasetError(f"cannot read {path}: {exc.strerror}") from None
     step_ns = int(round(step_s * 1e9))
     odom_seq = scan_seq = at_pose = 0  # at_pose: sightings so far from the current pose
     last_pose = 0
@@ -397,7 +397,7 @@ def import_victoria_park(path, step_s: float = 0.1, progress=None, keys: Keys = 
                 else:
                     raise ValueError(f"unknown record {kind!r}")
             except ValueError as exc:
-                raise ImportError_(f"{path.name}:{lineno}: {exc}") from None
+                raise DatasetError(f"{path.name}:{lineno}: {exc}") from None
             if progress and lineno % 2000 == 0:
                 progress(lineno)
     res.count("odometry messages", odom_seq)

@@ -159,7 +159,6 @@ def jcbb(pred: Predictions, z: np.ndarray, gate_prob: float, new_gate_prob: floa
     joint = _Joint(pred, z, involved, r_var, b_var)
     best = {"pairs": 0, "nis": math.inf, "hyp": [None] * k}
     nodes = 0
-    # observations with candidates come first is not needed: order kept for determinism
     remaining_possible = [sum(1 for c in cands[i:] if c) for i in range(k + 1)]
 
     def rec(i: int, hyp: list, pairs: list, used: set) -> None:

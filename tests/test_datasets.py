@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from nodes.evaluate import Evaluation, align_se2
-from nodes.importers import ImportError_, import_mrclam, import_victoria_park, write_import
+from nodes.importers import DatasetError, import_mrclam, import_victoria_park, write_import
 from nodes.mcaplog import read_log
 from nodes.replay import ReplayInputs, replay_in_process
 from schemas import Keys, LandmarkLayout, Odometry, Pose2D, RangeBearingScan
@@ -68,11 +68,11 @@ def test_mrclam_misreads_and_malformed_lines(tmp_path):
     lines = open(d / "Robot1_Odometry.dat").read().splitlines()
     lines[10] = "1248444187.3 0.086 oops"
     (d / "Robot1_Odometry.dat").write_text("\n".join(lines) + "\n")
-    with pytest.raises(ImportError_, match=r"Robot1_Odometry.dat:11: not a finite number: 'oops'"):
+    with pytest.raises(DatasetError, match=r"Robot1_Odometry.dat:11: not a finite number: 'oops'"):
         import_mrclam(d, 1)
     lines[10] = "1248444187.3 0.086"
     (d / "Robot1_Odometry.dat").write_text("\n".join(lines) + "\n")
-    with pytest.raises(ImportError_, match=r"Robot1_Odometry.dat:11: expected 3 columns, got 2"):
+    with pytest.raises(DatasetError, match=r"Robot1_Odometry.dat:11: expected 3 columns, got 2"):
         import_mrclam(d, 1)
 
 
@@ -93,7 +93,7 @@ def test_victoria_park_import_and_bad_lines(tmp_path):
     text = open(DATA / "victoria_park_slice.txt").read().splitlines()
     text[7] = "ODOMETRY 6 7 0.1 0.0"
     bad.write_text("\n".join(text) + "\n")
-    with pytest.raises(ImportError_, match=r"vp.txt:8: ODOMETRY needs 11 fields, got 4"):
+    with pytest.raises(DatasetError, match=r"vp.txt:8: ODOMETRY needs 11 fields, got 4"):
         import_victoria_park(bad)
 
 
