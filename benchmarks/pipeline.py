@@ -38,7 +38,7 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
     # a robot's order: the odometry up to a stamp, then the scan taken at that stamp
     inputs.sort(key=lambda kd: (json.loads(kd[1])["stamp_ns"], kd[0] == keys.scan))
     endpoint = free_tcp_endpoint()
-    session = await asyncio.to_thread(open_session, zenoh_config("router", (), [endpoint]))
+    session = await asyncio.to_thread(open_session, zenoh_config("router", (), [endpoint], low_latency=True))
     loop = asyncio.get_running_loop()
     Inbox(loop)
     received: dict[int, float] = {}

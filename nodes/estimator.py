@@ -7,12 +7,13 @@ the tests all drive this same class, so their outputs are the same bytes.
 
 import asyncio
 import logging
+import threading
 import time
 
 import numpy as np
 
 from nodes.reorder import ReorderBuffer
-from nodes.runtime import TIMEOUT, DropCounter, decode_or_drop
+from nodes.runtime import DropCounter, decode_or_drop
 from schemas import (
     EndOfStream,
     FilterStats,
@@ -52,7 +53,7 @@ class EstimatorLogic:
     """Inputs in, encoded estimates out; deterministic in the ordered input events."""
 
     def __init__(self, cfg: EstimatorConfig, keys: Keys, initial_pose=(0.0, 0.0, 0.0),
-                 logger: logging.Logger = log, sink=None):
+                 logger: logging.Logger = log, sink=None, prepare_ahead: bool = True):
         """``sink(key, data)``, if given, receives each output the moment it is encoded (the live
         node publishes from it, so a pose goes out before the stats and map of the same input
         are even built); the methods still return every output in order."""
@@ -78,6 +79,9 @@ class EstimatorLogic:
         self._stream_of = {keys.odom: "odom", keys.scan: "scan"}
         self._max_seq = {s: -1 for s in INPUT_STREAMS}  # highest seq decoded per stream
         self._eos_pending: dict[str, tuple[int, float]] = {}  # stream -> (last_seq, since)
+        self.prepare_ahead = prepare_ahead
+        self._prepared = None  # (event, processed count, PreparedPredict, encoded pose)
+        self.prepared_used = self.prepared_discarded = 0
 
     # -- inputs -------------------------------------------------------------------------------
     def on_input(self, key: str, data: bytes, now: float = 0.0) -> list[tuple[str, bytes]]:
@@ -106,7 +110,22 @@ class EstimatorLogic:
         pending = self._eos_pending.get(stream)
         if pending is not None and self._max_seq[stream] >= pending[0]:
             out += self.end_stream(stream, now)
+        self._prepare_head()
         return out
+
+    def _prepare_head(self) -> None:
+        """Compute ahead the odometry step that waits at the head of the buffer (usually for the
+        scan of the same stamp), so that the scan's estimate goes out sooner once it arrives.
+        Used only if nothing was processed in between, so the outputs are the same bytes."""
+        head = self.buffer.peek()
+        if not self.prepare_ahead or head is None or head.stream != "odom":
+            return
+        if self._prepared is not None and self._prepared[0] is head:
+            return
+        msg = head.item
+        step = self.ekf.prepare_predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
+        pose = self._pose_message(msg.stamp_ns, step.pose, step.pose_cov, msg.seq)
+        self._prepared = (head, self.processed, step, encode(pose))
 
     def on_eos(self, key: str, data: bytes, now: float = 0.0) -> list[tuple[str, bytes]]:
         """Handle an EndOfStream of a source; the estimator finishes once every input ended."""
@@ -162,10 +181,12 @@ class EstimatorLogic:
         return out
 
     # -- processing ---------------------------------------------------------------------------
-    def _emit(self, key: str, msg) -> tuple[str, bytes]:
+    def _emit(self, key: str, msg, data: bytes | None = None) -> tuple[str, bytes]:
+        """Publish ``msg`` (``data``: its encoding, if already made)."""
         self._seq[key] = self._seq.get(key, 0) + 1
         self._last[key] = (msg.seq, msg.stamp_ns)
-        data = encode(msg)
+        if data is None:
+            data = encode(msg)
         if self.sink is not None:
             self.sink(key, data)
         return key, data
@@ -175,13 +196,24 @@ class EstimatorLogic:
 
     def _process(self, ev) -> list[tuple[str, bytes]]:
         msg = ev.item
+        prepared, self._prepared = self._prepared, None
+        if prepared is not None and (prepared[0] is not ev or prepared[1] != self.processed):
+            prepared = None
+            self.prepared_discarded += 1
         self.stamp_ns = max(self.stamp_ns, msg.stamp_ns)
         self.processed += 1
         out = []
         if ev.stream == "odom":
-            self.ekf.predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
             self.input_seq["odom"] = msg.seq
-            out.append(self._emit(self.keys.estimate_pose, self._pose_message(msg.stamp_ns)))
+            if prepared is not None:
+                self.prepared_used += 1
+                _, _, step, data = prepared
+                self.ekf.apply_predict(step)
+                pose = self._pose_message(msg.stamp_ns, step.pose, step.pose_cov)
+            else:
+                self.ekf.predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
+                pose, data = self._pose_message(msg.stamp_ns), None
+            out.append(self._emit(self.keys.estimate_pose, pose, data))
         else:
             res, assoc, ignored = self._update(msg)
             self.input_seq["scan"] = msg.seq
@@ -221,13 +253,15 @@ class EstimatorLogic:
     def _published_ids(self) -> list[int]:
         return self.ekf.landmark_ids if self.managed is None else self.managed.landmark_ids
 
-    def _pose_message(self, stamp_ns: int) -> PoseEstimate:
-        x, y, th = (float(v) for v in self.ekf.pose)
+    def _pose_message(self, stamp_ns: int, pose=None, pose_cov=None, odom_seq: int | None = None) -> PoseEstimate:
+        """The estimate now, or with the given pose, covariance and odometry seq."""
+        x, y, th = (float(v) for v in (self.ekf.pose if pose is None else pose))
+        cov = self.ekf.pose_cov if pose_cov is None else pose_cov
         return PoseEstimate(
             stamp_ns=stamp_ns, seq=self._next_seq(self.keys.estimate_pose), x=x, y=y, theta=th,
-            covariance=self.ekf.pose_cov.ravel().tolist(),
-            landmark_count=len(self._published_ids()),
-            input_seq=InputSeq(odom=self.input_seq["odom"], scan=self.input_seq["scan"]))
+            covariance=cov.ravel().tolist(), landmark_count=len(self._published_ids()),
+            input_seq=InputSeq(odom=self.input_seq["odom"] if odom_seq is None else odom_seq,
+                               scan=self.input_seq["scan"]))
 
     def _map_message(self) -> MapEstimate:
         pts = self.ekf.mean[3:].reshape(-1, 2).tolist()
@@ -247,90 +281,111 @@ class EstimatorLogic:
 
 
 async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_period: float = 1.0) -> int:
-    """The estimator node: inputs from Zenoh into :class:`EstimatorLogic`, estimates back out."""
+    """The estimator node: inputs from Zenoh into :class:`EstimatorLogic`, estimates back out.
+
+    Inputs are handled on Zenoh's callback thread, under a lock, and the estimate is published
+    from there: a hop through the event loop would add about half a millisecond to every scan's
+    latency. The event loop owns the rest (stall polling, diagnostics, ``estimate/state``
+    queries, stopping), taking the same lock. The node's outputs only ever flow away from it, so
+    a put blocked by back-pressure in the callback only slows the inputs; it cannot deadlock.
+    """
     import zenoh
 
     keys = ctx.keys
     eos_key = keys.eos("estimator")
     step_us: list[float] = []
     final_diag_sent = False
+    lock = threading.Lock()
+    loop = asyncio.get_running_loop()
+    done = asyncio.Event()
+    failure: list[BaseException] = []
 
     def publish(key: str, data: bytes) -> None:
         nonlocal final_diag_sent
         if key == eos_key and not final_diag_sent:  # diagnostics go out before the end markers
-            ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, 0, step_us))
+            ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, step_us))
             final_diag_sent = True
-        ctx.pubs.put_bytes(key, data)
+        (pose_pubs if key == keys.estimate_pose else ctx.pubs).put_bytes(key, data)
 
     logic = EstimatorLogic(cfg, keys, initial_pose, sink=publish)
-    loop = asyncio.get_running_loop()
-    queries: asyncio.Queue = asyncio.Queue()
 
-    def on_query(query):
+    def wake(event_setter) -> None:
         try:
-            loop.call_soon_threadsafe(queries.put_nowait, query)
-        except RuntimeError:
+            loop.call_soon_threadsafe(event_setter)
+        except RuntimeError:  # loop closed during shutdown
             pass
 
-    async def answer_queries():
-        while True:
-            query = await queries.get()
+    def on_sample(sample) -> None:
+        key, data = str(sample.key_expr), sample.payload.to_bytes()
+        with lock:
+            if logic.finished or failure:
+                return
+            t0 = time.perf_counter()
             try:
-                query.reply(keys.estimate_state, encode(logic.snapshot()),
-                            encoding=zenoh.Encoding.APPLICATION_JSON.with_schema("StateSnapshot"))
-            finally:
-                query.drop()
+                if "/eos/" in key:
+                    logic.on_eos(key, data, time.monotonic())
+                else:
+                    logic.on_input(key, data, time.monotonic())
+            except Exception as exc:  # a bug, not bad input: stop the node with it
+                failure.append(exc)
+            step_us.append((time.perf_counter() - t0) * 1e6)
+            if logic.finished or failure:
+                wake(done.set)
 
-    ctx.subscribe(keys.odom)
-    ctx.subscribe(keys.scan)
-    ctx.subscribe(keys.ns + "/eos/*")
-    queryable = ctx.session.declare_queryable(keys.estimate_state, on_query)
-    for key, schema in ((keys.estimate_pose, "PoseEstimate"), (keys.estimate_map, "MapEstimate"),
-                        (keys.estimate_stats, "FilterStats"), (keys.eos("estimator"), "EndOfStream")):
+    def on_query(query) -> None:
+        try:
+            with lock:
+                data = encode(logic.snapshot())
+            query.reply(keys.estimate_state, data, encoding=zenoh.Encoding.APPLICATION_JSON.with_schema("StateSnapshot"))
+        finally:
+            query.drop()
+
+    # the pose, small and what latency-sensitive subscribers wait for, may take a low-latency link
+    pose_pubs = await asyncio.to_thread(ctx.small_message_publishers)
+    pose_pubs.get(keys.estimate_pose, "PoseEstimate")
+    for key, schema in ((keys.estimate_map, "MapEstimate"), (keys.estimate_stats, "FilterStats"),
+                        (eos_key, "EndOfStream")):
         ctx.pubs.get(key, schema)
-    await ctx.pubs.wait_matching([keys.estimate_pose], timeout=5.0, required=False)
+    subs = [ctx.session.declare_subscriber(k, on_sample) for k in (keys.odom, keys.scan, keys.ns + "/eos/*")]
+    queryable = ctx.session.declare_queryable(keys.estimate_state, on_query)
+    await pose_pubs.wait_matching([keys.estimate_pose], timeout=5.0, required=False)
     ctx.ready()
-    answering = asyncio.ensure_future(answer_queries())
+    waits = [asyncio.ensure_future(ctx.stop.wait()), asyncio.ensure_future(done.wait())]
     next_diag = time.monotonic() + diag_period
     try:
-        while not logic.finished:
-            item = await ctx.inbox.next(timeout=0.2)
-            if item is None:
-                break
-            now = time.monotonic()
-            if item is not TIMEOUT:
-                key, data = item
-                t0 = time.perf_counter()
-                if "/eos/" in key:
-                    logic.on_eos(key, data, now)
-                else:
-                    logic.on_input(key, data, now)
-                step_us.append((time.perf_counter() - t0) * 1e6)
-            logic.poll(now)
-            if now >= next_diag:
-                next_diag = now + diag_period
-                ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, ctx.inbox.queue.qsize(), step_us))
-                step_us.clear()
-        if not logic.finished:
-            # stopped: consume what already arrived, then finish in order
-            for key, data in ctx.inbox.drain():
-                logic.on_eos(key, data) if "/eos/" in key else logic.on_input(key, data)
-            logic.finish()
+        while not done.is_set() and not ctx.stop.is_set():
+            await asyncio.wait(waits, timeout=0.2, return_when=asyncio.FIRST_COMPLETED)
+            with lock:
+                if logic.finished or failure:
+                    break
+                now = time.monotonic()
+                logic.poll(now)
+                if now >= next_diag:
+                    next_diag = now + diag_period
+                    ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, step_us))
+                    step_us.clear()
+        # no more inputs (undeclaring waits for a callback in progress, so not on the loop)
+        for sub in subs:
+            await asyncio.to_thread(sub.undeclare)
+        if failure:
+            raise failure[0]
+        with lock:
+            logic.finish()  # stopped early: release what arrived, then the end markers
         if logic.drops.total:
             log.info("dropped inputs: %s", dict(logic.drops.counts))
         return 0
     finally:
-        answering.cancel()
+        for w in waits:
+            w.cancel()
         queryable.undeclare()
 
 
-def _diag(logic: EstimatorLogic, queue_depth: int, step_us: list[float]) -> bytes:
+def _diag(logic: EstimatorLogic, step_us: list[float]) -> bytes:
     """Non-deterministic figures for ``diag/estimator`` (never compared)."""
     import msgspec
 
     return msgspec.json.encode({
         "wall_time": time.time(),
-        "queue_depth": queue_depth,
         "processed": logic.processed,
         "buffered": len(logic.buffer),
         "step_us_p50": float(np.median(step_us)) if step_us else None,
@@ -338,4 +393,6 @@ def _diag(logic: EstimatorLogic, queue_depth: int, step_us: list[float]) -> byte
         "drops": logic.drops.counts,
         "stalled": logic.buffer.stalled_streams(),
         "late": logic.late,
+        "prepared_steps_used": logic.prepared_used,
+        "prepared_steps_discarded": logic.prepared_discarded,
     })

@@ -124,7 +124,7 @@ async def launch(args) -> int:
     else:
         listen = args.listen or [DEFAULT_ENDPOINT]
         endpoint_args = sum((["--connect", e] for e in listen), [])
-        conf = zenoh_config("router", (), listen, args.zenoh_config)
+        conf = zenoh_config("router", (), listen, args.zenoh_config, low_latency=not args.zenoh_config)
     if args.zenoh_config:
         endpoint_args += ["--zenoh-config", args.zenoh_config]
     session = await asyncio.to_thread(open_session, conf)

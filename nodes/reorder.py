@@ -61,6 +61,10 @@ class ReorderBuffer:
             self._waiting_since = now
         return None, None
 
+    def peek(self) -> Event | None:
+        """The next event to be released, if any (without releasing it)."""
+        return self._heap[0] if self._heap else None
+
     def end(self, stream: str) -> None:
         """The stream will send nothing more."""
         self.ended[stream] = True

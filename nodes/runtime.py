@@ -45,11 +45,16 @@ def free_tcp_endpoint() -> str:
 
 
 def zenoh_config(mode: str, connect=(), listen=(), config_file: str | None = None,
-                 connect_timeout_ms: int = 10_000) -> zenoh.Config:
+                 connect_timeout_ms: int = 10_000, low_latency: bool = False) -> zenoh.Config:
     """A Zenoh config: multicast scouting off, explicit endpoints, loopback only by default.
 
     With ``config_file`` the user's JSON5 config is taken as is (TLS, auth, ACL...), only the
     mode and the given endpoints are added.
+
+    ``low_latency`` offers Zenoh's low-latency transport (the sender writes to the socket itself,
+    no hop to a transmit thread; no QoS). A link uses it only if both ends offer it, and it
+    cannot carry a message over 64 KiB (no fragmentation): only small fixed-size messages may go
+    through a session that offers it. A router may offer it: its other links stay normal.
     """
     if config_file:
         try:
@@ -62,6 +67,9 @@ def zenoh_config(mode: str, connect=(), listen=(), config_file: str | None = Non
         conf.insert_json5("scouting/gossip/enabled", "true")
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("mode", json.dumps(mode))
+    if low_latency:
+        conf.insert_json5("transport/unicast/lowlatency", "true")
+        conf.insert_json5("transport/unicast/qos/enabled", "false")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
         conf.insert_json5("connect/timeout_ms", str(connect_timeout_ms))
@@ -195,9 +203,11 @@ class NodeContext:
     """What a node's body gets: its session, keys, inbox, stop event and liveliness switch."""
 
     def __init__(self, name: str, session: zenoh.Session, keys, loop: asyncio.AbstractEventLoop,
-                 express: bool = False):
+                 express: bool = False, low_latency_config: zenoh.Config | None = None):
         self.name = name
         self.session = session
+        self._low_latency_config = low_latency_config
+        self._low_latency_session: zenoh.Session | None = None
         self.keys = keys
         self.inbox = Inbox(loop)
         self.stop = asyncio.Event()
@@ -207,6 +217,17 @@ class NodeContext:
 
     def subscribe(self, key: str) -> None:
         self._subs.append(self.inbox.subscribe(self.session, key))
+
+    def small_message_publishers(self) -> Publishers:
+        """Publishers for small fixed-size messages (under 64 KiB, e.g. a pose) on a second session
+        that offers the low-latency transport, when this node is a client of a router; else the
+        node's own publishers."""
+        if self._low_latency_config is None:
+            return self.pubs
+        if self._low_latency_session is None:
+            self._low_latency_session = open_session(self._low_latency_config)
+            self._small_pubs = Publishers(self._low_latency_session, express=True)
+        return self._small_pubs
 
     def request_stop(self) -> None:
         if not self.stop.is_set():
@@ -226,6 +247,9 @@ class NodeContext:
         if self._token is not None:
             with contextlib.suppress(Exception):
                 self._token.undeclare()
+        if self._low_latency_session is not None:
+            self._small_pubs.undeclare()
+            self._low_latency_session.close()
         self.session.close()
 
 
@@ -249,7 +273,8 @@ async def run_node(name: str, args, body) -> int:
     conf = zenoh_config(mode, args.connect, args.listen, args.zenoh_config)
     session = await asyncio.to_thread(open_session, conf)
     loop = asyncio.get_running_loop()
-    ctx = NodeContext(name, session, keys, loop, express=getattr(args, "express", False))
+    low_latency = zenoh_config("client", args.connect, (), low_latency=True) if mode == "client" and not args.zenoh_config else None
+    ctx = NodeContext(name, session, keys, loop, express=getattr(args, "express", False), low_latency_config=low_latency)
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, ctx.request_stop)
     try:

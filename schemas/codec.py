@@ -16,12 +16,17 @@ _encoder = msgspec.json.Encoder()
 
 
 def encode(msg: msgspec.Struct) -> bytes:
-    """JSON bytes of a message; raises SchemaError if it holds a non-finite number."""
-    try:
-        check_finite(msg)
-    except ValueError as exc:
-        raise SchemaError(f"{type(msg).__name__}: {exc}") from None
-    return _encoder.encode(msg)
+    """JSON bytes of a message; raises SchemaError if it holds a non-finite number.
+
+    msgspec writes NaN and infinity as ``null``, so only an output containing ``null`` (also a
+    legitimate None) needs the field-by-field check that names the offending number."""
+    data = _encoder.encode(msg)
+    if b"null" in data:
+        try:
+            check_finite(msg)
+        except ValueError as exc:
+            raise SchemaError(f"{type(msg).__name__}: {exc}") from None
+    return data
 
 
 @functools.cache

@@ -2,7 +2,8 @@
 
 Every message has ``stamp_ns`` (logical time, never receive time) and ``seq`` (per-publisher
 counter from 0). Decoding is strict (unknown fields are an error) and every float must be finite:
-the check runs on construction and on decode (``__post_init__``) and again on encode.
+msgspec's JSON decoder already refuses NaN tokens and out-of-range numbers, and ``encode``
+refuses a message holding NaN or infinity (which JSON would carry as null).
 Schema changes are append-only: new fields get defaults.
 """
 
@@ -10,7 +11,6 @@ from typing import Annotated
 
 import msgspec
 
-from schemas.finite import check_finite
 
 NonNegInt = Annotated[int, msgspec.Meta(ge=0)]
 NonNegFloat = Annotated[float, msgspec.Meta(ge=0.0)]
@@ -20,10 +20,7 @@ Cov2x2Upper = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
 
 
 class Message(msgspec.Struct, forbid_unknown_fields=True):
-    """Base of all wire messages: the finiteness check."""
-
-    def __post_init__(self):
-        check_finite(self)
+    """Base of all wire messages."""
 
 
 class Part(msgspec.Struct, forbid_unknown_fields=True):

@@ -18,8 +18,10 @@ def wrap_angle(a: float) -> float:
 
 
 def wrap_angles(a: np.ndarray) -> np.ndarray:
-    """Vectorised :func:`wrap_angle` for an array of angles."""
+    """Vectorised :func:`wrap_angle` for an array of angles (the same numbers)."""
     a = np.asarray(a, dtype=float)
+    if a.size <= 16:  # a scan's worth: a Python loop beats eight NumPy calls
+        return np.array([wrap_angle(x) for x in a.ravel().tolist()]).reshape(a.shape)
     w = np.fmod(a + math.pi, _TWO_PI)
     w = np.where(w <= 0.0, w + _TWO_PI, w) - math.pi
     return np.where((a > -math.pi) & (a <= math.pi), a, w)

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import math
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf as _dpotrf, dtrtri as _dtrtri
 
 from slamcore.angles import wrap_angle, wrap_angles
 from slamcore.blas import syr2k_lower, syrk_lower
@@ -71,6 +72,16 @@ class Observation:
                 b_var if self.bearing_std is None else self.bearing_std ** 2)
 
 
+@dataclass(frozen=True)
+class PreparedPredict:
+    """A predict step computed on one version of the state (see :meth:`EkfSlam.prepare_predict`)."""
+
+    pose: np.ndarray  # (3,) the new pose
+    pose_cov: np.ndarray  # (3, 3) its covariance
+    cross: np.ndarray  # (n - 3, 3) the new landmark-robot covariance block
+    version: int
+
+
 @dataclass
 class UpdateResult:
     """What one scan update did: stacked innovation, its covariance S, NIS and the ids involved."""
@@ -98,6 +109,7 @@ class EkfSlam:
         self._P[np.diag_indices(3)] = np.square(config.initial_pose_std)
         self._ids: list[int] = []
         self._slot: dict[int, int] = {}
+        self._version = 0  # bumped by every change of the state
 
     @classmethod
     def from_prior(cls, config: FilterConfig, mean, cov, landmark_ids) -> "EkfSlam":
@@ -176,6 +188,7 @@ class EkfSlam:
     def remove_landmark(self, landmark_id: int) -> None:
         """Drop a landmark from the state (its rows and columns; later slots move down)."""
         s = self._slot.pop(landmark_id)
+        self._version += 1
         n = self._n
         P, mean = self._P, self._mean
         mean[s:n - 2] = mean[s + 2:n]
@@ -197,25 +210,27 @@ class EkfSlam:
         """Full columns of P for the robot and the given landmark slots: n x (3 + 2 len(slots)).
 
         Assembled from the stored lower triangle: rows at or below a column come from that
-        column, rows above it from the transposed row (contiguous).
+        column, rows above it from the transposed row.
         """
         n = self._n
-        P = self._P
-        out = np.empty((n, 3 + 2 * len(slots)))
-        out[:, :3] = P[:n, :3]
-        out[:3, :3] = self._block(0, 3)
-        for j, s in enumerate(slots):
-            c = 3 + 2 * j
-            out[s:n, c : c + 2] = P[s:n, s : s + 2]
-            out[:s, c : c + 2] = P[s : s + 2, :s].T
-            out[s, c + 1] = P[s + 1, s]
-        return out
+        P = self._P[:n, :n]
+        cols = np.array([0, 1, 2, *(x for s in slots for x in (s, s + 1))])
+        below = np.arange(n)[:, None] >= cols
+        return np.where(below, P[:, cols], P[cols].T)
 
     # -- predict ------------------------------------------------------------------------------
     def predict(self, v: float, omega: float, dt: float, v_std=None, omega_std=None) -> None:
         """Propagate the pose through the unicycle model; O(n), only robot rows/columns change.
 
         ``v_std``/``omega_std`` override the configured control noise for this step (per message).
+        """
+        self.apply_predict(self.prepare_predict(v, omega, dt, v_std, omega_std))
+
+    def prepare_predict(self, v: float, omega: float, dt: float, v_std=None, omega_std=None) -> "PreparedPredict":
+        """The result of :meth:`predict` on the current state, computed without applying it.
+
+        A caller that knows the next step before it may take it (an odometry message waiting
+        for the scans' watermark) prepares it while idle and applies it when its turn comes.
         """
         cfg = self.config
         n = self._n
@@ -227,12 +242,19 @@ class EkfSlam:
             cfg.omega_std if omega_std is None else omega_std,
             cfg.pose_noise_std,
         )
-        self._mean[:3] = motion(pose, v, omega, dt)
-        P = self._P
         prr = fx @ self._block(0, 3) @ fx.T + q
-        P[:3, :3] = 0.5 * (prr + prr.T)
-        if n > 3:
-            P[3:n, :3] = P[3:n, :3] @ fx.T
+        cross = self._P[3:n, :3] @ fx.T
+        return PreparedPredict(motion(pose, v, omega, dt), 0.5 * (prr + prr.T), cross, self._version)
+
+    def apply_predict(self, prepared: "PreparedPredict") -> None:
+        """Apply a prepared predict; refused if the state changed since it was prepared."""
+        if prepared.version != self._version:
+            raise ValueError("prepared predict is stale: the state changed since it was prepared")
+        n = self._n
+        self._version += 1
+        self._mean[:3] = prepared.pose
+        self._P[:3, :3] = prepared.pose_cov
+        self._P[3:n, :3] = prepared.cross
 
     # -- update ---------------------------------------------------------------------------------
     def update(self, observations, range_std=None, bearing_std=None) -> UpdateResult:
@@ -242,6 +264,7 @@ class EkfSlam:
         scan; further observations of it in the same scan are fused after it exists.
         """
         cfg = self.config
+        self._version += 1
         r_var = (cfg.range_std if range_std is None else range_std) ** 2
         b_var = (cfg.bearing_std if bearing_std is None else bearing_std) ** 2
         known, fresh, after = [], [], []
@@ -269,37 +292,42 @@ class EkfSlam:
         n = self._n
         mean = self._mean
         pose = mean[:3]
-        slots = sorted({self._slot[ob.landmark_id] for ob in obs})
-        cols = [0, 1, 2]
-        col_of = {}
-        for s in slots:
-            col_of[s] = len(cols)
-            cols += [s, s + 1]
+        slot_of = self._slot
+        obs_slots = [slot_of[ob.landmark_id] for ob in obs]
+        slots = sorted(set(obs_slots))
+        col_of = {s: 3 + 2 * j for j, s in enumerate(slots)}
         k = len(obs)
-        obs_slots = np.array([self._slot[ob.landmark_id] for ob in obs])
-        obs_cols = np.array([col_of[s] for s in obs_slots])
-        z = np.array([(ob.range, ob.bearing) for ob in obs], dtype=float).reshape(k, 2)
+        m2 = 2 * k
+        c = 3 + 2 * len(slots)
+        table = np.array([(s, ob.range, ob.bearing, *ob.variances(r_var, b_var)) for s, ob in zip(obs_slots, obs)])
+        idx = table[:, 0].astype(np.intp)
         # predicted observations and the seed's H_x, H_m for all observations at once
-        dx = mean[obs_slots] - pose[0]
-        dy = mean[obs_slots + 1] - pose[1]
+        dx = mean[idx] - pose[0]
+        dy = mean[idx + 1] - pose[1]
         q = np.maximum(dx * dx + dy * dy, 1e-12)
         r = np.sqrt(q)
-        rows_r = 2 * np.arange(k)
+        Hc = np.zeros((k, 2, c))
+        ar = np.arange(k)
+        oc = np.array([col_of[s] for s in obs_slots])
+        hr = np.stack([dx / r, dy / r])  # d range / d landmark (x, y); minus that for the robot
+        hb = np.stack([-dy / q, dx / q])  # d bearing / d landmark (x, y); minus that for the robot
+        Hc[:, 0, 0], Hc[:, 0, 1] = -hr
+        Hc[:, 1, 0], Hc[:, 1, 1] = -hb
+        Hc[:, 1, 2] = -1.0
+        Hc[ar, 0, oc], Hc[ar, 0, oc + 1] = hr
+        Hc[ar, 1, oc], Hc[ar, 1, oc + 1] = hb
+        Hc = Hc.reshape(m2, c)
+        nu = np.empty((k, 2))
+        nu[:, 0] = table[:, 1] - r
+        nu[:, 1] = wrap_angles(table[:, 2] - wrap_angles(np.arctan2(dy, dx) - pose[2]))
+        nu = nu.reshape(m2)
+        cols_arr = np.array([0, 1, 2, *(x for s in slots for x in (s, s + 1))])
+        Pc = self._columns(slots)  # n x c, columns in the order of cols_arr
+        S = Hc @ Pc[cols_arr] @ Hc.T
+        R = table[:, 3:].reshape(m2)
+        S.flat[:: m2 + 1] += R
+        rows_r = 2 * ar
         rows_b = rows_r + 1
-        Hc = np.zeros((2 * k, len(cols)))
-        Hc[rows_r, 0], Hc[rows_r, 1] = -dx / r, -dy / r
-        Hc[rows_b, 0], Hc[rows_b, 1], Hc[rows_b, 2] = dy / q, -dx / q, -1.0
-        Hc[rows_r, obs_cols], Hc[rows_r, obs_cols + 1] = dx / r, dy / r
-        Hc[rows_b, obs_cols], Hc[rows_b, obs_cols + 1] = -dy / q, dx / q
-        nu = np.empty(2 * k)
-        nu[rows_r] = z[:, 0] - np.hypot(dx, dy)
-        nu[rows_b] = wrap_angles(z[:, 1] - wrap_angles(np.arctan2(dy, dx) - pose[2]))
-        cols_arr = np.array(cols)
-        Pc = self._columns(slots)  # n x c, columns in the order of cols
-        Pcc = Pc[cols_arr]
-        R = np.array([v for ob in obs for v in ob.variances(r_var, b_var)])
-        S = Hc @ Pcc @ Hc.T
-        S[np.diag_indices(2 * k)] += R
 
         # individual compatibility gate: Mahalanobis distance in each 2x2 diagonal block of S
         a, b, d = S[rows_r, rows_r], S[rows_r, rows_b], S[rows_b, rows_b]
@@ -312,11 +340,10 @@ class EkfSlam:
             return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0, [], rejected)
         if rejected:
             keep = np.flatnonzero(np.repeat(ok, 2))
-            Hc, nu, S, R = Hc[keep], nu[keep], S[np.ix_(keep, keep)], R[keep]
+            Hc, nu, S = Hc[keep], nu[keep], S[np.ix_(keep, keep)]
 
         PHt = Pc @ Hc.T  # n x m
-        chol = np.linalg.cholesky(S)
-        chol_inv = np.linalg.inv(chol)  # C^-1 (lower), S = C C^T
+        chol_inv = _inverse_cholesky(S)  # C^-1 (lower), S = C C^T
         white = chol_inv @ nu
         nis = float(white @ white)
         L = PHt @ chol_inv.T  # P H^T C^-T (n x m, C-contiguous): K S K^T = L L^T
@@ -359,6 +386,17 @@ class EkfSlam:
         mean = np.zeros(new_cap)
         mean[:n] = self._mean[:n]
         self._P, self._mean = P, mean
+
+
+def _inverse_cholesky(S: np.ndarray) -> np.ndarray:
+    """``C^-1`` for the lower Cholesky factor ``C`` of ``S`` (LAPACK directly: NumPy's wrappers
+    cost more than the factorisation at scan sizes)."""
+    chol, info = _dpotrf(S, lower=1, clean=1)
+    if info == 0:
+        inv, info = _dtrtri(chol, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError("innovation covariance is not positive definite")
+    return inv
 
 
 def _merge(a: UpdateResult, b: UpdateResult) -> UpdateResult:

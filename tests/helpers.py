@@ -45,9 +45,9 @@ def generate_inputs(scenario, keys: Keys):
     return out
 
 
-def run_estimator(scenario, keys: Keys, inputs, eos=True):
+def run_estimator(scenario, keys: Keys, inputs, eos=True, prepare_ahead=True):
     """Feed (key, bytes) inputs to a fresh EstimatorLogic; returns (logic, outputs)."""
-    logic = EstimatorLogic(scenario.estimator, keys, scenario.robot.initial_pose)
+    logic = EstimatorLogic(scenario.estimator, keys, scenario.robot.initial_pose, prepare_ahead=prepare_ahead)
     outputs = []
     for key, data in inputs:
         if key in (keys.odom, keys.scan):

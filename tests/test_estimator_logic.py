@@ -55,6 +55,40 @@ def test_output_bytes_do_not_depend_on_arrival_interleaving():
         assert out == reference
 
 
+def _merge_odometry_pairs(inputs):
+    """Every two odometry messages as one (scans then fall between odometry stamps)."""
+    out, pending, seq = [], None, 0
+    for key, data in inputs:
+        if key != KEYS.odom:
+            out.append((key, data))
+            continue
+        msg = decode(Odometry, data)
+        if pending is None:
+            pending = msg
+            continue
+        dt = pending.dt + msg.dt
+        out.append((key, encode(Odometry(stamp_ns=msg.stamp_ns, seq=seq, v=(pending.v * pending.dt + msg.v * msg.dt) / dt,
+                                         omega=(pending.omega * pending.dt + msg.omega * msg.dt) / dt, dt=dt))))
+        pending, seq = None, seq + 1
+    return out
+
+
+def test_steps_prepared_ahead_give_the_same_bytes_as_steps_computed_in_turn():
+    scenario = small_scenario()
+    inputs = [(k, d) for k, d in generate_inputs(scenario, KEYS) if k in (KEYS.odom, KEYS.scan)]
+    rng = np.random.default_rng(11)
+    merged = _merge_odometry_pairs(inputs)
+    odom_first = sorted(merged, key=lambda kd: kd[0] != KEYS.odom)  # all odometry, then all scans
+    batches = [merged, odom_first, [merged[i] for i in rng.permutation(len(merged))]]
+    used = discarded = 0
+    for batch in batches:
+        logic, prepared = run_estimator(scenario, KEYS, batch)
+        _, in_turn = run_estimator(scenario, KEYS, batch, prepare_ahead=False)
+        assert prepared == in_turn
+        used, discarded = used + logic.prepared_used, discarded + logic.prepared_discarded
+    assert used > 20 and discarded > 20, (used, discarded)  # both paths were taken
+
+
 def test_bad_inputs_are_counted_and_do_not_change_the_estimates():
     scenario = small_scenario()
     inputs = [(k, d) for k, d in generate_inputs(scenario, KEYS) if k in (KEYS.odom, KEYS.scan)]

@@ -81,12 +81,12 @@ def test_bad_odometry_is_refused_with_a_clear_reason(payload, reason):
     assert reason in str(exc.value)
 
 
-def test_non_finite_numbers_are_refused_on_construction_and_encode():
-    with pytest.raises(ValueError, match=r"non-finite number nan at `\$.x`"):
-        Pose2D(stamp_ns=0, seq=0, x=float("nan"), y=0.0, theta=0.0)
+def test_non_finite_numbers_are_refused_on_encode():
+    with pytest.raises(SchemaError, match=r"non-finite number nan at `\$.x`"):
+        encode(Pose2D(stamp_ns=0, seq=0, x=float("nan"), y=0.0, theta=0.0))
     est = PoseEstimate(stamp_ns=1, seq=0, x=0.0, y=0.0, theta=0.0, covariance=[0.0] * 9, landmark_count=0,
                        input_seq=InputSeq(odom=0, scan=0))
-    est.covariance[4] = float("inf")  # mutated after construction
+    est.covariance[4] = float("inf")
     with pytest.raises(SchemaError, match=r"covariance\[4\]"):
         encode(est)
     scan = RangeBearingScan(stamp_ns=0, seq=0, observations=[RangeBearing(range=1.0, bearing=0.0)])
