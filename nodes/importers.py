@@ -5,8 +5,10 @@
   measurement rows at one time become one RangeBearingScan (barcodes mapped to subjects through
   Barcodes.dat; other robots and unknown barcodes dropped and counted); Vicon ground truth goes to
   ``truth/pose`` and the landmark ground truth to ``truth/landmarks``. Stamps are the dataset's
-  times in ns. Odometry scale, range offset and the declared noise are calibrated from the data
-  itself against its ground truth (as a lab calibrates a robot), and recorded in the metadata.
+  times in ns. The robot's systematic errors (command lag, odometry scales and curvature, the
+  camera's depth-for-distance range and its bearing offset and scale) and the declared noise are
+  calibrated from the data itself against its ground truth, as a lab calibrates a robot, and
+  recorded in the metadata (``zslam info`` shows them).
 - Victoria Park (GTSAM text format): pose increments become unicycle Odometry (one pose step =
   ``step`` seconds of logical time), each landmark sighting a one-observation scan whose range and
   bearing sigmas come from the sighting's own covariance.
@@ -169,12 +171,13 @@ def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam
             j += 1
         intervals.append((a, b, od_u[j]))
 
-    v_scale, omega_scale = _odometry_scales(gt_t, gt, intervals)
-    intervals = [(a, b, (v * v_scale, w * omega_scale)) for a, b, (v, w) in intervals]
+    v_scale, omega_scale, curvature = _odometry_scales(gt_t, gt, intervals)
+    intervals = [(a, b, (v * v_scale, w * omega_scale + curvature * v)) for a, b, (v, w) in intervals]
+    sensor = _camera_calibration(gt_t, gt, scans, landmarks)
+    scans = {t: [(*_corrected(r, b, sensor), s) for r, b, s in obs] for t, obs in scans.items()}
     cal = _calibrate(gt_t, gt, intervals, scans, landmarks)
-    cal.update(v_scale=v_scale, omega_scale=omega_scale, command_lag_s=lag_ns / 1e9)
-    # the rangefinder reads long by a constant offset (median residual against Vicon): remove it
-    scans = {t: [(r - cal["range_bias"], b, s) for r, b, s in obs] for t, obs in scans.items()}
+    cal.update(sensor, v_scale=v_scale, omega_scale=omega_scale, curvature_per_m=curvature,
+               command_lag_s=lag_ns / 1e9)
     res.counts.update({f"calibrated {k}": round(v, 5) for k, v in cal.items()})
 
     start = _interp_pose(np.array([od_t[0]]), gt_t, gt)[0]
@@ -223,19 +226,26 @@ def _window_motion(gt_t, gt, intervals, window_s: float = 1.0):
             np.hypot(p1[:, 0] - p0[:, 0], p1[:, 1] - p0[:, 1]), wrap_angles(p1[:, 2] - p0[:, 2]))
 
 
-def _scales(cmd_s, cmd_th, true_s, true_th) -> tuple[float, float]:
+def _scales(cmd_s, cmd_th, true_s, true_th) -> tuple[float, float, float]:
+    """(v_scale, omega_scale, curvature): distance ~ v_scale * commanded distance, and turn ~
+    omega_scale * commanded turn + curvature * commanded distance, by least squares over windows."""
     ms, mt = cmd_s > 0.02, np.abs(cmd_th) > 0.02
     if ms.sum() < 10 or mt.sum() < 10:
-        return 1.0, 1.0
-    return (float(np.sum(true_s[ms] * cmd_s[ms]) / np.sum(cmd_s[ms] ** 2)),
-            float(np.sum(true_th[mt] * cmd_th[mt]) / np.sum(cmd_th[mt] ** 2)))
+        return 1.0, 1.0, 0.0
+    moving = ms | mt
+    A = np.stack([cmd_th[moving], cmd_s[moving]], axis=1)
+    (omega_scale, curvature), *_ = np.linalg.lstsq(A, true_th[moving], rcond=None)
+    return float(np.sum(true_s[ms] * cmd_s[ms]) / np.sum(cmd_s[ms] ** 2)), float(omega_scale), float(curvature)
 
 
-def _odometry_scales(gt_t, gt, intervals, window_s: float = 1.0) -> tuple[float, float]:
-    """Systematic scale of the commanded (v, omega) against Vicon, by least squares over windows.
+def _odometry_scales(gt_t, gt, intervals, window_s: float = 1.0) -> tuple[float, float, float]:
+    """Systematic errors of the commanded (v, omega) against Vicon, by least squares over windows.
 
-    The MRCLAM robots drive and turn about 10% less than commanded; left in, that scale error
-    is a bias no white-noise model covers. Windows with almost no motion are skipped."""
+    The MRCLAM robots drive and turn about 5-10% less than commanded, and when driving straight
+    they curve right by about 0.02-0.03 rad per metre (unequal wheels: a turn per distance
+    driven, none while stopped). Left in, these are biases no white-noise model covers; over the
+    tens of seconds some robots go without seeing a landmark they add up to decimetres. Windows
+    with almost no motion are skipped."""
     return _scales(*_window_motion(gt_t, gt, intervals, window_s))
 
 
@@ -248,30 +258,86 @@ def _command_lag(gt_t, gt, od_t, od_u, max_s: float = 0.6, step_s: float = 0.05)
 
     def heading_residual(lag: int) -> float:
         cmd_s, cmd_th, true_s, true_th = _window_motion(gt_t, gt, [(a + lag, b + lag, u) for a, b, u in base])
-        _, omega_scale = _scales(cmd_s, cmd_th, true_s, true_th)
-        return float(np.std(wrap_angles(true_th - omega_scale * cmd_th)))
+        _, omega_scale, curvature = _scales(cmd_s, cmd_th, true_s, true_th)
+        return float(np.std(wrap_angles(true_th - omega_scale * cmd_th - curvature * cmd_s)))
 
     lags = [int(k * step_s * 1e9) for k in range(int(round(max_s / step_s)) + 1)]
     return min(lags, key=heading_residual)
 
 
-def _calibrate(gt_t, gt, intervals, scans, landmarks, window_s: float = 1.0) -> dict:
-    """Noise sigmas from the data against its ground truth.
-
-    Sensor: robust spread of range and bearing residuals. Odometry: residuals of travelled
-    distance and turned angle accumulated over ``window_s`` windows (slip and command lag are
-    correlated in time, so per-row differences would understate them), scaled back to the
-    per-message sigmas that give the same variance over the window when accumulated.
-    """
+def _sightings_against_truth(gt_t, gt, scans, landmarks):
+    """Measured (range, bearing) of every sighting and the true ones from Vicon and the map."""
     ts = np.array(sorted(scans))
     poses = _interp_pose(ts, gt_t, gt)
-    dr, db, true_r = [], [], []
+    rows = []
     for t, p in zip(ts, poses):
         for r, b, s in scans[t]:
             lx, ly = landmarks[s]
-            true_r.append(math.hypot(lx - p[0], ly - p[1]))
-            dr.append(r - true_r[-1])
-            db.append(wrap_angle(b - (math.atan2(ly - p[1], lx - p[0]) - p[2])))
+            rows.append((r, b, math.hypot(lx - p[0], ly - p[1]), math.atan2(ly - p[1], lx - p[0]) - p[2]))
+    r, b, true_r, true_b = np.array(rows).reshape(-1, 4).T
+    return r, b, true_r, wrap_angles(true_b)
+
+
+def _corrected(r: float, b: float, cal: dict) -> tuple[float, float]:
+    return cal["range_scale"] * r / math.cos(b), b - (cal["bearing_offset"] + cal["bearing_scale_error"] * b)
+
+
+def _camera_calibration(gt_t, gt, scans, landmarks) -> dict:
+    """The camera's systematic errors, from the data against its ground truth.
+
+    - Range: the 'range' of these cameras is the depth along the optical axis, r cos(bearing),
+      not the distance: its residual against Vicon is -0.5 r b^2 on all five robots (so up to
+      -0.4 m at the edge of the view, +0.1 m in the centre from the scale below). The distance
+      is r / cos(b), times a per-robot scale (2-5%), the median ratio to the true distance.
+    - Bearing: an offset (camera yaw) and a scale error, least squares on the residuals (robot 4
+      looks 0.02 rad to the side).
+    Outliers (residuals over 5 robust sigmas) are left out of both fits.
+    """
+    r, b, true_r, true_b = _sightings_against_truth(gt_t, gt, scans, landmarks)
+    depth_r = r / np.cos(b)
+    ratio = true_r / depth_r
+    db = wrap_angles(b - true_b)
+    inliers = _inliers(ratio) & _inliers(db)
+    if inliers.sum() < 20:
+        return {"range_scale": 1.0, "bearing_offset": 0.0, "bearing_scale_error": 0.0}
+    A = np.stack([np.ones(int(inliers.sum())), b[inliers]], axis=1)
+    (offset, scale_error), *_ = np.linalg.lstsq(A, db[inliers], rcond=None)
+    return {"range_scale": float(np.median(ratio[inliers])), "bearing_offset": float(offset),
+            "bearing_scale_error": float(scale_error)}
+
+
+def _inliers(x: np.ndarray, k: float = 5.0) -> np.ndarray:
+    med = np.median(x)
+    mad = 1.4826 * np.median(np.abs(x - med))
+    return np.abs(x - med) <= k * mad if mad > 0 else np.ones(len(x), dtype=bool)
+
+
+def _calibrate(gt_t, gt, intervals, scans, landmarks, windows_s=(1.0, 4.0, 16.0)) -> dict:
+    """Noise sigmas from the data against its ground truth.
+
+    Sensor: robust spread of range and bearing residuals (of the corrected sightings).
+    Odometry: residuals of travelled distance and turned angle accumulated over windows of
+    each length in ``windows_s`` (slip and command lag are correlated in time, so per-row
+    differences would understate them), scaled back to the per-message sigmas that give the
+    same variance over the window when accumulated. The errors are correlated, so a white-noise
+    model fitted over 1 s understates the heading error over 16 s by up to 1.5x, and some robots
+    go that long without a sighting: each sigma is the largest over the window lengths, so the
+    filter is not overconfident at any of them.
+    """
+    r, b_meas, true_r, true_b = _sightings_against_truth(gt_t, gt, scans, landmarks)
+    dr = r - true_r
+    db = wrap_angles(b_meas - true_b)
+    v_std = omega_std = 0.0
+    for window_s in windows_s:
+        v, w = _odometry_sigmas(gt_t, gt, intervals, window_s)
+        v_std, omega_std = max(v_std, v), max(omega_std, w)
+    r0, r1 = _range_noise_model(np.array(true_r), np.array(dr) - np.median(dr))
+    return {"range_std": _trimmed_std(dr), "bearing_std": _trimmed_std(db),
+            "v_std": v_std, "omega_std": omega_std, "range_std_at_0m": r0, "range_std_per_m": r1}
+
+
+def _odometry_sigmas(gt_t, gt, intervals, window_s: float) -> tuple[float, float]:
+    """Per-message (v_std, omega_std) matching the odometry's error over ``window_s`` windows."""
     a = np.array([iv[0] for iv in intervals])
     b = np.array([iv[1] for iv in intervals])
     u = np.array([iv[2] for iv in intervals])
@@ -280,6 +346,8 @@ def _calibrate(gt_t, gt, intervals, scans, landmarks, window_s: float = 1.0) -> 
     ds_res, dth_res, n_per = [], [], []
     for s0, e0 in zip(starts, ends):
         t0, t1 = a[s0], b[e0 - 1]
+        if t1 > gt_t[-1] or t0 < gt_t[0]:
+            continue  # no ground truth to compare with
         p0, p1 = _interp_pose(np.array([t0, t1]), gt_t, gt)
         pose = p0.copy()
         for k in range(s0, e0):
@@ -294,11 +362,8 @@ def _calibrate(gt_t, gt, intervals, scans, landmarks, window_s: float = 1.0) -> 
     n = float(np.mean(n_per))
     # accumulated over n messages of length dt: var = n * (sigma * dt)^2. Slips make these
     # residuals heavy-tailed; a Gaussian filter must cover their full variance, so plain std.
-    v_std = float(np.std(ds_res)) / (math.sqrt(n) * mean_dt)
-    omega_std = float(np.std(dth_res)) / (math.sqrt(n) * mean_dt)
-    r0, r1 = _range_noise_model(np.array(true_r), np.array(dr) - np.median(dr))
-    return {"range_bias": float(np.median(dr)), "range_std": _trimmed_std(dr), "bearing_std": _trimmed_std(db),
-            "v_std": v_std, "omega_std": omega_std, "range_std_at_0m": r0, "range_std_per_m": r1}
+    return (float(np.std(ds_res)) / (math.sqrt(n) * mean_dt),
+            float(np.std(dth_res)) / (math.sqrt(n) * mean_dt))
 
 
 def _range_noise_model(true_range: np.ndarray, residual: np.ndarray, bin_m: float = 0.5) -> tuple[float, float]:

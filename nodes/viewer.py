@@ -7,7 +7,7 @@ import pathlib
 
 from nodes.runtime import TIMEOUT
 from nodes.visual import RerunLogger, has_display, open_recording
-from schemas import EndOfStream, SchemaError, decode
+from schemas import EndOfStream, Header, SchemaError, decode
 
 log = logging.getLogger("zslam.viewer")
 
@@ -19,8 +19,10 @@ async def run(ctx, rrd: str | None) -> int:
     logger = RerunLogger(rec, keys.ns)
     ctx.subscribe(keys.all)
     ctx.ready()
-    ended: set[str] = set()
+    awaited: dict[str, int] = {}  # estimator stream key -> its last seq, from the end markers
+    last_seen: dict[str, int] = {}
     eos_key = keys.eos("estimator")
+    streams = {f"{keys.ns}/{s}" for s in ("estimate/pose", "estimate/map", "estimate/stats")}
     try:
         while True:
             item = await ctx.inbox.next(timeout=0.5)
@@ -32,13 +34,17 @@ async def run(ctx, rrd: str | None) -> int:
                 continue
             key, data = item
             logger.on_message(key, data)
-            if key == eos_key:
-                try:
-                    ended.add(decode(EndOfStream, data).stream)
-                except SchemaError:
-                    pass
-                if {"estimate/pose", "estimate/map", "estimate/stats"} <= ended:
-                    break
+            try:
+                if key == eos_key:
+                    eos = decode(EndOfStream, data)
+                    awaited[f"{keys.ns}/{eos.stream}"] = eos.last_seq
+                elif key in streams:
+                    last_seen[key] = max(last_seen.get(key, -1), decode(Header, data).seq)
+            except SchemaError:
+                continue
+            # an end marker can overtake the last messages of its stream: wait for them too
+            if streams <= awaited.keys() and all(last_seen.get(k, -1) >= awaited[k] for k in streams):
+                break
     finally:
         logger.paths()
         rec.flush()

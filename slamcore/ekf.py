@@ -291,45 +291,25 @@ class EkfSlam:
             return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0)
         n = self._n
         mean = self._mean
-        pose = mean[:3]
         slot_of = self._slot
         obs_slots = [slot_of[ob.landmark_id] for ob in obs]
         slots = sorted(set(obs_slots))
         col_of = {s: 3 + 2 * j for j, s in enumerate(slots)}
         k = len(obs)
-        m2 = 2 * k
-        c = 3 + 2 * len(slots)
         table = np.array([(s, ob.range, ob.bearing, *ob.variances(r_var, b_var)) for s, ob in zip(obs_slots, obs)])
-        idx = table[:, 0].astype(np.intp)
-        # predicted observations and the seed's H_x, H_m for all observations at once
-        dx = mean[idx] - pose[0]
-        dy = mean[idx + 1] - pose[1]
-        q = np.maximum(dx * dx + dy * dy, 1e-12)
-        r = np.sqrt(q)
-        Hc = np.zeros((k, 2, c))
-        ar = np.arange(k)
+        z = table[:, 1:3]
         oc = np.array([col_of[s] for s in obs_slots])
-        hr = np.stack([dx / r, dy / r])  # d range / d landmark (x, y); minus that for the robot
-        hb = np.stack([-dy / q, dx / q])  # d bearing / d landmark (x, y); minus that for the robot
-        Hc[:, 0, 0], Hc[:, 0, 1] = -hr
-        Hc[:, 1, 0], Hc[:, 1, 1] = -hb
-        Hc[:, 1, 2] = -1.0
-        Hc[ar, 0, oc], Hc[ar, 0, oc + 1] = hr
-        Hc[ar, 1, oc], Hc[ar, 1, oc + 1] = hb
-        Hc = Hc.reshape(m2, c)
-        nu = np.empty((k, 2))
-        nu[:, 0] = table[:, 1] - r
-        nu[:, 1] = wrap_angles(table[:, 2] - wrap_angles(np.arctan2(dy, dx) - pose[2]))
-        nu = nu.reshape(m2)
         cols_arr = np.array([0, 1, 2, *(x for s in slots for x in (s, s + 1))])
+        Hc, nu = _linearize(mean[cols_arr], oc, z)
         Pc = self._columns(slots)  # n x c, columns in the order of cols_arr
-        S = Hc @ Pc[cols_arr] @ Hc.T
-        R = table[:, 3:].reshape(m2)
-        S.flat[:: m2 + 1] += R
-        rows_r = 2 * ar
-        rows_b = rows_r + 1
+        Pcc = Pc[cols_arr]
+        S = Hc @ Pcc @ Hc.T
+        R = table[:, 3:].reshape(2 * k)
+        S.flat[:: 2 * k + 1] += R
 
         # individual compatibility gate: Mahalanobis distance in each 2x2 diagonal block of S
+        rows_r = 2 * np.arange(k)
+        rows_b = rows_r + 1
         a, b, d = S[rows_r, rows_r], S[rows_r, rows_b], S[rows_b, rows_b]
         v0, v1 = nu[rows_r], nu[rows_b]
         d2 = (d * v0 * v0 - 2.0 * b * v0 * v1 + a * v1 * v1) / (a * d - b * b)
@@ -341,11 +321,10 @@ class EkfSlam:
         if rejected:
             keep = np.flatnonzero(np.repeat(ok, 2))
             Hc, nu, S = Hc[keep], nu[keep], S[np.ix_(keep, keep)]
-
-        PHt = Pc @ Hc.T  # n x m
         chol_inv = _inverse_cholesky(S)  # C^-1 (lower), S = C C^T
         white = chol_inv @ nu
         nis = float(white @ white)
+        PHt = Pc @ Hc.T  # n x m
         L = PHt @ chol_inv.T  # P H^T C^-T (n x m, C-contiguous): K S K^T = L L^T
         mean[:n] += L @ white
         mean[2] = wrap_angle(mean[2])
@@ -386,6 +365,30 @@ class EkfSlam:
         mean = np.zeros(new_cap)
         mean[:n] = self._mean[:n]
         self._P, self._mean = P, mean
+
+
+def _linearize(x: np.ndarray, oc: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The seed's stacked ``[H_x, H_m]`` of k observations at the states ``x`` = pose and the
+    observed landmarks (observation j sees the landmark at ``x[oc[j]:oc[j]+2]``), and ``z - h(x)``
+    (bearings wrapped): (2k x len(x)), (2k,)."""
+    k = len(oc)
+    dx = x[oc] - x[0]
+    dy = x[oc + 1] - x[1]
+    q = np.maximum(dx * dx + dy * dy, 1e-12)
+    r = np.sqrt(q)
+    H = np.zeros((k, 2, len(x)))
+    ar = np.arange(k)
+    hr = np.stack([dx / r, dy / r])  # d range / d landmark (x, y); minus that for the robot
+    hb = np.stack([-dy / q, dx / q])  # d bearing / d landmark (x, y); minus that for the robot
+    H[:, 0, 0], H[:, 0, 1] = -hr
+    H[:, 1, 0], H[:, 1, 1] = -hb
+    H[:, 1, 2] = -1.0
+    H[ar, 0, oc], H[ar, 0, oc + 1] = hr
+    H[ar, 1, oc], H[ar, 1, oc + 1] = hb
+    err = np.empty((k, 2))
+    err[:, 0] = z[:, 0] - r
+    err[:, 1] = wrap_angles(z[:, 1] - wrap_angles(np.arctan2(dy, dx) - x[2]))
+    return H.reshape(2 * k, len(x)), err.reshape(2 * k)
 
 
 def _inverse_cholesky(S: np.ndarray) -> np.ndarray:

@@ -1,6 +1,7 @@
 """Importers on small slices of the real datasets, and the evaluator against evo."""
 
 import json
+import math
 import pathlib
 import shutil
 import subprocess
@@ -43,15 +44,20 @@ def test_mrclam_import_counts_and_first_messages():
     assert 0 <= lag_ns <= 600_000_000
     # the first command covers the interval up to the second row, shifted by the command lag
     assert odom[0].stamp_ns == 1248444187186000000 + lag_ns and odom[0].dt == pytest.approx(0.030)
-    scale_v, scale_w = res.counts["calibrated v_scale"], res.counts["calibrated omega_scale"]
-    assert odom[0].v == pytest.approx(float(first[0][1]) * scale_v, rel=1e-3)
-    assert odom[0].omega == pytest.approx(float(first[0][2]) * scale_w, rel=1e-3)
+    cal = {k.removeprefix("calibrated "): v for k, v in res.counts.items() if k.startswith("calibrated ")}
+    v, w = float(first[0][1]), float(first[0][2])
+    assert odom[0].v == pytest.approx(v * cal["v_scale"], rel=1e-3)
+    assert odom[0].omega == pytest.approx(w * cal["omega_scale"] + v * cal["curvature_per_m"], rel=1e-3)
     assert all(b.stamp_ns > a.stamp_ns for a, b in zip(odom, odom[1:]))
     scans = by_kind[RangeBearingScan]
     assert scans[0].stamp_ns == 1248444189599000000
     # the first row (barcode 14) is robot 2, dropped; barcode 90 is subject 15
     assert [o.landmark_id for o in scans[0].observations] == [15]
-    assert scans[0].observations[0].bearing == -0.005
+    # the camera's depth along its axis becomes a distance; bearing offset and scale removed
+    r, b = (float(x) for x in next(row for row in rows if row[1] == "90")[2:])
+    assert scans[0].observations[0].range == pytest.approx(cal["range_scale"] * r / math.cos(b), rel=1e-3)
+    assert scans[0].observations[0].bearing == pytest.approx(
+        b - cal["bearing_offset"] - cal["bearing_scale_error"] * b, abs=1e-4)
     assert sum(len(s.observations) for s in scans) == res.counts["observations"]
     # every scan time inside the odometry span is an odometry stamp: the scan sees odometry up to it
     odom_stamps = {o.stamp_ns for o in odom}
