@@ -44,6 +44,8 @@ def _parser() -> argparse.ArgumentParser:
     nd.add_argument("--scenario", help="scenario file or name (default: default)")
     nd.add_argument("--rate", type=float, default=1.0, help="sim: sim time per real time (0: flat out)")
     nd.add_argument("--duration", type=float, help="sim: override the scenario duration")
+    nd.add_argument("--wait-for", action="append", default=[], metavar="NODE",
+                    help="sim: start once this node is ready (its liveliness token exists; repeatable)")
     nd.add_argument("--out", help="recorder: MCAP file to write")
     nd.add_argument("--expect-eos", action="append", default=[], metavar="NODE:STREAM",
                     help="recorder: finish once these end-of-stream markers arrived")
@@ -144,7 +146,7 @@ def _node(args) -> int:
 
         if args.duration is not None:
             scenario.duration = args.duration
-        body = lambda ctx: sim.run(ctx, scenario, args.rate)  # noqa: E731
+        body = lambda ctx: sim.run(ctx, scenario, args.rate, args.wait_for)  # noqa: E731
     elif args.name == "sensor":
         from nodes import sensor
 

@@ -83,14 +83,14 @@ def _entity(stamp_ns: int, ident: str, spheres=(), lines=()) -> dict:
 class FoxgloveChannels:
     """Turns the zslam messages a recorder sees into Foxglove messages (topic, schema, stamp, bytes)."""
 
-    def __init__(self, keys: Keys, max_poses: int = 5000):
+    def __init__(self, keys: Keys, max_poses: int = 2000):
         self.keys = keys
         self.topic_estimate = f"{keys.ns}/foxglove/trajectory_estimate"
         self.topic_truth = f"{keys.ns}/foxglove/trajectory_truth"
         self.topic_map = f"{keys.ns}/foxglove/map"
         self.max_poses = max_poses
-        self.estimate: list[tuple[float, float, float]] = []
-        self.truth: list[tuple[float, float, float]] = []
+        self.estimate: list[dict] = []  # poses in Foxglove's form, converted once on arrival
+        self.truth: list[dict] = []
         self.true_landmarks: list[tuple[int, float, float]] = []
         self.seq = 0
 
@@ -99,10 +99,10 @@ class FoxgloveChannels:
         try:
             if key == self.keys.estimate_pose:
                 e = decode(PoseEstimate, data)
-                self.estimate.append((e.x, e.y, e.theta))
+                self.estimate.append(_pose(e.x, e.y, e.theta))
             elif key == self.keys.truth_pose:
                 p = decode(Pose2D, data)
-                self.truth.append((p.x, p.y, p.theta))
+                self.truth.append(_pose(p.x, p.y, p.theta))
             elif key == self.keys.truth_landmarks:
                 self.true_landmarks = [(lm.id, lm.x, lm.y) for lm in decode(LandmarkLayout, data).landmarks]
             elif key == self.keys.estimate_map:
@@ -111,9 +111,10 @@ class FoxgloveChannels:
             pass
         return []
 
-    def _poses(self, poses) -> list[dict]:
-        step = max(1, len(poses) // self.max_poses)
-        return [_pose(*p) for p in poses[::step]]
+    def _poses(self, poses: list[dict]) -> list[dict]:
+        """At most about ``max_poses`` of them, evenly spaced, the last one included."""
+        step = -(-len(poses) // self.max_poses)
+        return poses[len(poses) - 1 :: -step][::-1]
 
     def _snapshot(self, m: MapEstimate) -> list[tuple[str, str, int, bytes, bytes]]:
         stamp = m.stamp_ns

@@ -157,10 +157,12 @@ async def launch(args) -> int:
         if args.view:
             rrd = ["--rrd", args.rrd or str(out.with_suffix(".rrd"))] if (args.rrd or not _display()) else []
             nodes["viewer"] = Node("viewer", node_argv("viewer", args, endpoint_args, scen + rrd), env)
+        # the sim starts up alongside the others and publishes once they are all alive
+        waits = sum((["--wait-for", n] for n in nodes), [])
+        nodes["sim"] = Node("sim", node_argv("sim", args, endpoint_args, scen + [
+            "--rate", str(args.rate), "--duration", str(scenario.duration), *waits]), env)
         failure = await _wait_alive(nodes, watcher, tuple(n for n in nodes), stop, timeout=60.0)
         if failure is None and not stop.is_set():
-            nodes["sim"] = Node("sim", node_argv("sim", args, endpoint_args, scen + [
-                "--rate", str(args.rate), "--duration", str(scenario.duration)]), env)
             failure = await _monitor(nodes, watcher, stop, progress, scenario, args.rate)
     finally:
         progress.close()
@@ -223,7 +225,7 @@ async def _monitor(nodes, watcher, stop, progress, scenario, rate) -> str | None
         est = watcher.last_estimate
         extra = f"landmarks {est.landmark_count}" if est else ""
         progress.update(watcher.last_truth_ns / 1e9, extra)
-        await asyncio.sleep(0.1)
+        await asyncio.sleep(0.05)
 
 
 def _summary(out: pathlib.Path, wall: float, scenario) -> None:

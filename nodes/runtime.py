@@ -108,6 +108,7 @@ class Publishers:
     def __init__(self, session: zenoh.Session, express: bool = False):
         self.session = session
         self.express = express
+        self.published = False
         self._pubs: dict[str, zenoh.Publisher] = {}
 
     def get(self, key: str, schema: str | None = None):
@@ -118,11 +119,12 @@ class Publishers:
 
     def put(self, key: str, msg) -> bytes:
         data = encode(msg)
-        self.get(key, type(msg).__name__).put(data)
+        self.put_bytes(key, data, type(msg).__name__)
         return data
 
     def put_bytes(self, key: str, data: bytes, schema: str | None = None) -> None:
         self.get(key, schema).put(data)
+        self.published = True
 
     async def wait_matching(self, keys, timeout: float = 10.0, required: bool = True) -> bool:
         """Wait until every publisher in ``keys`` has a matching subscriber (routes exist).
@@ -239,6 +241,21 @@ class NodeContext:
         """Declare the liveliness token: call once the node's subscribers exist."""
         self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
 
+    async def wait_for_nodes(self, names, timeout: float = 60.0) -> None:
+        """Wait until the named nodes hold their liveliness tokens (they are ready)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        missing = set(names)
+        while missing:
+            replies = await asyncio.to_thread(
+                lambda: list(self.session.liveliness().get(self.keys.ns + "/alive/*", timeout=1.0)))
+            alive = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+            missing -= alive
+            if missing and (self.stop.is_set() or loop.time() > deadline):
+                raise UserError(f"nodes not ready after {timeout:.0f} s: {', '.join(sorted(missing))}")
+            if missing:
+                await asyncio.sleep(0.02)
+
     def close(self) -> None:
         for sub in self._subs:
             with contextlib.suppress(Exception):
@@ -281,8 +298,9 @@ async def run_node(name: str, args, body) -> int:
         return await body(ctx)
     finally:
         # zenoh-python has no flush: closing right after the last puts was seen to lose the
-        # tail of a stream still queued for sending, so linger briefly first.
-        await asyncio.sleep(LINGER_S)
+        # tail of a stream still queued for sending, so a node that published lingers first.
+        if ctx.pubs.published or (ctx._low_latency_session is not None and ctx._small_pubs.published):
+            await asyncio.sleep(LINGER_S)
         ctx.close()
 
 

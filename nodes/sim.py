@@ -58,11 +58,13 @@ class SimLogic:
         ]
 
 
-async def run(ctx, scenario: Scenario, rate: float) -> int:
-    """Publish the scenario's run; ``rate`` is sim time per real time (0: as fast as possible)."""
+async def run(ctx, scenario: Scenario, rate: float, wait_for=()) -> int:
+    """Publish the scenario's run; ``rate`` is sim time per real time (0: as fast as possible).
+    ``wait_for``: nodes whose liveliness to wait for before starting."""
     keys, pubs, stop = ctx.keys, ctx.pubs, ctx.stop
     logic = SimLogic(scenario, keys)
     ctx.ready()
+    await ctx.wait_for_nodes(wait_for)
     await pubs.wait_matching([keys.truth_landmarks, keys.truth_pose, keys.odom])
     for key, msg in logic.start():
         pubs.put(key, msg)

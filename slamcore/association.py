@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 from slamcore.angles import wrap_angles
 
@@ -85,7 +85,7 @@ def mahalanobis(pred: Predictions, z: np.ndarray) -> np.ndarray:
 
 
 def _threshold(prob: float, dof: int = 2) -> float:
-    return -2.0 * math.log1p(-prob) if dof == 2 else float(chi2.ppf(prob, dof))
+    return -2.0 * math.log1p(-prob) if dof == 2 else float(chdtri(dof, 1.0 - prob))
 
 
 def _unmatched(d2_row: np.ndarray, new_threshold: float) -> str:
@@ -143,7 +143,7 @@ class _Joint:
     def threshold(self, m: int, prob: float) -> float:
         t = self._thresholds.get(m)
         if t is None:
-            t = self._thresholds[m] = float(chi2.ppf(prob, 2 * m))
+            t = self._thresholds[m] = float(chdtri(2 * m, 1.0 - prob))
         return t
 
 

@@ -1,7 +1,7 @@
 """Filter consistency statistics: NEES and NIS with their chi-square acceptance bounds."""
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 from slamcore.angles import wrap_angle
 
@@ -27,5 +27,5 @@ def nis(innovation, S) -> float:
 def chi2_bounds(dof: int, runs: int = 1, prob: float = 0.95) -> tuple[float, float]:
     """Two-sided ``prob`` bounds of the average of ``runs`` chi-square(dof) samples."""
     tail = 0.5 * (1.0 - prob)
-    lo, hi = chi2.ppf([tail, 1.0 - tail], runs * dof)
-    return float(lo) / runs, float(hi) / runs
+    # chdtri(k, q) is the chi-square(k) quantile with upper tail q (scipy.special imports fast)
+    return float(chdtri(runs * dof, 1.0 - tail)) / runs, float(chdtri(runs * dof, tail)) / runs
