@@ -73,7 +73,6 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
                 delay = t0 + (seq + 1) * dt / rate - time.perf_counter()
                 if delay > 0:
                     await asyncio.sleep(delay)
-        elapsed = time.perf_counter() - t0
         deadline = time.perf_counter() + 30
         last_scan = max(sent)
         while last_scan not in received and time.perf_counter() < deadline:
@@ -89,7 +88,7 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
     return {"rate_x_realtime": rate if rate else "flat out", "express": express, "scans": len(sent), "estimates_for_scans": len(lat),
             "latency_p50_ms": round(float(np.percentile(lat, 50)), 3),
             "latency_p99_ms": round(float(np.percentile(lat, 99)), 3),
-            "input_events_per_s": round(len(inputs) / (elapsed if rate == 0 else total)),
+            "input_events_per_s": round(len(inputs) / total),  # until the last estimate arrived
             "lost": len(sent) - len(lat), "lost_seqs": sorted(set(sent) - set(received))[:10]}
 
 

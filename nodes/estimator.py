@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from nodes.reorder import ReorderBuffer
-from nodes.runtime import DropCounter, decode_or_drop
+from nodes.runtime import TIMEOUT, DropCounter, decode_or_drop
 from schemas import (
     EndOfStream,
     FilterStats,
@@ -280,14 +280,18 @@ class EstimatorLogic:
                              landmark_ids=self.ekf.landmark_ids)
 
 
+INPUT_QUEUE = 4096  # inputs waiting per stream before Zenoh is back-pressured
+
+
 async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_period: float = 1.0) -> int:
     """The estimator node: inputs from Zenoh into :class:`EstimatorLogic`, estimates back out.
 
-    Inputs are handled on Zenoh's callback thread, under a lock, and the estimate is published
-    from there: a hop through the event loop would add about half a millisecond to every scan's
-    latency. The event loop owns the rest (stall polling, diagnostics, ``estimate/state``
-    queries, stopping), taking the same lock. The node's outputs only ever flow away from it, so
-    a put blocked by back-pressure in the callback only slows the inputs; it cannot deadlock.
+    odom and scan arrive through Zenoh FIFO channels, each read by a thread of this node that
+    runs the logic under a lock and publishes the estimate at once: a hop through the event loop
+    would add about 0.3 ms to every scan's latency, and no Zenoh callback blocks or calls Zenoh.
+    The event loop owns the rest (end-of-stream markers, stall polling, diagnostics,
+    ``estimate/state`` queries, stopping), under the same lock. A full channel back-pressures
+    Zenoh; the node's outputs only flow away from it, so a blocked put cannot deadlock.
     """
     import zenoh
 
@@ -296,8 +300,6 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     step_us: list[float] = []
     final_diag_sent = False
     lock = threading.Lock()
-    loop = asyncio.get_running_loop()
-    done = asyncio.Event()
     failure: list[BaseException] = []
 
     def publish(key: str, data: bytes) -> None:
@@ -309,36 +311,42 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
 
     logic = EstimatorLogic(cfg, keys, initial_pose, sink=publish)
 
-    def wake(event_setter) -> None:
+    def read_inputs(sub, key: str) -> None:
+        """One input stream, on its own thread, until the subscriber is undeclared."""
         try:
-            loop.call_soon_threadsafe(event_setter)
-        except RuntimeError:  # loop closed during shutdown
-            pass
-
-    def on_sample(sample) -> None:
-        key, data = str(sample.key_expr), sample.payload.to_bytes()
-        with lock:
-            if logic.finished or failure:
-                return
-            t0 = time.perf_counter()
-            try:
-                if "/eos/" in key:
-                    logic.on_eos(key, data, time.monotonic())
-                else:
+            for sample in sub:  # blocks in Zenoh with the GIL released
+                data = sample.payload.to_bytes()
+                with lock:
+                    if logic.finished or failure:
+                        continue
+                    t0 = time.perf_counter()
                     logic.on_input(key, data, time.monotonic())
-            except Exception as exc:  # a bug, not bad input: stop the node with it
-                failure.append(exc)
-            step_us.append((time.perf_counter() - t0) * 1e6)
-            if logic.finished or failure:
-                wake(done.set)
+                    step_us.append((time.perf_counter() - t0) * 1e6)
+                    if logic.finished:
+                        ctx.inbox.notify()
+        except Exception as exc:  # a bug, not bad input (that is counted): stop the node with it
+            failure.append(exc)
+            ctx.inbox.notify()
+
+    queries: asyncio.Queue = asyncio.Queue()
+    loop = asyncio.get_running_loop()
 
     def on_query(query) -> None:
         try:
-            with lock:
-                data = encode(logic.snapshot())
-            query.reply(keys.estimate_state, data, encoding=zenoh.Encoding.APPLICATION_JSON.with_schema("StateSnapshot"))
-        finally:
+            loop.call_soon_threadsafe(queries.put_nowait, query)
+        except RuntimeError:  # loop closed during shutdown
             query.drop()
+
+    async def answer_queries() -> None:
+        while True:
+            query = await queries.get()
+            try:
+                with lock:
+                    data = encode(logic.snapshot())
+                query.reply(keys.estimate_state, data,
+                            encoding=zenoh.Encoding.APPLICATION_JSON.with_schema("StateSnapshot"))
+            finally:
+                query.drop()
 
     # the pose, small and what latency-sensitive subscribers wait for, may take a low-latency link
     pose_pubs = await asyncio.to_thread(ctx.small_message_publishers)
@@ -346,27 +354,41 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     for key, schema in ((keys.estimate_map, "MapEstimate"), (keys.estimate_stats, "FilterStats"),
                         (eos_key, "EndOfStream")):
         ctx.pubs.get(key, schema)
-    subs = [ctx.session.declare_subscriber(k, on_sample) for k in (keys.odom, keys.scan, keys.ns + "/eos/*")]
+    inputs = [(ctx.session.declare_subscriber(k, zenoh.handlers.FifoChannel(INPUT_QUEUE)), k)
+              for k in (keys.odom, keys.scan)]
+    readers = [threading.Thread(target=read_inputs, args=(sub, k), name=f"estimator {keys.suffix(k)}", daemon=True)
+               for sub, k in inputs]
+    for t in readers:
+        t.start()
+    ctx.subscribe(keys.ns + "/eos/*")
     queryable = ctx.session.declare_queryable(keys.estimate_state, on_query)
     await pose_pubs.wait_matching([keys.estimate_pose], timeout=5.0, required=False)
     ctx.ready()
-    waits = [asyncio.ensure_future(ctx.stop.wait()), asyncio.ensure_future(done.wait())]
+    answering = asyncio.ensure_future(answer_queries())
     next_diag = time.monotonic() + diag_period
     try:
-        while not done.is_set() and not ctx.stop.is_set():
-            await asyncio.wait(waits, timeout=0.2, return_when=asyncio.FIRST_COMPLETED)
+        while True:
+            item = await ctx.inbox.next(timeout=0.2)
+            if item is None:  # stopped
+                break
             with lock:
                 if logic.finished or failure:
                     break
                 now = time.monotonic()
+                if item is not TIMEOUT:
+                    logic.on_eos(*item, now)
+                    if logic.finished:
+                        break
                 logic.poll(now)
                 if now >= next_diag:
                     next_diag = now + diag_period
                     ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, step_us))
                     step_us.clear()
-        # no more inputs (undeclaring waits for a callback in progress, so not on the loop)
-        for sub in subs:
+        # no more inputs: undeclaring ends the readers (it waits for one in progress: not on the loop)
+        for sub, _ in inputs:
             await asyncio.to_thread(sub.undeclare)
+        for t in readers:
+            await asyncio.to_thread(t.join)
         if failure:
             raise failure[0]
         with lock:
@@ -375,8 +397,7 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
             log.info("dropped inputs: %s", dict(logic.drops.counts))
         return 0
     finally:
-        for w in waits:
-            w.cancel()
+        answering.cancel()
         queryable.undeclare()
 
 

@@ -166,12 +166,16 @@ class Inbox:
     def close(self) -> None:
         self.queue.put_nowait(None)
 
+    def notify(self) -> None:
+        """Wake the reader without an item (it sees ``TIMEOUT``); callable from any thread."""
+        self._put(TIMEOUT)
+
     def drain(self) -> list:
         """Everything already queued (sentinels skipped), without waiting."""
         items = []
         while not self.queue.empty():
             item = self.queue.get_nowait()
-            if item is not None:
+            if item is not None and item is not TIMEOUT:
                 items.append(item)
         return items
 
