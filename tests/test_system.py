@@ -12,6 +12,7 @@ import threading
 import time
 import uuid
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -20,7 +21,7 @@ from nodes.info import summarize
 from nodes.mcaplog import McapRecorder, read_log
 from nodes.replay import ReplayInputs, replay_in_process
 from nodes.runtime import free_tcp_endpoint, zenoh_config
-from schemas import InputSeq, Keys, PoseEstimate, Pose2D, decode, encode
+from schemas import InputSeq, Keys, PoseEstimate, Pose2D, StateSnapshot, decode, encode
 from tests.helpers import generate_inputs, run_estimator, small_scenario
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -68,7 +69,15 @@ def test_launch_records_every_channel_and_an_outside_client_decodes_estimates(ns
     proc, endpoint = launch(ns, out, "--rate", "2", "--duration", "12")
     sub = subprocess.run([sys.executable, str(ROOT / "examples" / "subscribe_estimate.py"), endpoint, ns, "5"],
                          capture_output=True, text=True, timeout=60)
+    with zenoh.open(zenoh_config("client", [endpoint], ())) as session:
+        replies = list(session.get(Keys(ns).estimate_state, timeout=10.0))
     rc, stdout, stderr = finish(proc)
+    assert len(replies) == 1 and replies[0].ok is not None, replies
+    state = decode(StateSnapshot, replies[0].ok.payload.to_bytes())
+    n = 3 + 2 * len(state.landmark_ids)
+    assert len(state.mean) == n and len(state.covariance) == n * n and state.landmark_ids
+    cov = np.array(state.covariance).reshape(n, n)
+    assert np.array_equal(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
     assert rc == 0, stderr
     lines = sub.stdout.splitlines()
     assert len(lines) == 5 and all(line.startswith("t=") and " x=" in line for line in lines), sub.stderr
