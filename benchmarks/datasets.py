@@ -17,11 +17,13 @@ from threadpoolctl import threadpool_limits
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from nodes.evaluate import Evaluation  # noqa: E402
+from nodes.evaluate import Evaluation, align_se2  # noqa: E402
 from nodes.importers import import_mrclam, import_victoria_park, write_import  # noqa: E402
 from nodes.mcaplog import read_log  # noqa: E402
 from nodes.replay import ReplayInputs, replay_in_process  # noqa: E402
 from schemas import FilterStats, Keys, MapEstimate, PoseEstimate, decode  # noqa: E402
+from schemas.scenario import parse_scenario  # noqa: E402
+from slamcore import EkfSlam, FilterConfig, Observation  # noqa: E402
 
 
 def run(res, tmp: pathlib.Path, name: str) -> tuple[dict, pathlib.Path]:
@@ -32,6 +34,44 @@ def run(res, tmp: pathlib.Path, name: str) -> tuple[dict, pathlib.Path]:
     return {"events": out["events"], "replay_s": round(time.perf_counter() - t0, 2)}, est
 
 
+def known_map_localisation(res) -> dict:
+    """The same data and filter, but starting from the true map (localisation only), straight
+    through slamcore: what the odometry and camera allow once mapping errors are out of the way.
+    Also how much of the run the robot spends more than 5 s from its last landmark sighting."""
+    sc = parse_scenario(res.scenario_toml)
+    e = sc.estimator
+    cfg = FilterConfig(v_std=e.v_std, omega_std=e.omega_std, range_std=e.range_std, bearing_std=e.bearing_std,
+                       gate_prob=e.gate_prob, initial_pose_std=tuple(e.initial_pose_std))
+    layout = next(m for k, m in res.messages if k.endswith("truth/landmarks"))
+    ids = [lm.id for lm in layout.landmarks]
+    n = 3 + 2 * len(ids)
+    mean = np.r_[sc.robot.initial_pose, np.array([(lm.x, lm.y) for lm in layout.landmarks]).ravel()]
+    cov = np.eye(n) * 1e-6
+    cov[:3, :3] = np.diag(np.square(e.initial_pose_std))
+    ekf = EkfSlam.from_prior(cfg, mean, cov, ids)
+    inputs = sorted(((m.stamp_ns, k.endswith("scan"), m) for k, m in res.messages if k.endswith(("/odom", "/scan"))),
+                    key=lambda x: x[:2])
+    truth = np.array([(m.stamp_ns, m.x, m.y) for k, m in res.messages if k.endswith("truth/pose")], dtype=float)
+    est, scan_t = [], []
+    for t, is_scan, m in inputs:
+        if is_scan:
+            ekf.update([Observation(o.range, o.bearing, o.landmark_id, o.range_std, o.bearing_std)
+                        for o in m.observations], m.range_std, m.bearing_std)
+            scan_t.append(t)
+        else:
+            ekf.predict(m.v, m.omega, m.dt, m.v_std, m.omega_std)
+        if truth[0, 0] <= t <= truth[-1, 0]:
+            est.append((t, *ekf.pose[:2]))
+    est = np.array(est, dtype=float)
+    gt = np.stack([np.interp(est[:, 0], truth[:, 0], truth[:, 1]), np.interp(est[:, 0], truth[:, 0], truth[:, 2])], 1)
+    R, t = align_se2(est[:, 1:], gt)
+    scan_t = np.array(scan_t, dtype=float)
+    last = np.searchsorted(scan_t, est[:, 0], side="right") - 1
+    since = np.where(last >= 0, est[:, 0] - scan_t[np.maximum(last, 0)], np.inf) / 1e9
+    return {"known_map_ate_aligned_rmse_m": round(float(np.sqrt(np.mean(np.sum((est[:, 1:] @ R.T + t - gt) ** 2, 1)))), 4),
+            "time_over_5s_from_a_sighting": round(float(np.mean(since > 5.0)), 3)}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print JSON lines (default)")
@@ -39,7 +79,7 @@ def main():
     args = ap.parse_args()
     base = pathlib.Path(args.datasets)
     threadpool_limits(1)
-    ates = []
+    ates, known_ates = [], []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
         for robot in range(1, 6):
@@ -47,11 +87,14 @@ def main():
             timing, est = run(res, tmp, f"mrclam6_robot{robot}")
             rep = Evaluation(est).report()
             ates.append(rep["ate_aligned_rmse_m"])
+            known = known_map_localisation(res)
+            known_ates.append(known["known_map_ate_aligned_rmse_m"])
             print(json.dumps({"dataset": "MRCLAM6", "robot": robot, **timing,
-                              **{k: round(v, 4) if isinstance(v, float) else v for k, v in rep.items()},
+                              **{k: round(v, 4) if isinstance(v, float) else v for k, v in rep.items()}, **known,
                               "calibration": {k: v for k, v in res.counts.items() if k.startswith("calibrated")}}),
                   flush=True)
-        print(json.dumps({"dataset": "MRCLAM6", "mean_ate_aligned_rmse_m": round(float(np.mean(ates)), 4)}))
+        print(json.dumps({"dataset": "MRCLAM6", "mean_ate_aligned_rmse_m": round(float(np.mean(ates)), 4),
+                          "mean_known_map_ate_aligned_rmse_m": round(float(np.mean(known_ates)), 4)}))
         res = import_victoria_park(base / "victoria_park_gtsam" / "victoria_park.txt")
         timing, est = run(res, tmp, "victoria_park")
         c = read_log(est)
