@@ -224,6 +224,11 @@ class NodeContext:
     def subscribe(self, key: str) -> None:
         self._subs.append(self.inbox.subscribe(self.session, key))
 
+    @property
+    def published(self) -> bool:
+        """Whether this node has put any message."""
+        return self.pubs.published or (self._low_latency_session is not None and self._small_pubs.published)
+
     def small_message_publishers(self) -> Publishers:
         """Publishers for small fixed-size messages (under 64 KiB, e.g. a pose) on a second session
         that offers the low-latency transport, when this node is a client of a router; else the
@@ -303,7 +308,7 @@ async def run_node(name: str, args, body) -> int:
     finally:
         # zenoh-python has no flush: closing right after the last puts was seen to lose the
         # tail of a stream still queued for sending, so a node that published lingers first.
-        if ctx.pubs.published or (ctx._low_latency_session is not None and ctx._small_pubs.published):
+        if ctx.published:
             await asyncio.sleep(LINGER_S)
         ctx.close()
 
