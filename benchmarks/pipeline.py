@@ -5,6 +5,9 @@
    flat out (the fastest sustained rate, back-pressured, lossless).
 2. ``zslam launch --rate 0`` on the default scenario: real-time factor, with every count checked.
 
+Beside each paced run, a separate process sleeps 10 ms at a time and records how late it wakes:
+the machine's own scheduling delay, the floor under any p99 measured in the same run.
+
 Usage: python benchmarks/pipeline.py --json
 """
 
@@ -14,6 +17,7 @@ import json
 import os
 import pathlib
 import re
+import signal
 import subprocess
 import sys
 import tempfile
@@ -30,6 +34,30 @@ from nodes.runtime import Inbox, Publishers, free_tcp_endpoint, open_session, ze
 from schemas import Keys, PoseEstimate, decode  # noqa: E402
 from schemas.scenario import RandomLandmarks  # noqa: E402
 from tests.helpers import generate_inputs  # noqa: E402
+
+
+WAKE_PROBE = """
+import sys, time
+late = []
+try:
+    while True:
+        t = time.perf_counter(); time.sleep(0.01); late.append((time.perf_counter() - t - 0.01) * 1e3)
+except KeyboardInterrupt:
+    late.sort()
+    print(late[len(late) // 2], late[int(len(late) * 0.99)], sum(x > 5 for x in late) / len(late))
+"""
+
+
+def start_wake_probe() -> subprocess.Popen:
+    """A process measuring how late this machine wakes a sleeper (stop it with stop_wake_probe)."""
+    return subprocess.Popen([sys.executable, "-c", WAKE_PROBE], stdout=subprocess.PIPE, text=True)
+
+
+def stop_wake_probe(probe: subprocess.Popen) -> dict:
+    probe.send_signal(signal.SIGINT)
+    p50, p99, over5 = map(float, probe.communicate(timeout=10)[0].split())
+    return {"os_wake_late_p50_ms": round(p50, 3), "os_wake_late_p99_ms": round(p99, 3),
+            "os_wakes_over_5ms_late": round(over5, 4)}
 
 
 async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
@@ -54,6 +82,7 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
                              *(["--express"] if express else [])],
                             cwd=ROOT, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}, stderr=subprocess.DEVNULL)
     sent: dict[int, float] = {}
+    probe = start_wake_probe() if rate > 0 else None
     try:
         await pubs.wait_matching([keys.odom, keys.scan], timeout=60)
         # the estimator declares its liveliness once its own publishers have routes to us
@@ -81,6 +110,7 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
     finally:
         proc.terminate()
         proc.wait()
+        baseline = stop_wake_probe(probe) if probe else {}
         sub.undeclare()
         pubs.undeclare()
         session.close()
@@ -89,7 +119,7 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
             "latency_p50_ms": round(float(np.percentile(lat, 50)), 3),
             "latency_p99_ms": round(float(np.percentile(lat, 99)), 3),
             "input_events_per_s": round(len(inputs) / total),  # until the last estimate arrived
-            "lost": len(sent) - len(lat), "lost_seqs": sorted(set(sent) - set(received))[:10]}
+            "lost": len(sent) - len(lat), "lost_seqs": sorted(set(sent) - set(received))[:10], **baseline}
 
 
 def launch_rate0() -> dict:
