@@ -50,7 +50,10 @@ def test_mrclam_import_counts_and_first_messages():
     assert odom[0].omega == pytest.approx(w * cal["omega_scale"] + v * cal["curvature_per_m"], rel=1e-3)
     assert all(b.stamp_ns > a.stamp_ns for a, b in zip(odom, odom[1:]))
     scans = by_kind[RangeBearingScan]
-    assert scans[0].stamp_ns == 1248444189599000000
+    latency_ns = round(cal["camera_latency_s"] * 1e9)
+    assert 0 <= latency_ns <= 200_000_000
+    # stamped when the image was taken: the logged time less the camera's latency
+    assert scans[0].stamp_ns == 1248444189599000000 - latency_ns
     # the first row (barcode 14) is robot 2, dropped; barcode 90 is subject 15
     assert [o.landmark_id for o in scans[0].observations] == [15]
     # the camera's depth along its axis becomes a distance; bearing offset and scale removed
