@@ -41,7 +41,8 @@ def known_map_localisation(res) -> dict:
     sc = parse_scenario(res.scenario_toml)
     e = sc.estimator
     cfg = FilterConfig(v_std=e.v_std, omega_std=e.omega_std, range_std=e.range_std, bearing_std=e.bearing_std,
-                       gate_prob=e.gate_prob, initial_pose_std=tuple(e.initial_pose_std))
+                       gate_prob=e.gate_prob, initial_pose_std=tuple(e.initial_pose_std),
+                       first_estimate_jacobians=e.first_estimate_jacobians)
     layout = next(m for k, m in res.messages if k.endswith("truth/landmarks"))
     ids = [lm.id for lm in layout.landmarks]
     n = 3 + 2 * len(ids)

@@ -46,6 +46,7 @@ def filter_config(cfg: EstimatorConfig) -> FilterConfig:
         gate_prob=cfg.gate_prob,
         joseph=cfg.joseph,
         initial_pose_std=cfg.initial_pose_std,
+        first_estimate_jacobians=cfg.first_estimate_jacobians,
     )
 
 

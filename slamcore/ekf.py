@@ -37,6 +37,12 @@ class FilterConfig:
 
     ``pose_noise_std`` is an additive per-predict (x, y, theta) noise (the seed's Q_pose) or None;
     ``gate_prob`` is the chi-square probability of the individual-compatibility gate (None: off).
+    ``first_estimate_jacobians`` linearises as the FEJ-EKF does (Huang, Mourikis and Roumeliotis,
+    2008): the motion Jacobian at the pose predicted before the last update and the observation
+    Jacobian at each landmark's first estimate. The standard EKF's Jacobians at the updated
+    estimates make the global position and heading look observable, so its heading variance
+    shrinks without information and the filter grows overconfident over long runs; FEJ keeps
+    them unobservable, as they are. Off is the seed's filter.
     """
 
     v_std: float = 0.1
@@ -47,6 +53,7 @@ class FilterConfig:
     gate_prob: float | None = 0.999
     joseph: bool = False
     initial_pose_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
+    first_estimate_jacobians: bool = False
 
     @property
     def gate_threshold(self) -> float:
@@ -110,6 +117,10 @@ class EkfSlam:
         self._ids: list[int] = []
         self._slot: dict[int, int] = {}
         self._version = 0  # bumped by every change of the state
+        # first-estimate Jacobians: each landmark's first estimate (in its slot) and the position
+        # of the last predict, before any update since
+        self._first = np.zeros(size)
+        self._predicted_xy = self._mean[:2].copy()
 
     @classmethod
     def from_prior(cls, config: FilterConfig, mean, cov, landmark_ids) -> "EkfSlam":
@@ -125,6 +136,8 @@ class EkfSlam:
         ekf._mean[:n] = mean
         ekf._mean[2] = wrap_angle(mean[2])
         ekf._P[:n, :n] = cov
+        ekf._first[:n] = ekf._mean[:n]
+        ekf._predicted_xy = ekf._mean[:2].copy()
         ekf._ids = ids
         ekf._slot = {lid: 3 + 2 * k for k, lid in enumerate(ids)}
         if len(ekf._slot) != len(ids):
@@ -192,6 +205,7 @@ class EkfSlam:
         n = self._n
         P, mean = self._P, self._mean
         mean[s:n - 2] = mean[s + 2:n]
+        self._first[s:n - 2] = self._first[s + 2:n]
         P[s:n - 2, :n] = P[s + 2:n, :n]
         P[:n - 2, s:n - 2] = P[:n - 2, s + 2:n]
         self._n = n - 2
@@ -236,6 +250,10 @@ class EkfSlam:
         n = self._n
         pose = self._mean[:3]
         fx, fu = motion_jacobians(pose, v, omega, dt)
+        new_pose = motion(pose, v, omega, dt)
+        if cfg.first_estimate_jacobians:
+            fx[0, 2] = self._predicted_xy[1] - new_pose[1]
+            fx[1, 2] = new_pose[0] - self._predicted_xy[0]
         q = process_noise(
             fu,
             cfg.v_std if v_std is None else v_std,
@@ -244,7 +262,7 @@ class EkfSlam:
         )
         prr = fx @ self._block(0, 3) @ fx.T + q
         cross = self._P[3:n, :3] @ fx.T
-        return PreparedPredict(motion(pose, v, omega, dt), 0.5 * (prr + prr.T), cross, self._version)
+        return PreparedPredict(new_pose, 0.5 * (prr + prr.T), cross, self._version)
 
     def apply_predict(self, prepared: "PreparedPredict") -> None:
         """Apply a prepared predict; refused if the state changed since it was prepared."""
@@ -253,6 +271,7 @@ class EkfSlam:
         n = self._n
         self._version += 1
         self._mean[:3] = prepared.pose
+        self._predicted_xy[:] = prepared.pose[:2]
         self._P[:3, :3] = prepared.pose_cov
         self._P[3:n, :3] = prepared.cross
 
@@ -301,6 +320,10 @@ class EkfSlam:
         oc = np.array([col_of[s] for s in obs_slots])
         cols_arr = np.array([0, 1, 2, *(x for s in slots for x in (s, s + 1))])
         Hc, nu = _linearize(mean[cols_arr], oc, z)
+        if self.config.first_estimate_jacobians:
+            at = self._first[cols_arr]
+            at[:2] = self._predicted_xy
+            Hc, _ = _linearize(at, oc, z)
         Pc = self._columns(slots)  # n x c, columns in the order of cols_arr
         Pcc = Pc[cols_arr]
         S = Hc @ Pcc @ Hc.T
@@ -345,11 +368,17 @@ class EkfSlam:
         P = self._P
         pose = self._mean[:3]
         m, gx, gz = inverse_observation(pose, (ob.range, ob.bearing))
+        if self.config.first_estimate_jacobians:
+            # the lever arm from the position the update was linearised at, so the landmark
+            # joins the unobservable directions the robot is in
+            gx[0, 2] = self._predicted_xy[1] - m[1]
+            gx[1, 2] = m[0] - self._predicted_xy[0]
         robot = self._columns([])  # n x 3
         P[n : n + 2, :n] = gx @ robot.T
         mm = gx @ robot[:3] @ gx.T + (gz * np.array(ob.variances(r_var, b_var))) @ gz.T
         P[n : n + 2, n : n + 2] = 0.5 * (mm + mm.T)
         self._mean[n : n + 2] = m
+        self._first[n : n + 2] = m
         self._slot[ob.landmark_id] = n
         self._ids.append(ob.landmark_id)
         self._n = n + 2
@@ -364,7 +393,9 @@ class EkfSlam:
         P[:n, :n] = self._P[:n, :n]
         mean = np.zeros(new_cap)
         mean[:n] = self._mean[:n]
-        self._P, self._mean = P, mean
+        first = np.zeros(new_cap)
+        first[:n] = self._first[:n]
+        self._P, self._mean, self._first = P, mean, first
 
 
 def _linearize(x: np.ndarray, oc: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

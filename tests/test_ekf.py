@@ -265,3 +265,131 @@ def test_per_observation_noise_overrides_the_scans():
     c.update([Observation(z[0][0], z[0][1], 100), Observation(z[1][0], z[1][1], 107)], range_std=0.1)
     np.testing.assert_allclose(a.cov, b.cov, atol=1e-15)
     assert not np.allclose(a.cov, c.cov)
+
+
+# -- first-estimate Jacobians (FEJ-EKF) ------------------------------------------------------------
+FEJ = FilterConfig(v_std=0.1, omega_std=0.05, range_std=0.1, bearing_std=0.02, gate_prob=None,
+                   first_estimate_jacobians=True)
+
+
+def numerical_jacobian(f, x, eps=1e-7):
+    fx = f(x)
+    J = np.zeros((len(fx), len(x)))
+    for i in range(len(x)):
+        d = np.zeros(len(x))
+        d[i] = eps
+        J[:, i] = (f(x + d) - f(x - d)) / (2 * eps)
+    return J
+
+
+def test_first_estimate_jacobians_linearise_at_the_predicted_pose_and_first_landmark_estimates():
+    ekf = EkfSlam(FEJ, (0.0, 0.0, 0.1))
+    ekf.predict(1.0, 0.2, 0.5)
+    predicted_xy = ekf.pose[:2].copy()
+    ekf.update([Observation(3.0, 0.4, 7)])
+    first = ekf.landmark(7)[0].copy()
+    # a second sighting in a scan of its own: the pose and the landmark move, the linearisation does not
+    y0, P0 = ekf.mean.copy(), ekf.cov.copy()
+    z = np.array([3.2, 0.35])
+    ekf.update([Observation(*z, 7)])
+    at = np.r_[predicted_xy, y0[2], first]
+    H = numerical_jacobian(lambda s: observe(s[:3], s[3:5]), at)
+    S = H @ P0 @ H.T + np.diag([0.1**2, 0.02**2])
+    K = P0 @ H.T @ np.linalg.inv(S)
+    nu = z - observe(y0[:3], y0[3:5])
+    np.testing.assert_allclose(ekf.mean, y0 + K @ nu, atol=1e-9)
+    np.testing.assert_allclose(ekf.cov, P0 - K @ S @ K.T, atol=1e-9)
+    # the next predict's lever arm runs from the position predicted before the update
+    y1, P1 = ekf.mean.copy(), ekf.cov.copy()
+    ekf.predict(0.8, -0.3, 0.4)
+    new = motion(y1[:3], 0.8, -0.3, 0.4)
+    F = np.eye(5)
+    F[0, 2], F[1, 2] = predicted_xy[1] - new[1], new[0] - predicted_xy[0]
+    fu = numerical_jacobian(lambda u: motion(y1[:3], u[0], u[1], 0.4), np.array([0.8, -0.3]))
+    Q = np.zeros((5, 5))
+    Q[:3, :3] = fu @ np.diag([0.1**2, 0.05**2]) @ fu.T
+    np.testing.assert_allclose(ekf.mean[:3], new, atol=1e-12)
+    np.testing.assert_allclose(ekf.cov, F @ P1 @ F.T + Q, atol=1e-9)
+
+
+def test_first_estimate_jacobians_equal_the_standard_ones_until_an_update_moves_the_estimate():
+    a = EkfSlam(FEJ, (1.0, 2.0, 0.3))
+    b = EkfSlam(FilterConfig(**{**FEJ.__dict__, "first_estimate_jacobians": False}), (1.0, 2.0, 0.3))
+    for f in (a, b):
+        for k in range(20):
+            f.predict(0.5, 0.1 * math.sin(k), 0.1)
+        f.update([Observation(2.0, 0.3, 1), Observation(4.0, -0.5, 2)])  # new landmarks only
+    # the same lever arm, computed as a difference of positions instead of a chord: rounding apart
+    np.testing.assert_allclose(a.mean, b.mean, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(a.cov, b.cov, rtol=0, atol=1e-15)
+
+
+def test_first_estimate_jacobians_gain_no_heading_information_without_a_prior_map():
+    """With every landmark mapped from the robot, the global heading is unobservable: no
+    sighting can make it more certain than its prior. FEJ's heading variance never falls below
+    the prior's; the standard EKF's does (spurious information, the root of its overconfidence)."""
+    prior = (0.3, 0.3, 0.2)
+    lowest = {}
+    for fej in (False, True):
+        ratios = []
+        for seed_ in range(4):
+            world = World(np.random.default_rng(seed_), v_std=0.2, omega_std=0.1)
+            cfg = FilterConfig(v_std=0.2, omega_std=0.1, gate_prob=None, initial_pose_std=prior,
+                               first_estimate_jacobians=fej)
+            ekf = EkfSlam(cfg, world.pose)
+            low = math.inf
+            for _ in range(150):
+                odom, obs = world.step()
+                ekf.predict(*odom)
+                ekf.update(obs)
+                low = min(low, ekf.pose_cov[2, 2] / prior[2] ** 2)
+            ratios.append(low)
+        lowest[fej] = min(ratios)
+    assert lowest[True] >= 1.0 - 1e-9, lowest
+    assert lowest[False] < 0.1, lowest
+
+
+def test_first_estimate_jacobians_stay_consistent_where_the_standard_ekf_grows_overconfident():
+    runs, steps = 30, 200
+    noise = dict(v_std=0.2, omega_std=0.1, range_std=0.1, bearing_std=0.02)
+    lo, hi = chi2_bounds(3, runs)
+    late = {}
+    for fej in (False, True):
+        nees_sum = np.zeros(steps)
+        for r in range(runs):
+            world = World(np.random.default_rng(1000 + r), **noise)
+            world.landmarks = np.random.default_rng(99).uniform(-6, 6, size=(8, 2))
+            ekf = EkfSlam(FilterConfig(**noise, gate_prob=None, first_estimate_jacobians=fej), world.pose)
+            for k in range(steps):
+                odom, obs = world.step()
+                ekf.predict(*odom)
+                ekf.update(obs)
+                nees_sum[k] += nees(pose_error(ekf.pose, world.pose), ekf.pose_cov)
+        avg = nees_sum / runs
+        late[fej] = avg[3 * steps // 4:].mean()
+        if fej:
+            assert np.mean((avg >= lo) & (avg <= hi)) >= 0.85, avg
+    assert lo <= late[True] <= hi, late
+    assert late[False] > hi, late
+
+
+def test_first_estimates_follow_their_landmarks_through_growth_and_removal():
+    rng = np.random.default_rng(23)
+    base = random_filter(rng, 2, FEJ)
+    mean, cov, ids = base.mean, base.cov, base.landmark_ids
+    # the same state with an uncorrelated landmark 99 in the middle, removed again
+    mean3 = np.r_[mean[:5], [4.0, -4.0], mean[5:]]
+    cov3 = np.zeros((9, 9))
+    keep = [0, 1, 2, 3, 4, 7, 8]
+    cov3[np.ix_(keep, keep)] = cov
+    cov3[5:7, 5:7] = np.eye(2)
+    a = EkfSlam.from_prior(FEJ, mean, cov, ids)
+    b = EkfSlam.from_prior(FEJ, mean3, cov3, [ids[0], 99, ids[1]])
+    b.remove_landmark(99)
+    for k in range(40):  # new landmarks beyond the capacity of the prior
+        for f in (a, b):
+            f.predict(0.5, 0.2, 0.1)
+            z = [observe(f.pose, f.mean[3 + 2 * s: 5 + 2 * s]) + [0.05, -0.01] for s in range(2)]
+            f.update([Observation(*z[0], ids[0]), Observation(*z[1], ids[1]), Observation(3.0, 0.1 * k, 500 + k)])
+    np.testing.assert_array_equal(a.mean, b.mean)
+    np.testing.assert_array_equal(a.cov, b.cov)
