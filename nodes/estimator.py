@@ -28,7 +28,7 @@ from schemas import (
     encode,
 )
 from schemas.scenario import Estimator as EstimatorConfig
-from slamcore import EkfSlam, FilterConfig, Observation
+from slamcore import EkfSlam, FilterConfig, Observation, UpdateResult
 from slamcore.mapping import ManagedMap, MapPolicy
 
 log = logging.getLogger("zslam.estimator")
@@ -234,7 +234,18 @@ class EstimatorLogic:
         return out
 
     def _update(self, msg):
-        """The scan update: ids from the message (known) or from association (nn, jcbb)."""
+        """The scan update, or, if the filter has become numerically unusable (a covariance that
+        is no longer positive definite), a counted and logged drop of the scan's sightings."""
+        try:
+            return self._fuse(msg)
+        except np.linalg.LinAlgError as err:
+            self.drops.drop(self.keys.scan, "not fused: the filter's covariance is not positive definite",
+                            f"seq {msg.seq} stamp {msg.stamp_ns}: {err}")
+            ids = [o.landmark_id for o in msg.observations]
+            return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0, rejected=ids), [None] * len(ids), 0
+
+    def _fuse(self, msg):
+        """Fuse a scan: ids from the message (known) or from association (nn, jcbb)."""
         cfg = self.cfg
         if self.managed is not None:
             r_std = msg.range_std if msg.range_std is not None else cfg.range_std

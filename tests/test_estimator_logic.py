@@ -161,3 +161,26 @@ def test_an_unknown_association_policy_is_refused_not_ignored():
     cfg.association = "magic"
     with pytest.raises(ValueError, match="unknown association policy 'magic'"):
         EstimatorLogic(cfg, KEYS)
+
+
+def test_a_numerically_broken_filter_drops_scans_with_a_count_instead_of_crashing():
+    from schemas import FilterStats, RangeBearing, RangeBearingScan
+    from slamcore import EkfSlam
+
+    scenario = small_scenario()
+    logic = EstimatorLogic(scenario.estimator, KEYS)
+    cov = np.eye(5)
+    cov[3, 3] = -5.0  # what divergence leaves behind: a covariance with a negative eigenvalue
+    logic.ekf = EkfSlam.from_prior(logic.ekf.config, np.array([0.0, 0.0, 0.0, 3.0, 0.0]), cov, [7])
+    out = []
+    for k in range(3):
+        out += logic.on_input(KEYS.odom, encode(Odometry(stamp_ns=(k + 1) * 100, seq=k, v=1.0, omega=0.0, dt=0.1)))
+        out += logic.on_input(KEYS.scan, encode(RangeBearingScan(
+            stamp_ns=(k + 1) * 100, seq=k, observations=[RangeBearing(range=2.9, bearing=0.0, landmark_id=7)])))
+    out += logic.finish()
+    assert logic.processed == 6
+    (cause, count), = logic.drops.counts.items()
+    assert "not positive definite" in cause and count == 3
+    stats = [decode(FilterStats, d) for key, d in out if key == KEYS.estimate_stats]
+    assert [(s.accepted, s.rejected) for s in stats] == [(0, 1)] * 3
+    assert sum(key == KEYS.estimate_pose for key, _ in out) == 6
