@@ -1,5 +1,6 @@
 """Real data end to end: import, in-process replay and evaluation of every MRCLAM dataset-6 robot
-and of Victoria Park. One JSON line per run.
+and of Victoria Park. One JSON line per run; each MRCLAM robot also with the standard EKF (no FEJ)
+and with the true map (localisation only), for comparison.
 
 Usage: python benchmarks/datasets.py --json [--datasets ../shared/datasets]
 """
@@ -32,6 +33,18 @@ def run(res, tmp: pathlib.Path, name: str) -> tuple[dict, pathlib.Path]:
     t0 = time.perf_counter()
     out = replay_in_process(ReplayInputs(src), est)
     return {"events": out["events"], "replay_s": round(time.perf_counter() - t0, 2)}, est
+
+
+def standard_ekf(tmp: pathlib.Path, name: str) -> dict:
+    """The same log through the standard EKF (Jacobians at the current estimates, not FEJ)."""
+    inputs = ReplayInputs(tmp / f"{name}.mcap")
+    inputs.scenario.estimator.first_estimate_jacobians = False
+    est = tmp / f"{name}.standard.mcap"
+    replay_in_process(inputs, est)
+    rep = Evaluation(est).report()
+    return {"standard_ekf_ate_aligned_rmse_m": round(rep["ate_aligned_rmse_m"], 4),
+            "standard_ekf_nees_mean": round(rep["nees_mean"], 2),
+            "standard_ekf_landmark_aligned_rmse_m": round(rep["landmark_aligned_rmse_m"], 4)}
 
 
 def known_map_localisation(res) -> dict:
@@ -80,7 +93,7 @@ def main():
     args = ap.parse_args()
     base = pathlib.Path(args.datasets)
     threadpool_limits(1)
-    ates, known_ates = [], []
+    ates, known_ates, standard_ates = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
         for robot in range(1, 6):
@@ -90,12 +103,16 @@ def main():
             ates.append(rep["ate_aligned_rmse_m"])
             known = known_map_localisation(res)
             known_ates.append(known["known_map_ate_aligned_rmse_m"])
+            standard = standard_ekf(tmp, f"mrclam6_robot{robot}")
+            standard_ates.append(standard["standard_ekf_ate_aligned_rmse_m"])
             print(json.dumps({"dataset": "MRCLAM6", "robot": robot, **timing,
                               **{k: round(v, 4) if isinstance(v, float) else v for k, v in rep.items()}, **known,
+                              **standard,
                               "calibration": {k: v for k, v in res.counts.items() if k.startswith("calibrated")}}),
                   flush=True)
         print(json.dumps({"dataset": "MRCLAM6", "mean_ate_aligned_rmse_m": round(float(np.mean(ates)), 4),
-                          "mean_known_map_ate_aligned_rmse_m": round(float(np.mean(known_ates)), 4)}))
+                          "mean_known_map_ate_aligned_rmse_m": round(float(np.mean(known_ates)), 4),
+                          "mean_standard_ekf_ate_aligned_rmse_m": round(float(np.mean(standard_ates)), 4)}))
         res = import_victoria_park(base / "victoria_park_gtsam" / "victoria_park.txt")
         timing, est = run(res, tmp, "victoria_park")
         c = read_log(est)

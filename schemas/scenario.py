@@ -75,7 +75,7 @@ class Estimator(Strict):
     initial_pose_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
     gate_prob: float | None = 0.999
     joseph: bool = False
-    # FEJ-EKF linearisation (slamcore.FilterConfig): consistent over long runs; false for the seed's
+    # FEJ-EKF linearisation (slamcore.FilterConfig): consistent over long runs; false: the seed's filter
     first_estimate_jacobians: bool = True
     map_period: float = 1.0
     stall_timeout: float = 5.0

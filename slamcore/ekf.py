@@ -319,11 +319,11 @@ class EkfSlam:
         z = table[:, 1:3]
         oc = np.array([col_of[s] for s in obs_slots])
         cols_arr = np.array([0, 1, 2, *(x for s in slots for x in (s, s + 1))])
-        Hc, nu = _linearize(mean[cols_arr], oc, z)
+        at = None
         if self.config.first_estimate_jacobians:
             at = self._first[cols_arr]
             at[:2] = self._predicted_xy
-            Hc, _ = _linearize(at, oc, z)
+        Hc, nu = _linearize(mean[cols_arr], oc, z, at)
         Pc = self._columns(slots)  # n x c, columns in the order of cols_arr
         Pcc = Pc[cols_arr]
         S = Hc @ Pcc @ Hc.T
@@ -398,13 +398,19 @@ class EkfSlam:
         self._P, self._mean, self._first = P, mean, first
 
 
-def _linearize(x: np.ndarray, oc: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _linearize(x: np.ndarray, oc: np.ndarray, z: np.ndarray, at: np.ndarray | None = None):
     """The seed's stacked ``[H_x, H_m]`` of k observations at the states ``x`` = pose and the
     observed landmarks (observation j sees the landmark at ``x[oc[j]:oc[j]+2]``), and ``z - h(x)``
-    (bearings wrapped): (2k x len(x)), (2k,)."""
+    (bearings wrapped): (2k x len(x)), (2k,). With ``at``, the Jacobian is taken there instead
+    (same layout as ``x``; its heading is not used)."""
     k = len(oc)
     dx = x[oc] - x[0]
     dy = x[oc + 1] - x[1]
+    bearing = np.arctan2(dy, dx)
+    r_x = np.sqrt(np.maximum(dx * dx + dy * dy, 1e-12))
+    if at is not None:
+        dx = at[oc] - at[0]
+        dy = at[oc + 1] - at[1]
     q = np.maximum(dx * dx + dy * dy, 1e-12)
     r = np.sqrt(q)
     H = np.zeros((k, 2, len(x)))
@@ -417,8 +423,8 @@ def _linearize(x: np.ndarray, oc: np.ndarray, z: np.ndarray) -> tuple[np.ndarray
     H[ar, 0, oc], H[ar, 0, oc + 1] = hr
     H[ar, 1, oc], H[ar, 1, oc + 1] = hb
     err = np.empty((k, 2))
-    err[:, 0] = z[:, 0] - r
-    err[:, 1] = wrap_angles(z[:, 1] - wrap_angles(np.arctan2(dy, dx) - x[2]))
+    err[:, 0] = z[:, 0] - r_x
+    err[:, 1] = wrap_angles(z[:, 1] - wrap_angles(bearing - x[2]))
     return H.reshape(2 * k, len(x)), err.reshape(2 * k)
 
 
