@@ -29,7 +29,7 @@ from schemas import (
 )
 from schemas.scenario import Estimator as EstimatorConfig
 from slamcore import EkfSlam, FilterConfig, Observation, UpdateResult
-from slamcore.mapping import ManagedMap, MapPolicy
+from slamcore.mapping import ManagedMap, MapPolicy, RejectionStreaks
 
 log = logging.getLogger("zslam.estimator")
 
@@ -66,6 +66,9 @@ class EstimatorLogic:
         self.managed = None if cfg.association == "known" else ManagedMap(self.ekf, MapPolicy(
             cfg.association, cfg.gate_prob if cfg.gate_prob is not None else 0.999, cfg.new_landmark_gate_prob,
             cfg.promote_after, cfg.delete_after, cfg.provisional_lifetime, cfg.max_range, cfg.fov))
+        self.streaks = (RejectionStreaks(cfg.remap_after_rejections)
+                        if self.managed is None and cfg.remap_after_rejections > 0 else None)
+        self.remapped = 0
         self.buffer = ReorderBuffer(INPUT_STREAMS, cfg.stall_timeout)
         self.drops = DropCounter(logger)
         self.input_seq = {"odom": -1, "scan": -1}
@@ -259,6 +262,12 @@ class EstimatorLogic:
                 continue
             obs.append(Observation(o.range, o.bearing, o.landmark_id, o.range_std, o.bearing_std))
         res = self.ekf.update(obs, msg.range_std, msg.bearing_std)
+        if self.streaks is not None:
+            for lid in self.streaks.due(res):
+                self.ekf.remove_landmark(lid)
+                self.remapped += 1
+                self.log.info("landmark %d: sightings rejected %d scans in a row, re-mapped from its next one "
+                              "(scan seq %d)", lid, self.streaks.after, msg.seq)
         rejected = set(res.rejected)
         return res, [None if a in rejected else a for a in assoc], 0
 
@@ -428,4 +437,5 @@ def _diag(logic: EstimatorLogic, step_us: list[float]) -> bytes:
         "late": logic.late,
         "prepared_steps_used": logic.prepared_used,
         "prepared_steps_discarded": logic.prepared_discarded,
+        "landmarks_remapped": logic.remapped,
     })

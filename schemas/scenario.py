@@ -80,6 +80,9 @@ class Estimator(Strict):
     map_period: float = 1.0
     stall_timeout: float = 5.0
     association: str = "known"
+    # known association: a landmark whose sightings are gated out this many scans in a row is
+    # re-mapped from its next sighting (slamcore.mapping.RejectionStreaks); 0: never
+    remap_after_rejections: int = 3
     # unknown association (nn, jcbb): the gate beyond which an observation founds a new landmark,
     # sightings to promote a provisional landmark, and misses (predicted visible, not seen) to drop it
     new_landmark_gate_prob: float = 0.9999999
@@ -115,6 +118,8 @@ class Scenario(Strict):
             problems.append("estimator.association must be known, nn or jcbb")
         if self.estimator.gate_prob is not None and not 0.0 < self.estimator.gate_prob < 1.0:
             problems.append("estimator.gate_prob must be in (0, 1)")
+        if self.estimator.remap_after_rejections < 0:
+            problems.append("estimator.remap_after_rejections must be >= 0")
         if problems:
             raise ValueError("; ".join(problems))
 

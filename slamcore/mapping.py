@@ -96,3 +96,29 @@ class ManagedMap:
                 self.ekf.remove_landmark(lid)
                 del self.sightings[lid], self.misses[lid], self.age[lid]
                 self.deleted += 1
+
+
+class RejectionStreaks:
+    """Known association: which landmarks the map has wrong. A sighting the gate rejects once may
+    be a bad reading; a fixed, identified landmark whose sightings are rejected ``after`` scans in
+    a row is misplaced in the map (mapped from a badly drifted pose, say, where linearising
+    could not carry later corrections over to it). Such a landmark is due to leave the map, so
+    that its next sighting maps it afresh from the pose as it is now known."""
+
+    def __init__(self, after: int):
+        if after < 1:
+            raise ValueError("after must be at least 1")
+        self.after = after
+        self.streak: dict[int, int] = {}
+
+    def due(self, result: UpdateResult) -> list[int]:
+        """Count one scan's outcome; the ids now due for re-mapping (their streaks restart)."""
+        for lid in result.accepted:
+            self.streak[lid] = 0
+        due = []
+        for lid in result.rejected:
+            n = self.streak.get(lid, 0) + 1
+            self.streak[lid] = 0 if n >= self.after else n
+            if n >= self.after:
+                due.append(lid)
+        return due
