@@ -18,13 +18,14 @@ from threadpoolctl import threadpool_limits
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from nodes.estimator import filter_config  # noqa: E402
 from nodes.evaluate import Evaluation, align_se2  # noqa: E402
 from nodes.importers import import_mrclam, import_victoria_park, write_import  # noqa: E402
 from nodes.mcaplog import read_log  # noqa: E402
 from nodes.replay import ReplayInputs, replay_in_process  # noqa: E402
 from schemas import FilterStats, Keys, MapEstimate, PoseEstimate, decode  # noqa: E402
 from schemas.scenario import parse_scenario  # noqa: E402
-from slamcore import EkfSlam, FilterConfig, Observation  # noqa: E402
+from slamcore import EkfSlam, Observation  # noqa: E402
 
 
 def run(res, tmp: pathlib.Path, name: str) -> tuple[dict, pathlib.Path]:
@@ -53,9 +54,7 @@ def known_map_localisation(res) -> dict:
     Also how much of the run the robot spends more than 5 s from its last landmark sighting."""
     sc = parse_scenario(res.scenario_toml)
     e = sc.estimator
-    cfg = FilterConfig(v_std=e.v_std, omega_std=e.omega_std, range_std=e.range_std, bearing_std=e.bearing_std,
-                       gate_prob=e.gate_prob, initial_pose_std=tuple(e.initial_pose_std),
-                       first_estimate_jacobians=e.first_estimate_jacobians)
+    cfg = filter_config(e)
     layout = next(m for k, m in res.messages if k.endswith("truth/landmarks"))
     ids = [lm.id for lm in layout.landmarks]
     n = 3 + 2 * len(ids)
