@@ -120,7 +120,8 @@ class RejectionStreaks:
         due = []
         for lid in result.rejected:
             n = self.streak.get(lid, 0) + 1
-            self.streak[lid] = 0 if n >= self.after else n
             if n >= self.after:
                 due.append(lid)
+                n = 0
+            self.streak[lid] = n
         return due

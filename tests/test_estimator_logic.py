@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from nodes.estimator import EstimatorLogic
-from schemas import Keys, MapEstimate, Odometry, PoseEstimate, Pose2D, decode, encode
+from schemas import (FilterStats, Keys, MapEstimate, Odometry, PoseEstimate, Pose2D, RangeBearing, RangeBearingScan,
+                     decode, encode)
+from slamcore import EkfSlam
 from tests.helpers import generate_inputs, run_estimator, small_scenario
 
 KEYS = Keys("t")
@@ -164,40 +166,29 @@ def test_an_unknown_association_policy_is_refused_not_ignored():
         EstimatorLogic(cfg, KEYS)
 
 
-def test_a_numerically_broken_filter_drops_scans_with_a_count_instead_of_crashing():
-    from schemas import FilterStats, RangeBearing, RangeBearingScan
-    from slamcore import EkfSlam
+def _stationary_sightings(logic, ranges):
+    """A robot standing still, sighting landmark 7 straight ahead at each of ``ranges``, to the
+    end of the input; returns (outputs, the decoded stats)."""
+    out = []
+    for k, r in enumerate(ranges):
+        out += logic.on_input(KEYS.odom, encode(Odometry(stamp_ns=(k + 1) * 100, seq=k, v=0.0, omega=0.0, dt=0.1)))
+        out += logic.on_input(KEYS.scan, encode(RangeBearingScan(
+            stamp_ns=(k + 1) * 100, seq=k, observations=[RangeBearing(range=r, bearing=0.0, landmark_id=7)])))
+    out += logic.finish()
+    return out, [decode(FilterStats, d) for key, d in out if key == KEYS.estimate_stats]
 
-    scenario = small_scenario()
-    logic = EstimatorLogic(scenario.estimator, KEYS)
+
+def test_a_numerically_broken_filter_drops_scans_with_a_count_instead_of_crashing():
+    logic = EstimatorLogic(small_scenario().estimator, KEYS)
     cov = np.eye(5)
     cov[3, 3] = -5.0  # what divergence leaves behind: a covariance with a negative eigenvalue
     logic.ekf = EkfSlam.from_prior(logic.ekf.config, np.array([0.0, 0.0, 0.0, 3.0, 0.0]), cov, [7])
-    out = []
-    for k in range(3):
-        out += logic.on_input(KEYS.odom, encode(Odometry(stamp_ns=(k + 1) * 100, seq=k, v=1.0, omega=0.0, dt=0.1)))
-        out += logic.on_input(KEYS.scan, encode(RangeBearingScan(
-            stamp_ns=(k + 1) * 100, seq=k, observations=[RangeBearing(range=2.9, bearing=0.0, landmark_id=7)])))
-    out += logic.finish()
+    out, stats = _stationary_sightings(logic, [2.9] * 3)
     assert logic.processed == 6
     (cause, count), = logic.drops.counts.items()
     assert "not positive definite" in cause and count == 3
-    stats = [decode(FilterStats, d) for key, d in out if key == KEYS.estimate_stats]
     assert [(s.accepted, s.rejected) for s in stats] == [(0, 1)] * 3
     assert sum(key == KEYS.estimate_pose for key, _ in out) == 6
-
-
-def _stationary_sightings(logic, ranges):
-    """A robot standing still, sighting landmark 7 straight ahead at each of ``ranges``."""
-    from schemas import FilterStats, RangeBearing, RangeBearingScan
-
-    stats = []
-    for k, r in enumerate(ranges):
-        logic.on_input(KEYS.odom, encode(Odometry(stamp_ns=(k + 1) * 100, seq=k, v=0.0, omega=0.0, dt=0.1)))
-        out = logic.on_input(KEYS.scan, encode(RangeBearingScan(
-            stamp_ns=(k + 1) * 100, seq=k, observations=[RangeBearing(range=r, bearing=0.0, landmark_id=7)])))
-        stats += [decode(FilterStats, d) for key, d in out if key == KEYS.estimate_stats]
-    return stats
 
 
 def test_a_landmark_rejected_scans_in_a_row_is_remapped_from_its_next_sighting():
@@ -205,7 +196,7 @@ def test_a_landmark_rejected_scans_in_a_row_is_remapped_from_its_next_sighting()
     cfg.remap_after_rejections = 3
     logic = EstimatorLogic(cfg, KEYS)
     # mapped at 3 m, then seen at 2 m from a pose that is certain: the map has it wrong
-    stats = _stationary_sightings(logic, [3.0] * 5 + [2.0] * 6)
+    _, stats = _stationary_sightings(logic, [3.0] * 5 + [2.0] * 6)
     assert [(s.accepted, s.rejected, s.new_landmarks) for s in stats[5:]] == [
         (0, 1, 0), (0, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 0), (1, 0, 0)]
     assert logic.remapped == 1
@@ -216,7 +207,7 @@ def test_without_remapping_a_misplaced_landmark_stays_rejected():
     cfg = small_scenario().estimator
     cfg.remap_after_rejections = 0
     logic = EstimatorLogic(cfg, KEYS)
-    stats = _stationary_sightings(logic, [3.0] * 5 + [2.0] * 6)
+    _, stats = _stationary_sightings(logic, [3.0] * 5 + [2.0] * 6)
     assert [s.rejected for s in stats[5:]] == [1] * 6
     assert logic.ekf.landmark(7)[0] == pytest.approx([3.0, 0.0], abs=0.05)
 
@@ -224,5 +215,5 @@ def test_without_remapping_a_misplaced_landmark_stays_rejected():
 def test_one_rejected_sighting_between_accepted_ones_does_not_remap():
     cfg = small_scenario().estimator
     logic = EstimatorLogic(cfg, KEYS)
-    stats = _stationary_sightings(logic, [3.0] * 5 + [2.0, 3.0, 2.0, 2.0, 3.0, 2.0, 2.0, 3.0])
+    _, stats = _stationary_sightings(logic, [3.0] * 5 + [2.0, 3.0, 2.0, 2.0, 3.0, 2.0, 2.0, 3.0])
     assert logic.remapped == 0 and sum(s.rejected for s in stats) == 5
