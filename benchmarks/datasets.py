@@ -1,6 +1,6 @@
-"""Real data end to end: import, in-process replay and evaluation of every MRCLAM dataset-6 robot
-and of Victoria Park. One JSON line per run; each MRCLAM robot also with the standard EKF (no FEJ)
-and with the true map (localisation only), for comparison.
+"""Real data end to end: import, in-process replay, smoothing and evaluation of every MRCLAM
+dataset-6 robot and of Victoria Park. One JSON line per run; each MRCLAM robot also with the
+standard EKF (no FEJ) and with the true map (localisation only), for comparison.
 
 Usage: python benchmarks/datasets.py --json [--datasets ../shared/datasets]
 """
@@ -23,6 +23,8 @@ from nodes.evaluate import Evaluation, align_se2  # noqa: E402
 from nodes.importers import import_mrclam, import_victoria_park, write_import  # noqa: E402
 from nodes.mcaplog import read_log  # noqa: E402
 from nodes.replay import ReplayInputs, replay_in_process  # noqa: E402
+from nodes.runtime import UserError  # noqa: E402
+from nodes.smooth import smooth_log  # noqa: E402
 from schemas import FilterStats, Keys, MapEstimate, PoseEstimate, decode  # noqa: E402
 from schemas.scenario import parse_scenario  # noqa: E402
 from slamcore import EkfSlam, Observation  # noqa: E402
@@ -34,6 +36,22 @@ def run(res, tmp: pathlib.Path, name: str) -> tuple[dict, pathlib.Path]:
     t0 = time.perf_counter()
     out = replay_in_process(ReplayInputs(src), est)
     return {"events": out["events"], "replay_s": round(time.perf_counter() - t0, 2)}, est
+
+
+def smoothed(tmp: pathlib.Path, name: str) -> dict:
+    """The same log through ``zslam smooth`` (the whole run re-estimated at once), scored."""
+    out = tmp / f"{name}.smoothed.mcap"
+    summary = smooth_log(ReplayInputs(tmp / f"{name}.mcap"), out)
+    fields = {"smooth_s": summary["seconds"], "smooth_iterations": summary["iterations"],
+              "smooth_outliers": summary["outliers"], "smooth_sightings": summary["sightings"]}
+    try:
+        rep = Evaluation(out).report()
+    except UserError:  # no ground truth (Victoria Park)
+        return fields
+    return {**fields, "smoothed_ate_aligned_rmse_m": round(rep["ate_aligned_rmse_m"], 4),
+            "smoothed_improvement_over_dead_reckoning": round(rep["improvement_over_dead_reckoning"], 2),
+            "smoothed_nees_mean": round(rep["nees_mean"], 2),
+            "smoothed_landmark_aligned_rmse_m": round(rep["landmark_aligned_rmse_m"], 4)}
 
 
 def standard_ekf(tmp: pathlib.Path, name: str) -> dict:
@@ -92,7 +110,7 @@ def main():
     args = ap.parse_args()
     base = pathlib.Path(args.datasets)
     threadpool_limits(1)
-    ates, known_ates, standard_ates = [], [], []
+    ates, known_ates, standard_ates, smoothed_ates = [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
         for robot in range(1, 6):
@@ -104,14 +122,17 @@ def main():
             known_ates.append(known["known_map_ate_aligned_rmse_m"])
             standard = standard_ekf(tmp, f"mrclam6_robot{robot}")
             standard_ates.append(standard["standard_ekf_ate_aligned_rmse_m"])
+            smooth = smoothed(tmp, f"mrclam6_robot{robot}")
+            smoothed_ates.append(smooth["smoothed_ate_aligned_rmse_m"])
             print(json.dumps({"dataset": "MRCLAM6", "robot": robot, **timing,
                               **{k: round(v, 4) if isinstance(v, float) else v for k, v in rep.items()}, **known,
-                              **standard,
+                              **standard, **smooth,
                               "calibration": {k: v for k, v in res.counts.items() if k.startswith("calibrated")}}),
                   flush=True)
         print(json.dumps({"dataset": "MRCLAM6", "mean_ate_aligned_rmse_m": round(float(np.mean(ates)), 4),
                           "mean_known_map_ate_aligned_rmse_m": round(float(np.mean(known_ates)), 4),
-                          "mean_standard_ekf_ate_aligned_rmse_m": round(float(np.mean(standard_ates)), 4)}))
+                          "mean_standard_ekf_ate_aligned_rmse_m": round(float(np.mean(standard_ates)), 4),
+                          "mean_smoothed_ate_aligned_rmse_m": round(float(np.mean(smoothed_ates)), 4)}))
         res = import_victoria_park(base / "victoria_park_gtsam" / "victoria_park.txt")
         timing, est = run(res, tmp, "victoria_park")
         c = read_log(est)
@@ -121,7 +142,8 @@ def main():
                                                 if t.endswith("estimate/pose"))])
         lm = np.array([(l.x, l.y) for l in final_map.landmarks])
         near = np.min(np.linalg.norm(lm[:, None, :] - poses[None, ::10, :], axis=2), axis=1)
-        print(json.dumps({"dataset": "VictoriaPark", **timing, "landmarks": len(final_map.landmarks),
+        smooth = smoothed(tmp, "victoria_park")
+        print(json.dumps({"dataset": "VictoriaPark", **timing, **smooth, "landmarks": len(final_map.landmarks),
                           "sightings_accepted": sum(s.accepted for s in stats),
                           "sightings_rejected": sum(s.rejected for s in stats),
                           "extent_m": np.round(np.ptp(poses, axis=0), 1).tolist(),

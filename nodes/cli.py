@@ -14,6 +14,7 @@ Examples:
   zslam launch --rate 0 --out run.mcap   as fast as possible
   zslam echo zslam/estimate/pose         print live estimates as JSON lines
   zslam replay run.mcap --out again.mcap && zslam diff run.mcap again.mcap
+  zslam smooth run.mcap --out smooth.mcap && zslam eval smooth.mcap
 """
 
 
@@ -78,6 +79,18 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--jitter-window", type=int, default=0, help=argparse.SUPPRESS)  # test hook
     add_zenoh_arguments(rp)
     rp.set_defaults(run=_replay, ns=None)
+
+    sm = sub.add_parser("smooth", help="re-estimate a whole logged run at once (offline smoother)",
+                        description="Runs the log's inputs through the estimator, then solves for every pose "
+                                    "and landmark at once (Levenberg-Marquardt over odometry and sightings, "
+                                    "outliers gated out), seeded by the filter. Writes the inputs, ground truth "
+                                    "and one smoothed estimate/pose per filter estimate (with marginal "
+                                    "covariance) and the smoothed estimate/map; score it with zslam eval.")
+    sm.add_argument("log")
+    sm.add_argument("--out", help="MCAP to write (default: logs/<LOG stem>.smoothed.mcap)")
+    sm.add_argument("--scenario", help="scenario file or name whose [estimator] section to use")
+    sm.add_argument("--association", choices=["known", "nn", "jcbb"], help="override the association policy")
+    sm.set_defaults(run=_smooth)
 
     df = sub.add_parser("diff", help="compare the estimates of two logs byte for byte (exit 0 identical, 1 not)")
     df.add_argument("a")
@@ -200,6 +213,12 @@ def _echo(args) -> int:
 
 def _replay(args) -> int:
     from nodes.replay import run
+
+    return run(args)
+
+
+def _smooth(args) -> int:
+    from nodes.smooth import run
 
     return run(args)
 

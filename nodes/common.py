@@ -73,6 +73,8 @@ class Progress:
             self._last = line
 
     def close(self) -> None:
+        """End the line (once; closing again does nothing)."""
         if self.enabled and self._last:
             sys.stderr.write("\n")
             sys.stderr.flush()
+        self._last = ""

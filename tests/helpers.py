@@ -7,8 +7,7 @@ from schemas import Keys, encode
 from schemas.scenario import parse_scenario
 
 
-def small_scenario(**overrides) -> object:
-    text = """
+SMALL_SCENARIO = """
 name = "small"
 seed = 3
 duration = 12.0
@@ -20,7 +19,11 @@ min_separation = 1.0
 [robot]
 commands = [{ duration = 5.0, v = 1.0, omega = 0.0 }, { duration = 2.0, v = 1.0, omega = 0.7853981633974483 }]
 """
-    scenario = parse_scenario(text)
+
+
+def small_scenario(**overrides) -> object:
+    """A 12 s run of one 14 s loop past 15 landmarks (``SMALL_SCENARIO``), fields overridden."""
+    scenario = parse_scenario(SMALL_SCENARIO)
     for k, v in overrides.items():
         setattr(scenario, k, v)
     return scenario

@@ -225,7 +225,13 @@ def test_replay_over_zenoh_at_full_speed_of_10k_inputs_loses_nothing(ns, tmp_pat
 def test_cli_errors_are_one_line_with_nonzero_exit(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[sensor]\nmaxrange = 3\n")
+    truth_only = tmp_path / "truth.mcap"
+    rec = McapRecorder(truth_only, Keys("t"))
+    rec.write("t/truth/pose", encode(Pose2D(stamp_ns=0, seq=0, x=0.0, y=0.0, theta=0.0)))
+    rec.finish()
     for argv, text in ((["launch", str(bad)], "unknown field `maxrange`"),
+                       (["smooth", str(bad)], "not a readable MCAP"),
+                       (["smooth", str(truth_only)], "no odom or scan channel"),
                        (["info", str(tmp_path / "none.mcap")], "no such log"),
                        (["replay", str(bad)], "not a readable MCAP"),
                        (["schema", "Nope"], "unknown message type")):

@@ -1,0 +1,378 @@
+"""Full SLAM smoothing: the whole trajectory and the map re-estimated from all of a run's inputs.
+
+The EKF is causal: its pose at time t uses only the data up to t, and every update stays
+linearised where the estimate was then. After a long blind stretch the landmarks it mapped carry
+the heading error of those poses, and a later loop closure corrects them only along the old
+Jacobians. This is the batch relative of EKF-SLAM (GraphSLAM in Thrun, Burgard and Fox): a
+maximum a-posteriori estimate of every pose and landmark at once, by Levenberg-Marquardt over
+
+- a prior on the first pose,
+- one odometry factor per control, ``x_k = f(x_{k-1}, u_k)`` with the filter's own process
+  noise (control noise through ``F_u``, plus the optional additive pose noise),
+- one range-bearing factor per sighting,
+
+relinearised at every iteration. The pose chain is block tridiagonal, so each step is a banded
+Cholesky of the poses and a Schur complement on the landmarks (linear in the trajectory length),
+and the marginal covariances of every pose and landmark come out exactly by the same structure.
+
+Sightings whose residual exceeds the chi-square gate at the solution are outliers: they are left
+out and the problem solved again, until the set stops changing.
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import cho_solve_banded, cholesky_banded
+
+from slamcore.angles import wrap_angles
+
+# Per-step floor of the odometry noise: a unicycle step's control noise is rank 2 (no sideways
+# motion at all, nothing at all while stopped), which an information matrix cannot invert.
+# ``SLIP`` of the along-track sigma is allowed sideways (wheels do slip), and ``MIN_STD``
+# (a micrometre, a microradian) bounds the information of the near-zero-length steps that splitting
+# odometry at sighting times creates.
+SLIP = 0.1
+MIN_STD = 1e-6
+# A landmark whose every sighting is gated out would leave the system singular: each landmark has
+# a prior this wide (a kilometre) at its starting estimate, which changes nothing else measurably.
+LANDMARK_PRIOR_STD = 1e3
+
+
+@dataclass(frozen=True)
+class Controls:
+    """N controls in input order; each moves the robot from pose node k to node k + 1."""
+
+    v: np.ndarray
+    omega: np.ndarray
+    dt: np.ndarray
+    v_std: np.ndarray
+    omega_std: np.ndarray
+
+
+@dataclass(frozen=True)
+class Sightings:
+    """M range-bearing sightings: each from pose node ``node`` of landmark ``landmark_id``."""
+
+    node: np.ndarray
+    landmark_id: np.ndarray
+    range: np.ndarray
+    bearing: np.ndarray
+    range_std: np.ndarray
+    bearing_std: np.ndarray
+
+
+@dataclass
+class SmoothedRun:
+    poses: np.ndarray  # (N + 1, 3)
+    pose_covs: np.ndarray  # (N + 1, 3, 3) marginal covariances
+    landmark_ids: list[int]
+    landmarks: np.ndarray  # (L, 2)
+    landmark_covs: np.ndarray  # (L, 2, 2) marginal covariances
+    outliers: np.ndarray  # (M,) bool: sightings left out
+    chi2: np.ndarray  # (M,) normalised squared residual of each sighting at the solution
+    iterations: int
+    cost: float  # final sum of squared normalised residuals (inliers)
+    initial_cost: float  # of the initial guess, with every sighting
+
+
+def control_jacobian(v, omega, dt) -> np.ndarray:
+    """F_u of :func:`slamcore.models.motion_jacobians` for arrays of controls (N, 3, 2), in the
+    frame of the pose the step starts from."""
+    h = 0.5 * omega * dt
+    s, ds = _sinc(h), _sinc_prime(h)
+    ch, sh = np.cos(h), np.sin(h)
+    half = v * dt * 0.5 * dt
+    fu = np.zeros((len(v), 3, 2))
+    fu[:, 0, 0] = dt * s * ch
+    fu[:, 1, 0] = dt * s * sh
+    fu[:, 0, 1] = half * (ds * ch - s * sh)
+    fu[:, 1, 1] = half * (ds * sh + s * ch)
+    fu[:, 2, 1] = dt
+    return fu
+
+
+def _t(m: np.ndarray) -> np.ndarray:
+    """Transpose of each matrix of a stack."""
+    return np.transpose(m, (0, 2, 1))
+
+
+def _apply(m: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Each matrix of a stack times its vector: (n, i, j) x (n, j) -> (n, i)."""
+    return (m @ v[:, :, None])[:, :, 0]
+
+
+def _sinc(h: np.ndarray) -> np.ndarray:
+    small = np.abs(h) < 1e-3
+    h2 = h * h
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(small, 1.0 - h2 / 6.0 + h2 * h2 / 120.0, np.sin(h) / np.where(small, 1.0, h))
+
+
+def _sinc_prime(h: np.ndarray) -> np.ndarray:
+    small = np.abs(h) < 1e-2
+    h2 = h * h
+    safe = np.where(small, 1.0, h)
+    return np.where(small, h * (-1.0 / 3.0 + h2 / 30.0 - h2 * h2 / 840.0),
+                    (np.cos(h) - np.sin(h) / safe) / safe)
+
+
+def odometry_information(controls: Controls, pose_noise_std=None) -> np.ndarray:
+    """Inverse covariance (N, 3, 3) of each odometry residual, in the frame of the pose it
+    starts from (so it does not depend on the estimate): the control noise through ``F_u``,
+    the floor above and the optional additive pose noise (taken as the same in every direction)."""
+    fu = control_jacobian(controls.v, controls.omega, controls.dt)
+    m = np.stack([controls.v_std ** 2, controls.omega_std ** 2], axis=1)
+    q = (fu * m[:, None, :]) @ np.transpose(fu, (0, 2, 1))
+    xy = np.square(SLIP * controls.v_std * controls.dt) + MIN_STD ** 2
+    q[:, 0, 0] += xy
+    q[:, 1, 1] += xy
+    q[:, 2, 2] += MIN_STD ** 2
+    if pose_noise_std is not None:
+        q[:, np.arange(3), np.arange(3)] += np.square(np.asarray(pose_noise_std, dtype=float))
+    return np.linalg.inv(q)
+
+
+class _Problem:
+    """Residuals, cost and the Gauss-Newton system of one smoothing problem."""
+
+    def __init__(self, prior_pose, prior_std, controls: Controls, sightings: Sightings, landmark_ids,
+                 landmark_prior, pose_noise_std):
+        self.prior = np.asarray(prior_pose, dtype=float)
+        self.prior_w = 1.0 / np.square(np.asarray(prior_std, dtype=float))
+        self.u = controls
+        self.pose_noise_std = pose_noise_std
+        self.ids = list(landmark_ids)
+        self.lm_prior = np.array(landmark_prior, dtype=float).reshape(-1, 2)
+        self.lm_prior_w = LANDMARK_PRIOR_STD ** -2
+        slot = {lid: i for i, lid in enumerate(self.ids)}
+        self.z = sightings
+        self.lm = np.array([slot[int(i)] for i in sightings.landmark_id], dtype=int)
+        self.rw = np.stack([1.0 / sightings.range_std ** 2, 1.0 / sightings.bearing_std ** 2], axis=1)
+        self.n = len(controls.v) + 1
+        self.active = np.ones(len(self.lm), dtype=bool)
+        self.huber: float | None = None  # chi-square where the Huber loss turns linear, or None
+
+    # -- residuals ---------------------------------------------------------------------------
+    def _odometry(self, poses):
+        """Residuals of ``x_k`` against ``f(x_{k-1}, u_k)`` in the frame of ``x_{k-1}``, with
+        what their Jacobians need: (N, 3) residuals, cos and sin of the start heading, the step."""
+        prev = poses[:-1]
+        c, s = np.cos(prev[:, 2]), np.sin(prev[:, 2])
+        step = poses[1:, :2] - prev[:, :2]
+        h = 0.5 * self.u.omega * self.u.dt
+        chord = self.u.v * self.u.dt * _sinc(h)
+        e = np.stack([c * step[:, 0] + s * step[:, 1] - chord * np.cos(h),
+                      -s * step[:, 0] + c * step[:, 1] - chord * np.sin(h),
+                      wrap_angles(poses[1:, 2] - prev[:, 2] - self.u.omega * self.u.dt)], axis=1)
+        return e, c, s, step
+
+    def _observation(self, poses, landmarks):
+        p = poses[self.z.node]
+        d = landmarks[self.lm] - p[:, :2]
+        q = np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
+        r = np.sqrt(q)
+        e = np.stack([r - self.z.range, wrap_angles(np.arctan2(d[:, 1], d[:, 0]) - p[:, 2] - self.z.bearing)], 1)
+        return e, d, q, r
+
+    def sighting_chi2(self, poses, landmarks) -> np.ndarray:
+        e, *_ = self._observation(poses, landmarks)
+        return np.einsum("ij,ij->i", e * self.rw, e)
+
+    def cost(self, poses, landmarks, w_odom) -> float:
+        e0 = poses[0] - self.prior
+        e0[2] = wrap_angles(e0[2:3])[0]
+        eo, *_ = self._odometry(poses)
+        chi = self.sighting_chi2(poses, landmarks)
+        chi = chi[self.active]
+        if self.huber is not None:
+            k2 = self.huber
+            chi = np.where(chi <= k2, chi, 2.0 * np.sqrt(k2 * chi) - k2)
+        el = landmarks - self.lm_prior
+        return float(e0 @ (self.prior_w * e0) + np.sum(eo * _apply(w_odom, eo)) + chi.sum()
+                     + self.lm_prior_w * np.sum(el * el))
+
+    # -- normal equations --------------------------------------------------------------------
+    def system(self, poses, landmarks, w_odom):
+        """H = [[A, B], [B^T, C]] (A block tridiagonal over poses) and the gradient side (b_p, b_l)."""
+        n, nl = self.n, len(self.ids)
+        eo, c, s, step = self._odometry(poses)
+        diag = np.zeros((n, 3, 3))
+        bp = np.zeros((n, 3))
+        diag[0] += np.diag(self.prior_w)
+        e0 = poses[0] - self.prior
+        e0[2] = wrap_angles(e0[2:3])[0]
+        bp[0] -= self.prior_w * e0
+        m = len(c)
+        j_next = np.zeros((m, 3, 3))  # d e / d x_k
+        j_next[:, 0, 0], j_next[:, 0, 1], j_next[:, 1, 0], j_next[:, 1, 1] = c, s, -s, c
+        j_next[:, 2, 2] = 1.0
+        j_prev = -j_next  # d e / d x_{k-1}, plus the rotation of the frame with its heading
+        j_prev[:, 0, 2] = -s * step[:, 0] + c * step[:, 1]
+        j_prev[:, 1, 2] = -c * step[:, 0] - s * step[:, 1]
+        wn = w_odom @ j_next
+        wp = w_odom @ j_prev
+        diag[1:] += _t(j_next) @ wn
+        diag[:-1] += _t(j_prev) @ wp
+        upper = _t(j_prev) @ wn  # A[k-1, k]
+        we = _apply(w_odom, eo)
+        bp[1:] -= _apply(_t(j_next), we)
+        bp[:-1] -= _apply(_t(j_prev), we)
+        # sightings
+        act = self.active
+        e, d, q, r = self._observation(poses, landmarks)
+        e, d, q, r = e[act], d[act], q[act], r[act]
+        node, lm, rw = self.z.node[act], self.lm[act], self.rw[act]
+        if self.huber is not None:  # iteratively reweighted: the Huber weight at this residual
+            chi = np.einsum("ij,ij->i", e * rw, e)
+            rw = rw * np.minimum(1.0, np.sqrt(self.huber / np.maximum(chi, 1e-300)))[:, None]
+        k = len(node)
+        hm = np.zeros((k, 2, 2))
+        hm[:, 0, 0], hm[:, 0, 1] = d[:, 0] / r, d[:, 1] / r
+        hm[:, 1, 0], hm[:, 1, 1] = -d[:, 1] / q, d[:, 0] / q
+        hx = np.zeros((k, 2, 3))
+        hx[:, :, :2] = -hm
+        hx[:, 1, 2] = -1.0
+        rhx = rw[:, :, None] * hx
+        rhm = rw[:, :, None] * hm
+        np.add.at(diag, node, _t(hx) @ rhx)
+        np.add.at(bp, node, -_apply(_t(hx), rw * e))
+        C = np.zeros((nl, 2, nl, 2))
+        cblocks = np.zeros((nl, 2, 2))
+        cblocks[:, 0, 0] = cblocks[:, 1, 1] = self.lm_prior_w
+        np.add.at(cblocks, lm, _t(hm) @ rhm)
+        C[np.arange(nl), :, np.arange(nl), :] = cblocks
+        bl = -self.lm_prior_w * (landmarks - self.lm_prior)
+        np.add.at(bl, lm, -_apply(_t(hm), rw * e))
+        B = np.zeros((n, 3, nl, 2))
+        np.add.at(B, (node, slice(None), lm), _t(hx) @ rhm)
+        return diag, upper, bp, B.reshape(3 * n, 2 * nl), C.reshape(2 * nl, 2 * nl), bl
+
+
+def _banded(diag: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Lower banded storage (6 rows) of the block tridiagonal matrix with these 3x3 blocks."""
+    n = len(diag)
+    ab = np.zeros((6, 3 * n))
+    for i in range(3):
+        for j in range(i + 1):
+            ab[i - j, 3 * np.arange(n) + j] = diag[:, i, j]
+    # A[k+1, k] = upper[k]^T: element (3(k+1) + i, 3k + j) = upper[k][j, i]
+    for i in range(3):
+        for j in range(3):
+            ab[3 + i - j, 3 * np.arange(n - 1) + j] = upper[:, j, i]
+    return ab
+
+
+def _solve(diag, upper, bp, B, C, bl):
+    """The Gauss-Newton step by the Schur complement on the landmarks; also what the marginals need."""
+    chol = cholesky_banded(_banded(diag, upper), lower=True, check_finite=False)
+    Y = cho_solve_banded((chol, True), B, check_finite=False) if B.shape[1] else B  # A^-1 B
+    y = cho_solve_banded((chol, True), bp.ravel(), check_finite=False)
+    S = C - B.T @ Y
+    dl = np.linalg.solve(S, bl.ravel() - B.T @ y) if len(S) else np.zeros(0)
+    dp = y - Y @ dl
+    return dp.reshape(-1, 3), dl.reshape(-1, 2), (chol, Y, S)
+
+
+def _marginals(diag, upper, chol, Y, S) -> tuple[np.ndarray, np.ndarray]:
+    """Marginal covariances: pose blocks of H^-1 and the landmark blocks (S^-1)."""
+    n = len(diag)
+    # diagonal blocks of the banded Cholesky factor: L_kk L_kk^T = D_k of block elimination
+    lkk = np.zeros((n, 3, 3))
+    for i in range(3):
+        for j in range(i + 1):
+            lkk[:, i, j] = chol[i - j, 3 * np.arange(n) + j]
+    eye = np.broadcast_to(np.eye(3), (n, 3, 3))
+    linv = np.linalg.solve(lkk, eye)
+    dinv = np.transpose(linv, (0, 2, 1)) @ linv
+    gain = dinv[:-1] @ upper  # D_k^-1 A[k, k+1]
+    sigma = np.empty((n, 3, 3))
+    sigma[-1] = dinv[-1]
+    for k in range(n - 2, -1, -1):
+        sigma[k] = dinv[k] + gain[k] @ sigma[k + 1] @ gain[k].T
+    if len(S):
+        s_inv = np.linalg.inv(S)
+        Yb = Y.reshape(n, 3, -1)
+        sigma += (Yb @ s_inv) @ _t(Yb)
+        lm_covs = np.stack([s_inv[2 * i:2 * i + 2, 2 * i:2 * i + 2] for i in range(len(S) // 2)])
+    else:
+        lm_covs = np.zeros((0, 2, 2))
+    return 0.5 * (sigma + np.transpose(sigma, (0, 2, 1))), lm_covs
+
+
+def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init_poses, init_landmarks: dict,
+           pose_noise_std=None, gate_prob: float | None = 0.999, trusted=None, max_iterations: int = 100,
+           max_gate_rounds: int = 5, on_iteration=None) -> SmoothedRun:
+    """The MAP trajectory and map, from ``init_poses`` (N + 1, 3) and ``init_landmarks`` {id: xy}
+    (every sighted id must be there), with marginal covariances. ``trusted`` (M,) marks the
+    sightings to solve with first (for example those the filter's gate accepted; default all);
+    the gate then decides on every sighting at each solution. ``on_iteration(count, cost)``, if
+    given, is called after every iteration (for progress)."""
+    ids = sorted(init_landmarks)
+    landmarks = np.array([init_landmarks[i] for i in ids], dtype=float).reshape(-1, 2)
+    prob = _Problem(prior_pose, prior_std, controls, sightings, ids, landmarks, pose_noise_std)
+    if trusted is not None:
+        prob.active = np.asarray(trusted, dtype=bool).copy()
+    poses = np.array(init_poses, dtype=float)
+    w_odom = odometry_information(controls, pose_noise_std)
+    initial_cost = prob.cost(poses, landmarks, w_odom)
+    gate = -2.0 * math.log1p(-gate_prob) if gate_prob is not None else math.inf
+    # first with a Huber loss from the gate on, so the outliers among the trusted sightings cannot
+    # hold the solution away from the inliers; then with the gated sightings and the plain loss
+    prob.huber = gate if math.isfinite(gate) else None
+    done = [0]
+
+    def count(cost: float) -> None:
+        done[0] += 1
+        if on_iteration is not None:
+            on_iteration(done[0], cost)
+
+    poses, landmarks = _levenberg_marquardt(prob, poses, landmarks, w_odom, max_iterations, count)
+    prob.huber = None
+    prob.active = prob.sighting_chi2(poses, landmarks) <= gate
+    for _ in range(max_gate_rounds):
+        poses, landmarks = _levenberg_marquardt(prob, poses, landmarks, w_odom, max_iterations, count)
+        active = prob.sighting_chi2(poses, landmarks) <= gate
+        if np.array_equal(active, prob.active):
+            break
+        prob.active = active
+    diag, upper, bp, B, C, bl = prob.system(poses, landmarks, w_odom)
+    *_, (chol, Y, S) = _solve(diag, upper, bp, B, C, bl)
+    pose_covs, lm_covs = _marginals(diag, upper, chol, Y, S)
+    return SmoothedRun(poses, pose_covs, ids, landmarks, lm_covs, ~prob.active,
+                       prob.sighting_chi2(poses, landmarks), done[0],
+                       prob.cost(poses, landmarks, w_odom), initial_cost)
+
+
+def _levenberg_marquardt(prob: _Problem, poses, landmarks, w_odom, max_iterations: int, count):
+    """Levenberg-Marquardt from (poses, landmarks) to the solution; ``count(cost)`` each iteration."""
+    lam = 1e-6
+    cost = prob.cost(poses, landmarks, w_odom)
+    it = 0
+    idx = np.arange(3)
+    while it < max_iterations:
+        it += 1
+        diag, upper, bp, B, C, bl = prob.system(poses, landmarks, w_odom)
+        while True:
+            damped = diag.copy()
+            damped[:, idx, idx] *= 1.0 + lam
+            Cd = C.copy()
+            Cd[np.diag_indices_from(Cd)] *= 1.0 + lam
+            dp, dl, _ = _solve(damped, upper, bp, B, Cd, bl)
+            new_poses = poses + dp
+            new_poses[:, 2] = wrap_angles(new_poses[:, 2])
+            new_lms = landmarks + dl
+            new_cost = prob.cost(new_poses, new_lms, w_odom)
+            if new_cost <= cost:
+                break
+            lam *= 10.0
+            if lam > 1e12:
+                return poses, landmarks
+        step = max(np.abs(dp).max(initial=0.0), np.abs(dl).max(initial=0.0))
+        decrease = cost - new_cost
+        poses, landmarks, cost = new_poses, new_lms, new_cost
+        lam = max(lam / 10.0, 1e-12)
+        count(cost)
+        if step < 1e-4 or decrease <= 1e-8 * max(cost, 1.0):
+            break
+    return poses, landmarks

@@ -1,0 +1,261 @@
+"""The batch smoother: its Jacobians, normal equations and marginals against independent numerical
+versions, its minimum on noise-free data, its consistency and gain over the filter in a seeded
+Monte Carlo, its outlier gate, and ``zslam smooth`` on a logged run."""
+
+import math
+
+import numpy as np
+import pytest
+
+from nodes.evaluate import Evaluation
+from nodes.mcaplog import McapRecorder, read_log
+from nodes.replay import ReplayInputs
+from nodes.smooth import smooth_log
+from schemas import Keys, MapEstimate, PoseEstimate, decode
+from slamcore import EkfSlam, FilterConfig, Observation, motion, motion_jacobians, observe
+from slamcore.angles import wrap_angle
+from slamcore.simulation import Command, RobotSim, SensorModel, command_at, simulate_scan
+from slamcore.smoother import (
+    Controls,
+    Sightings,
+    _marginals,
+    _Problem,
+    _solve,
+    control_jacobian,
+    odometry_information,
+    smooth,
+)
+from tests.helpers import SMALL_SCENARIO, generate_inputs, run_estimator
+
+V_STD, W_STD, R_STD, B_STD = 0.05, 0.03, 0.05, 0.01
+
+
+def test_control_jacobian_matches_the_motion_model():
+    rng = np.random.default_rng(0)
+    v = rng.uniform(-1, 2, 50)
+    w = np.r_[rng.uniform(-2, 2, 45), [0.0, 1e-9, -1e-5, 1e-3, 5e-3]]
+    dt = rng.uniform(1e-4, 0.5, 50)
+    fu = control_jacobian(v, w, dt)
+    for k in range(50):
+        np.testing.assert_allclose(fu[k], motion_jacobians((0.0, 0.0, 0.0), v[k], w[k], dt[k])[1], atol=1e-12)
+
+
+def _random_problem(rng, n_controls=6, n_landmarks=2):
+    controls = Controls(rng.uniform(0.2, 1.0, n_controls), rng.uniform(-0.8, 0.8, n_controls),
+                        rng.uniform(0.05, 0.3, n_controls), np.full(n_controls, V_STD), np.full(n_controls, W_STD))
+    poses = [np.array([0.0, 0.0, 0.2])]
+    for k in range(n_controls):
+        poses.append(motion(poses[-1], controls.v[k], controls.omega[k], controls.dt[k]) + rng.normal(0, 0.02, 3))
+    poses = np.array(poses)
+    lms = rng.uniform(-1, 4, (n_landmarks, 2)) + [1.0, 0.0]
+    rows = [(k, j, *observe(poses[k], lms[j]) + rng.normal(0, [0.05, 0.02]))
+            for k in range(n_controls + 1) for j in range(n_landmarks) if rng.uniform() < 0.7]
+    rows += [(0, j, *observe(poses[0], lms[j])) for j in range(n_landmarks)]  # every landmark seen
+    s = np.array(rows)
+    sightings = Sightings(s[:, 0].astype(int), 10 + s[:, 1].astype(int), s[:, 2], s[:, 3],
+                          np.full(len(s), R_STD), np.full(len(s), B_STD))
+    prob = _Problem((0.0, 0.0, 0.2), (0.01, 0.01, 0.01), controls, sightings, [10 + j for j in range(n_landmarks)],
+                    lms + 0.1, None)
+    return prob, poses, lms
+
+
+def _whitened_residuals(prob, w_odom, x, n):
+    """Every residual, whitened, computed independently from slamcore.models."""
+    poses, lms = x[:3 * n].reshape(n, 3), x[3 * n:].reshape(-1, 2)
+    out = []
+    e0 = poses[0] - prob.prior
+    e0[2] = wrap_angle(e0[2])
+    out.append(np.sqrt(prob.prior_w) * e0)
+    u = prob.u
+    for k in range(n - 1):
+        f = motion(poses[k], u.v[k], u.omega[k], u.dt[k])
+        c, s = math.cos(poses[k, 2]), math.sin(poses[k, 2])
+        d = poses[k + 1, :2] - f[:2]
+        e = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], wrap_angle(poses[k + 1, 2] - f[2])])
+        out.append(np.linalg.cholesky(w_odom[k]).T @ e)
+    for i in range(len(prob.lm)):
+        z = observe(poses[prob.z.node[i]], lms[prob.lm[i]])
+        e = np.array([z[0] - prob.z.range[i], wrap_angle(z[1] - prob.z.bearing[i])])
+        out.append(np.sqrt(prob.rw[i]) * e)
+    out.append(math.sqrt(prob.lm_prior_w) * (lms - prob.lm_prior).ravel())
+    return np.concatenate(out)
+
+
+def _dense(diag, upper, B, C):
+    n = len(diag)
+    A = np.zeros((3 * n, 3 * n))
+    for k in range(n):
+        A[3 * k:3 * k + 3, 3 * k:3 * k + 3] = diag[k]
+    for k in range(n - 1):
+        A[3 * k:3 * k + 3, 3 * k + 3:3 * k + 6] = upper[k]
+        A[3 * k + 3:3 * k + 6, 3 * k:3 * k + 3] = upper[k].T
+    return np.block([[A, B], [B.T, C]])
+
+
+def test_normal_equations_match_numerical_jacobians_of_independent_residuals():
+    rng = np.random.default_rng(1)
+    prob, poses, lms = _random_problem(rng)
+    w_odom = odometry_information(prob.u)
+    n = len(poses)
+    x = np.r_[poses.ravel(), lms.ravel()]
+    r = _whitened_residuals(prob, w_odom, x, n)
+    J = np.zeros((len(r), len(x)))
+    for i in range(len(x)):
+        h = np.zeros(len(x))
+        h[i] = 1e-6
+        J[:, i] = (_whitened_residuals(prob, w_odom, x + h, n) - _whitened_residuals(prob, w_odom, x - h, n)) / 2e-6
+    diag, upper, bp, B, C, bl = prob.system(poses, lms, w_odom)
+    H = _dense(diag, upper, B, C)
+    scale = np.abs(J.T @ J).max()
+    np.testing.assert_allclose(H, J.T @ J, atol=1e-6 * scale)
+    np.testing.assert_allclose(np.r_[bp.ravel(), bl.ravel()], -J.T @ r, atol=1e-6 * np.abs(J.T @ r).max())
+    assert prob.cost(poses, lms, w_odom) == pytest.approx(r @ r, rel=1e-12)
+
+
+def test_step_and_marginal_covariances_equal_the_dense_solution():
+    rng = np.random.default_rng(2)
+    prob, poses, lms = _random_problem(rng, n_controls=15, n_landmarks=3)
+    w_odom = odometry_information(prob.u)
+    diag, upper, bp, B, C, bl = prob.system(poses, lms, w_odom)
+    dp, dl, (chol, Y, S) = _solve(diag, upper, bp, B, C, bl)
+    H = _dense(diag, upper, B, C)
+    np.testing.assert_allclose(np.r_[dp.ravel(), dl.ravel()], np.linalg.solve(H, np.r_[bp.ravel(), bl.ravel()]),
+                               rtol=1e-8, atol=1e-12)
+    pose_covs, lm_covs = _marginals(diag, upper, chol, Y, S)
+    Hinv = np.linalg.inv(H)
+    n = len(poses)
+    for k in range(n):
+        np.testing.assert_allclose(pose_covs[k], Hinv[3 * k:3 * k + 3, 3 * k:3 * k + 3], rtol=1e-7, atol=1e-14)
+    for j in range(len(lm_covs)):
+        i = 3 * n + 2 * j
+        np.testing.assert_allclose(lm_covs[j], Hinv[i:i + 2, i:i + 2], rtol=1e-7, atol=1e-14)
+
+
+COMMANDS = [Command(6.0, 1.0, 0.0), Command(2.0, 1.0, math.pi / 4)]
+
+
+def _simulate(rng, steps=300, dt=0.1):
+    """A seeded run past 12 landmarks: controls, sightings (node, id, r, b), true poses, landmarks."""
+    lms = np.array([(x, y) for x in (-2.0, 2.0, 6.0, 10.0) for y in (-3.0, 3.0, 9.0)])
+    robot = RobotSim((0.0, 0.0, 0.0), COMMANDS, True, V_STD, W_STD, rng)
+    sensor = SensorModel(max_range=5.0, fov=math.pi, range_std=R_STD, bearing_std=B_STD)
+    u, rows, truth = [], [], [robot.pose.copy()]
+    for k in range(steps):
+        u.append(robot.step(k * dt, dt))
+        truth.append(robot.pose.copy())
+        for r, b, lid, _ in simulate_scan(sensor, robot.pose, lms, range(len(lms)), rng):
+            rows.append((k + 1, lid, r, b))
+    u = np.array(u)
+    controls = Controls(u[:, 0], u[:, 1], np.full(steps, dt), np.full(steps, V_STD), np.full(steps, W_STD))
+    return controls, rows, np.array(truth), lms
+
+
+def _filter(controls, rows):
+    """The EKF over the same data: its pose after every control and its final map."""
+    ekf = EkfSlam(FilterConfig(v_std=V_STD, omega_std=W_STD, range_std=R_STD, bearing_std=B_STD,
+                               first_estimate_jacobians=True))
+    poses, covs, by_node = [ekf.pose.copy()], [ekf.pose_cov.copy()], {}
+    for node, lid, r, b in rows:
+        by_node.setdefault(node, []).append(Observation(r, b, int(lid)))
+    for k in range(len(controls.v)):
+        ekf.predict(controls.v[k], controls.omega[k], controls.dt[k])
+        if k + 1 in by_node:
+            ekf.update(by_node[k + 1])
+        poses.append(ekf.pose.copy())
+        covs.append(ekf.pose_cov.copy())
+    return np.array(poses), np.array(covs), {lid: ekf.landmark(lid)[0] for lid in ekf.landmark_ids}
+
+
+def _sightings(rows):
+    s = np.array(rows, dtype=float)
+    return Sightings(s[:, 0].astype(int), s[:, 1].astype(int), s[:, 2], s[:, 3],
+                     np.full(len(s), R_STD), np.full(len(s), B_STD))
+
+
+def _smooth(controls, rows, init_poses, init_map, **kw):
+    return smooth((0.0, 0.0, 0.0), (1e-3, 1e-3, 1e-3), controls, _sightings(rows), init_poses, init_map, **kw)
+
+
+def test_noise_free_data_is_solved_exactly_from_a_perturbed_start():
+    rng = np.random.default_rng(3)
+    controls, rows, truth, lms = _simulate(rng, steps=150)
+    commanded = np.array([command_at(COMMANDS, k * 0.1, True) for k in range(150)])
+    exact = Controls(commanded[:, 0], commanded[:, 1], controls.dt, controls.v_std, controls.omega_std)
+    exact_rows = [(node, lid, *observe(truth[node], lms[lid])) for node, lid, _, _ in rows]
+    init = truth + rng.normal(0, [0.2, 0.2, 0.05], truth.shape)
+    res = _smooth(exact, exact_rows, init, {lid: lms[lid] + 0.3 for lid in {r[1] for r in rows}})
+    np.testing.assert_allclose(res.poses, truth, atol=1e-6)
+    np.testing.assert_allclose(res.landmarks, lms[res.landmark_ids], atol=1e-6)
+    assert res.cost < 1e-5 and not res.outliers.any()  # left: the kilometre-wide landmark priors
+
+
+def test_monte_carlo_smoothed_poses_are_consistent_and_better_than_the_filter():
+    runs, nees, ate_filter, ate_smooth = 100, [], [], []
+    for seed in range(runs):
+        rng = np.random.default_rng(100 + seed)
+        controls, rows, truth, lms = _simulate(rng)
+        fposes, _, fmap = _filter(controls, rows)
+        res = _smooth(controls, rows, fposes, fmap)
+        err = res.poses - truth
+        err[:, 2] = [wrap_angle(a) for a in err[:, 2]]
+        nees.append(np.einsum("ni,ni->n", err, np.linalg.solve(res.pose_covs, err[:, :, None])[:, :, 0]))
+        ate_smooth.append(np.sqrt(np.mean(np.sum(err[:, :2] ** 2, 1))))
+        ate_filter.append(np.sqrt(np.mean(np.sum((fposes - truth)[:, :2] ** 2, 1))))
+    # a run's errors are correlated along its trajectory, so its mean NEES varies a lot from run to
+    # run; consistent means the mean over runs is 3 within its own standard error
+    per_run = np.array([n.mean() for n in nees])
+    se = per_run.std(ddof=1) / math.sqrt(runs)
+    assert se < 0.4 and abs(per_run.mean() - 3.0) < 3 * se, (per_run.mean(), se)
+    # the smoother uses every sighting for every pose, the filter only the earlier ones
+    assert np.mean(ate_smooth) < 0.9 * np.mean(ate_filter)
+    assert np.mean(np.array(ate_smooth) < np.array(ate_filter)) > 0.6
+
+
+def test_a_gross_outlier_is_gated_out_and_changes_nothing():
+    rng = np.random.default_rng(4)
+    controls, rows, _, _ = _simulate(rng, steps=200)
+    fposes, _, fmap = _filter(controls, rows)
+    bad = len(rows) // 2
+    node, lid, r, b = rows[bad]
+    with_outlier = rows[:bad] + [(node, lid, r + 1.5, b - 0.5)] + rows[bad:]
+    res = _smooth(controls, with_outlier, fposes, fmap)
+    clean = _smooth(controls, rows, fposes, fmap)
+    assert np.flatnonzero(res.outliers).tolist() == [bad]
+    assert not clean.outliers.any()
+    np.testing.assert_allclose(res.poses, clean.poses, atol=1e-4)
+
+
+@pytest.mark.parametrize("association", ["known", "jcbb"])
+def test_zslam_smooth_writes_one_smoothed_estimate_per_filter_estimate(tmp_path, association):
+    keys = Keys("smooth")
+    scenario_file = tmp_path / "loop.toml"
+    extra = "" if association == "known" else '[sensor]\nunknown_ids = true\n[estimator]\nassociation = "jcbb"\n'
+    scenario_file.write_text(SMALL_SCENARIO.replace("duration = 12.0", "duration = 45.0") + extra)
+    from schemas.scenario import load_scenario
+
+    scenario, text = load_scenario(scenario_file)
+    inputs = generate_inputs(scenario, keys)
+    _, outputs = run_estimator(scenario, keys, inputs)
+    log = tmp_path / "run.mcap"
+    rec = McapRecorder(log, keys, {"scenario_toml": text})
+    for k, d in inputs + outputs:
+        rec.write(k, d)
+    rec.finish()
+    summaries = [smooth_log(ReplayInputs(log), tmp_path / f"s{i}.mcap") for i in range(2)]
+    assert summaries[0]["poses"] > 400 and summaries[0]["landmarks"] == 15
+
+    def estimates(path):
+        c = read_log(path)
+        return [d for t, _, _, d in c.messages if t == keys.estimate_pose]
+
+    filtered = [decode(PoseEstimate, d) for d in estimates(log)]
+    smoothed = [decode(PoseEstimate, d) for d in estimates(tmp_path / "s0.mcap")]
+    assert [(p.stamp_ns, p.seq, p.input_seq) for p in smoothed] == [(p.stamp_ns, p.seq, p.input_seq) for p in filtered]
+    assert estimates(tmp_path / "s0.mcap") == estimates(tmp_path / "s1.mcap")  # deterministic
+    maps = [decode(MapEstimate, d) for t, _, _, d in read_log(tmp_path / "s0.mcap").messages
+            if t == keys.estimate_map]
+    assert len(maps) == 1 and len(maps[0].landmarks) == 15
+    before, after = Evaluation(log).report(), Evaluation(tmp_path / "s0.mcap").report()
+    assert after["ate_rmse_m"] < before["ate_rmse_m"]
+    assert after["landmark_rmse_m"] < before["landmark_rmse_m"]
+    assert after["nees_within_95_percent"] > 0.8
