@@ -135,21 +135,35 @@ def main():
                           "mean_smoothed_ate_aligned_rmse_m": round(float(np.mean(smoothed_ates)), 4)}))
         res = import_victoria_park(base / "victoria_park_gtsam" / "victoria_park.txt")
         timing, est = run(res, tmp, "victoria_park")
-        c = read_log(est)
-        stats = [decode(FilterStats, d) for t, _, _, d in c.messages if t.endswith("estimate/stats")]
-        final_map = [decode(MapEstimate, d) for t, _, _, d in c.messages if t.endswith("estimate/map")][-1]
-        poses = np.array([(p.x, p.y) for p in (decode(PoseEstimate, d) for t, _, _, d in c.messages
-                                                if t.endswith("estimate/pose"))])
-        lm = np.array([(l.x, l.y) for l in final_map.landmarks])
-        near = np.min(np.linalg.norm(lm[:, None, :] - poses[None, ::10, :], axis=2), axis=1)
         smooth = smoothed(tmp, "victoria_park")
-        print(json.dumps({"dataset": "VictoriaPark", **timing, **smooth, "landmarks": len(final_map.landmarks),
-                          "sightings_accepted": sum(s.accepted for s in stats),
-                          "sightings_rejected": sum(s.rejected for s in stats),
-                          "extent_m": np.round(np.ptp(poses, axis=0), 1).tolist(),
-                          "start_to_end_m": round(float(np.linalg.norm(poses[-1] - poses[0])), 2),
-                          "landmark_to_path_median_m": round(float(np.median(near)), 2),
-                          "landmark_to_path_max_m": round(float(near.max()), 2)}))
+        filtered, smoothed_map = map_plausibility(est), map_plausibility(tmp / "victoria_park.smoothed.mcap")
+        print(json.dumps({"dataset": "VictoriaPark", **timing, **smooth, **filtered,
+                          **{f"smoothed_{k}": v for k, v in smoothed_map.items()},
+                          "smoothed_path_from_filtered_max_m": round(float(np.max(np.linalg.norm(
+                              path(est) - path(tmp / "victoria_park.smoothed.mcap"), axis=1))), 2)}))
+
+
+def path(log: pathlib.Path) -> np.ndarray:
+    return np.array([(p.x, p.y) for p in (decode(PoseEstimate, d) for t, _, _, d in read_log(log).messages
+                                          if t.endswith("estimate/pose"))])
+
+
+def map_plausibility(log: pathlib.Path) -> dict:
+    """Without ground truth: the sightings used, the map's size, the path's extent and closure, and
+    how far the landmarks lie from the path (a tree the laser saw is within its 30-50 m range)."""
+    c = read_log(log)
+    stats = [decode(FilterStats, d) for t, _, _, d in c.messages if t.endswith("estimate/stats")]
+    final_map = [decode(MapEstimate, d) for t, _, _, d in c.messages if t.endswith("estimate/map")][-1]
+    poses = path(log)
+    lm = np.array([(l.x, l.y) for l in final_map.landmarks])
+    near = np.min(np.linalg.norm(lm[:, None, :] - poses[None, ::10, :], axis=2), axis=1)
+    return {"landmarks": len(final_map.landmarks),
+            "sightings_accepted": sum(s.accepted for s in stats),
+            "sightings_rejected": sum(s.rejected for s in stats),
+            "extent_m": np.round(np.ptp(poses, axis=0), 1).tolist(),
+            "start_to_end_m": round(float(np.linalg.norm(poses[-1] - poses[0])), 2),
+            "landmark_to_path_median_m": round(float(np.median(near)), 2),
+            "landmark_to_path_max_m": round(float(near.max()), 2)}
 
 
 if __name__ == "__main__":

@@ -84,6 +84,7 @@ class SmoothingProblem:
         self.sighting_of = []  # (scan index, observation index) of each sighting
         self.node_of_pose = []  # pose node of each filter pose estimate
         last_odom, scans_seen = -1, 0
+        self.unmapped = 0  # sightings of landmarks that are not in the filter's final map
         for p in poses:
             if p.input_seq.odom != last_odom:
                 last_odom = p.input_seq.odom
@@ -96,7 +97,10 @@ class SmoothingProblem:
                 scans_seen += 1
                 for j, (o, assoc) in enumerate(zip(scan.observations, st.associations)):
                     lid = o.landmark_id if known else assoc
-                    if lid is None or lid not in self.mapped:
+                    if lid is None:
+                        continue
+                    if lid not in self.mapped:
+                        self.unmapped += 1
                         continue
                     r_std = o.range_std or scan.range_std or cfg.range_std
                     b_std = o.bearing_std or scan.bearing_std or cfg.bearing_std
@@ -134,7 +138,8 @@ def smooth_log(inputs: ReplayInputs, out_path, command_line: str = "", associati
         raise UserError("the log has no odometry or scans the estimator could use")
     res = problem.solve(on_iteration)
     summary = {"poses": len(res.poses), "landmarks": len(res.landmark_ids), "sightings": len(res.outliers),
-               "outliers": int(res.outliers.sum()), "iterations": res.iterations,
+               "outliers": int(res.outliers.sum()), "unmapped_sightings": problem.unmapped,
+               "iterations": res.iterations,
                "initial_cost": round(res.initial_cost, 3), "cost": round(res.cost, 3)}
     meta = _metadata(inputs, command_line, "smooth")
     meta["smoother"] = json.dumps(summary, sort_keys=True)

@@ -259,3 +259,28 @@ def test_zslam_smooth_writes_one_smoothed_estimate_per_filter_estimate(tmp_path,
     assert after["ate_rmse_m"] < before["ate_rmse_m"]
     assert after["landmark_rmse_m"] < before["landmark_rmse_m"]
     assert after["nees_within_95_percent"] > 0.8
+
+
+def test_a_log_cut_short_is_smoothed_up_to_the_cut(tmp_path):
+    keys = Keys("cut")
+    scenario_file = tmp_path / "loop.toml"
+    scenario_file.write_text(SMALL_SCENARIO.replace("duration = 12.0", "duration = 45.0"))
+    from schemas.scenario import load_scenario
+
+    scenario, text = load_scenario(scenario_file)
+    log = tmp_path / "run.mcap"
+    rec = McapRecorder(log, keys, {"scenario_toml": text})
+    for k, d in generate_inputs(scenario, keys):
+        rec.write(k, d)
+        rec.flush()  # many small chunks, so the cut leaves most of them readable
+    rec.finish()
+    data = log.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    inputs = ReplayInputs(cut)
+    assert not inputs.source_complete and 0 < len(inputs.events)
+    odom = sum(1 for stream, _ in inputs.events if stream == "odom")
+    summary = smooth_log(inputs, tmp_path / "s.mcap")
+    smoothed = [decode(PoseEstimate, d) for t, _, _, d in read_log(tmp_path / "s.mcap").messages
+                if t == keys.estimate_pose]
+    assert len(smoothed) == len(inputs.events) and summary["poses"] == odom + 1
