@@ -22,7 +22,7 @@ from nodes import common
 from nodes.estimator import EstimatorLogic
 from nodes.mcaplog import McapRecorder
 from nodes.replay import ReplayInputs, _metadata
-from nodes.runtime import UserError
+from nodes.runtime import UserError, log
 from schemas import (
     FilterStats,
     LandmarkEstimate,
@@ -139,7 +139,7 @@ def smooth_log(inputs: ReplayInputs, out_path, command_line: str = "", associati
     res = problem.solve(on_iteration)
     summary = {"poses": len(res.poses), "landmarks": len(res.landmark_ids), "sightings": len(res.outliers),
                "outliers": int(res.outliers.sum()), "unmapped_sightings": problem.unmapped,
-               "iterations": res.iterations,
+               "iterations": res.iterations, "converged": res.converged,
                "initial_cost": round(res.initial_cost, 3), "cost": round(res.cost, 3)}
     meta = _metadata(inputs, command_line, "smooth")
     meta["smoother"] = json.dumps(summary, sort_keys=True)
@@ -225,4 +225,7 @@ def run(args) -> int:
     print(f"smoothed {summary['poses']} poses and {summary['landmarks']} landmarks in {summary['iterations']} "
           f"iterations ({summary['seconds']:.1f} s); {summary['outliers']} of {summary['sightings']} sightings "
           f"left out as outliers -> {out}")
+    if not summary["converged"]:
+        log.warning("the smoother stopped before converging (iteration limit, or no step lowered the cost): "
+                    "the result is its best estimate so far")
     return 0

@@ -31,7 +31,9 @@ from slamcore.angles import wrap_angles
 # motion at all, nothing at all while stopped), which an information matrix cannot invert.
 # ``SLIP`` of the along-track sigma is allowed sideways (wheels do slip), and ``MIN_STD``
 # (a micrometre, a microradian) bounds the information of the near-zero-length steps that splitting
-# odometry at sighting times creates.
+# odometry at sighting times creates. Without the sideways term the problem is so ill-conditioned
+# that Levenberg-Marquardt stalls far from the minimum (MRCLAM robot 5: 0.157 m instead of 0.080);
+# at 0.1 and 0.3 the results agree to 2 mm.
 SLIP = 0.1
 MIN_STD = 1e-6
 # A landmark whose every sighting is gated out would leave the system singular: each landmark has
@@ -72,6 +74,7 @@ class SmoothedRun:
     outliers: np.ndarray  # (M,) bool: sightings left out
     chi2: np.ndarray  # (M,) normalised squared residual of each sighting at the solution
     iterations: int
+    converged: bool  # False: stopped at the iteration limit, or no step lowered the cost
     cost: float  # final sum of squared normalised residuals (inliers)
     initial_cost: float  # of the initial guess, with every sighting
 
@@ -327,11 +330,11 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
         if on_iteration is not None:
             on_iteration(done[0], cost)
 
-    poses, landmarks = _levenberg_marquardt(prob, poses, landmarks, w_odom, max_iterations, count)
+    poses, landmarks, converged = _levenberg_marquardt(prob, poses, landmarks, w_odom, max_iterations, count)
     prob.huber = None
     prob.active = prob.sighting_chi2(poses, landmarks) <= gate
     for _ in range(max_gate_rounds):
-        poses, landmarks = _levenberg_marquardt(prob, poses, landmarks, w_odom, max_iterations, count)
+        poses, landmarks, converged = _levenberg_marquardt(prob, poses, landmarks, w_odom, max_iterations, count)
         active = prob.sighting_chi2(poses, landmarks) <= gate
         if np.array_equal(active, prob.active):
             break
@@ -340,12 +343,13 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
     *_, (chol, Y, S) = _solve(diag, upper, bp, B, C, bl)
     pose_covs, lm_covs = _marginals(diag, upper, chol, Y, S)
     return SmoothedRun(poses, pose_covs, ids, landmarks, lm_covs, ~prob.active,
-                       prob.sighting_chi2(poses, landmarks), done[0],
+                       prob.sighting_chi2(poses, landmarks), done[0], converged,
                        prob.cost(poses, landmarks, w_odom), initial_cost)
 
 
 def _levenberg_marquardt(prob: _Problem, poses, landmarks, w_odom, max_iterations: int, count):
-    """Levenberg-Marquardt from (poses, landmarks) to the solution; ``count(cost)`` each iteration."""
+    """Levenberg-Marquardt from (poses, landmarks): the solution and whether it converged;
+    ``count(cost)`` after each iteration."""
     lam = 1e-6
     cost = prob.cost(poses, landmarks, w_odom)
     it = 0
@@ -367,12 +371,12 @@ def _levenberg_marquardt(prob: _Problem, poses, landmarks, w_odom, max_iteration
                 break
             lam *= 10.0
             if lam > 1e12:
-                return poses, landmarks
+                return poses, landmarks, False
         step = max(np.abs(dp).max(initial=0.0), np.abs(dl).max(initial=0.0))
         decrease = cost - new_cost
         poses, landmarks, cost = new_poses, new_lms, new_cost
         lam = max(lam / 10.0, 1e-12)
         count(cost)
         if step < 1e-4 or decrease <= 1e-8 * max(cost, 1.0):
-            break
-    return poses, landmarks
+            return poses, landmarks, True
+    return poses, landmarks, False

@@ -187,6 +187,10 @@ def test_noise_free_data_is_solved_exactly_from_a_perturbed_start():
     np.testing.assert_allclose(res.poses, truth, atol=1e-6)
     np.testing.assert_allclose(res.landmarks, lms[res.landmark_ids], atol=1e-6)
     assert res.cost < 1e-5 and not res.outliers.any()  # left: the kilometre-wide landmark priors
+    assert res.converged
+    cut_short = _smooth(exact, exact_rows, init, {lid: lms[lid] + 0.3 for lid in {r[1] for r in rows}},
+                        max_iterations=1)
+    assert not cut_short.converged and cut_short.cost > res.cost
 
 
 def test_monte_carlo_smoothed_poses_are_consistent_and_better_than_the_filter():
@@ -220,7 +224,7 @@ def test_a_gross_outlier_is_gated_out_and_changes_nothing():
     with_outlier = rows[:bad] + [(node, lid, r + 1.5, b - 0.5)] + rows[bad:]
     res = _smooth(controls, with_outlier, fposes, fmap)
     clean = _smooth(controls, rows, fposes, fmap)
-    assert np.flatnonzero(res.outliers).tolist() == [bad]
+    assert np.flatnonzero(res.outliers).tolist() == [bad] and res.converged
     assert not clean.outliers.any()
     np.testing.assert_allclose(res.poses, clean.poses, atol=1e-4)
 
