@@ -288,3 +288,42 @@ def test_a_log_cut_short_is_smoothed_up_to_the_cut(tmp_path):
     smoothed = [decode(PoseEstimate, d) for t, _, _, d in read_log(tmp_path / "s.mcap").messages
                 if t == keys.estimate_pose]
     assert len(smoothed) == len(inputs.events) and summary["poses"] == odom + 1
+
+
+def test_the_last_pose_and_the_map_agree_with_the_filter_when_the_problem_is_nearly_linear():
+    """At the end of a run the smoothed marginals and the EKF's posterior are the same Gaussian
+    (exactly so for a linear problem): two independent derivations checked against each other."""
+    rng = np.random.default_rng(5)
+    v_std, w_std, r_std, b_std, q = 1e-3, 1e-3, 1e-3, 1e-4, (2e-3, 2e-3, 1e-3)
+    lms = np.array([(x, y) for x in (-2.0, 2.0, 6.0, 10.0) for y in (-3.0, 3.0, 9.0)])
+    robot = RobotSim((0.0, 0.0, 0.0), COMMANDS, True, v_std, w_std, rng)
+    sensor = SensorModel(max_range=5.0, fov=math.pi, range_std=r_std, bearing_std=b_std)
+    ekf = EkfSlam(FilterConfig(v_std=v_std, omega_std=w_std, range_std=r_std, bearing_std=b_std, pose_noise_std=q))
+    u, rows, poses = [], [], [ekf.pose.copy()]
+    for k in range(120):
+        u.append(robot.step(k * 0.1, 0.1))
+        ekf.predict(*u[-1], 0.1)
+        scan = simulate_scan(sensor, robot.pose, lms, range(len(lms)), rng)
+        ekf.update([Observation(r, b, lid) for r, b, lid, _ in scan])
+        rows += [(k + 1, lid, r, b) for r, b, lid, _ in scan]
+        poses.append(ekf.pose.copy())
+    u = np.array(u)
+    controls = Controls(u[:, 0], u[:, 1], np.full(120, 0.1), np.full(120, v_std), np.full(120, w_std))
+    s = np.array(rows, dtype=float)
+    sightings = Sightings(s[:, 0].astype(int), s[:, 1].astype(int), s[:, 2], s[:, 3],
+                          np.full(len(s), r_std), np.full(len(s), b_std))
+    init_map = {lid: ekf.landmark(lid)[0] for lid in ekf.landmark_ids}
+    res = smooth((0.0, 0.0, 0.0), (1e-3, 1e-3, 1e-3), controls, sightings, np.array(poses), init_map,
+                 pose_noise_std=q)
+    assert res.converged and not res.outliers.any()
+
+    def apart(a, b, cov):  # the two means, in sigmas of the filter's estimate
+        d = a - b
+        return math.sqrt(d @ np.linalg.solve(cov, d))
+
+    assert apart(res.poses[-1], ekf.pose, ekf.pose_cov) < 0.02
+    np.testing.assert_allclose(res.pose_covs[-1], ekf.pose_cov, rtol=0.01, atol=1e-3 * np.abs(ekf.pose_cov).max())
+    for i, lid in enumerate(res.landmark_ids):
+        mean, cov = ekf.landmark(lid)
+        assert apart(res.landmarks[i], mean, cov) < 0.02
+        np.testing.assert_allclose(res.landmark_covs[i], cov, rtol=0.01, atol=1e-3 * np.abs(cov).max())
