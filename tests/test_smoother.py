@@ -327,3 +327,31 @@ def test_the_last_pose_and_the_map_agree_with_the_filter_when_the_problem_is_nea
         mean, cov = ekf.landmark(lid)
         assert apart(res.landmarks[i], mean, cov) < 0.02
         np.testing.assert_allclose(res.landmark_covs[i], cov, rtol=0.01, atol=1e-3 * np.abs(cov).max())
+
+
+def test_without_sightings_the_smoother_is_dead_reckoning_with_the_filters_covariance():
+    rng = np.random.default_rng(6)
+    q = (0.01, 0.01, 0.01)
+    controls = Controls(rng.uniform(0.5, 1.0, 40), rng.uniform(-0.5, 0.5, 40), np.full(40, 0.1),
+                        np.full(40, V_STD), np.full(40, W_STD))
+    ekf = EkfSlam(FilterConfig(v_std=V_STD, omega_std=W_STD, pose_noise_std=q, initial_pose_std=(1e-3,) * 3))
+    for k in range(40):
+        ekf.predict(controls.v[k], controls.omega[k], 0.1)
+    none = np.zeros(0)
+    res = smooth((0.0, 0.0, 0.0), (1e-3,) * 3, controls, Sightings(none.astype(int), none.astype(int), none, none,
+                                                                    none, none),
+                 np.zeros((41, 3)), {}, pose_noise_std=q)
+    assert res.converged and len(res.landmark_ids) == 0
+    np.testing.assert_allclose(res.poses[-1], ekf.pose, atol=1e-9)
+    np.testing.assert_allclose(res.pose_covs[-1], ekf.pose_cov, rtol=0.01, atol=1e-3 * np.abs(ekf.pose_cov).max())
+
+
+def test_sightings_from_the_first_pose_alone_place_the_landmark():
+    none = np.zeros(0)
+    z = observe((0.0, 0.0, 0.0), (3.0, 1.0))
+    res = smooth((0.0, 0.0, 0.0), (1e-3,) * 3, Controls(none, none, none, none, none),
+                 Sightings(np.array([0]), np.array([7]), np.array([z[0]]), np.array([z[1]]), np.array([R_STD]),
+                           np.array([B_STD])),
+                 np.zeros((1, 3)), {7: (2.5, 1.5)})
+    assert res.converged and res.landmark_ids == [7]
+    np.testing.assert_allclose(res.landmarks[0], (3.0, 1.0), atol=1e-6)
