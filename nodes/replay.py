@@ -131,39 +131,53 @@ def _scenario(contents, override: str | None) -> tuple[Scenario, str]:
         raise UserError(str(exc)) from None
 
 
-def _metadata(inputs: ReplayInputs, command_line: str, mode: str) -> dict[str, str]:
+def output_metadata(inputs: ReplayInputs, command_line: str, mode: str) -> dict[str, str]:
+    """The metadata of a log made from ``inputs``' log (by replay, or ``mode`` 'smooth')."""
     meta = common.run_metadata(inputs.scenario, inputs.scenario_text, command_line, inputs.keys.ns)
     meta["replay_of"] = inputs.metadata.get("command_line", "")
     meta["replay_mode"] = mode
     return meta
 
 
-def replay_in_process(inputs: ReplayInputs, out_path, command_line: str = "", jitter_window: int = 0,
-                      association: str | None = None, progress: common.Progress | None = None) -> dict:
-    """Feed the inputs straight into EstimatorLogic and write the new log; returns counts."""
+def estimator_logic(inputs: ReplayInputs, association: str | None = None) -> EstimatorLogic:
+    """A fresh estimator with the log's configuration (``association`` overrides its policy)."""
     cfg = inputs.scenario.estimator
     if association:
         cfg.association = association
-    logic = EstimatorLogic(cfg, inputs.keys, inputs.scenario.robot.initial_pose)
-    rec = McapRecorder(out_path, inputs.keys, _metadata(inputs, command_line, "in-process"))
+    return EstimatorLogic(cfg, inputs.keys, inputs.scenario.robot.initial_pose)
+
+
+def feed(logic: EstimatorLogic, inputs: ReplayInputs, order, progress: common.Progress | None = None):
+    """The (stream, bytes) inputs in ``order`` straight into ``logic``: yields (input key, input
+    bytes, the outputs it released) per input, then (None, None, the end-of-stream outputs)."""
+    for i, (stream, data) in enumerate(order):
+        key = inputs.key(stream)
+        yield key, data, logic.on_input(key, data)
+        if progress and i % 500 == 0:
+            progress.update(i)
+    tail = []
+    for stream in ("odom", "scan"):
+        tail += logic.end_stream(stream)
+    yield None, None, tail + logic.finish()
+
+
+def replay_in_process(inputs: ReplayInputs, out_path, command_line: str = "", jitter_window: int = 0,
+                      association: str | None = None, progress: common.Progress | None = None) -> dict:
+    """Feed the inputs straight into EstimatorLogic and write the new log; returns counts."""
+    logic = estimator_logic(inputs, association)
+    rec = McapRecorder(out_path, inputs.keys, output_metadata(inputs, command_line, "in-process"))
     inputs.copy_truth(rec)
     t0 = time.perf_counter()
     order = inputs.delivery_order(jitter_window)
     try:
-        for i, (stream, data) in enumerate(order):
-            key = inputs.key(stream)
-            rec.write(key, data)
-            for k, d in logic.on_input(key, data):
+        for key, data, released in feed(logic, inputs, order, progress):
+            if key is None:
+                for k, msg in inputs.eos_messages():
+                    rec.write(k, encode(msg))
+            else:
+                rec.write(key, data)
+            for k, d in released:
                 rec.write(k, d)
-            if progress and i % 500 == 0:
-                progress.update(i)
-        for key, msg in inputs.eos_messages():
-            rec.write(key, encode(msg))
-        for stream in ("odom", "scan"):
-            for k, d in logic.end_stream(stream):
-                rec.write(k, d)
-        for k, d in logic.finish():
-            rec.write(k, d)
     finally:
         rec.finish()
     return {"events": len(order), "seconds": time.perf_counter() - t0, "drops": logic.drops.counts}
@@ -190,7 +204,7 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
     subs = [inbox.subscribe(session, keys.estimates), inbox.subscribe(session, keys.eos("estimator")),
             inbox.subscribe(session, keys.diag("estimator"))]
     pubs = Publishers(session)
-    rec = McapRecorder(out_path, keys, _metadata(inputs, command_line, "zenoh"))
+    rec = McapRecorder(out_path, keys, output_metadata(inputs, command_line, "zenoh"))
     inputs.copy_truth(rec)
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
         f.write(inputs.scenario_text)

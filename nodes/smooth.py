@@ -19,9 +19,8 @@ import msgspec
 import numpy as np
 
 from nodes import common
-from nodes.estimator import EstimatorLogic
 from nodes.mcaplog import McapRecorder
-from nodes.replay import ReplayInputs, _metadata
+from nodes.replay import ReplayInputs, estimator_logic, feed, output_metadata
 from nodes.runtime import UserError, log
 from schemas import (
     FilterStats,
@@ -37,26 +36,6 @@ from schemas import (
 from slamcore.smoother import Controls, Sightings, SmoothedRun, smooth
 
 MAX_SCHUR_BYTES = 2 << 30  # the dense pose-landmark block of the solver
-
-
-def filter_run(inputs: ReplayInputs, association: str | None = None, progress=None):
-    """The estimator run over the log's inputs (as ``replay --in-process``): a list of
-    (input key, input bytes, the outputs it released), then (None, None, the final outputs)."""
-    cfg = inputs.scenario.estimator
-    if association:
-        cfg.association = association
-    logic = EstimatorLogic(cfg, inputs.keys, inputs.scenario.robot.initial_pose)
-    steps = []
-    for i, (stream, data) in enumerate(inputs.events):
-        key = inputs.key(stream)
-        steps.append((key, data, logic.on_input(key, data)))
-        if progress and i % 500 == 0:
-            progress.update(i)
-    tail = []
-    for stream in ("odom", "scan"):
-        tail += logic.end_stream(stream)
-    steps.append((None, None, tail + logic.finish()))
-    return steps
 
 
 class SmoothingProblem:
@@ -132,7 +111,7 @@ def smooth_log(inputs: ReplayInputs, out_path, command_line: str = "", associati
                progress=None, on_iteration=None) -> dict:
     """Filter, smooth and write the smoothed log; returns a summary."""
     t0 = time.perf_counter()
-    steps = filter_run(inputs, association, progress)
+    steps = list(feed(estimator_logic(inputs, association), inputs, inputs.events, progress))
     problem = SmoothingProblem(inputs, [kd for *_, released in steps for kd in released])
     if not problem.filter_poses:
         raise UserError("the log has no odometry or scans the estimator could use")
@@ -141,7 +120,7 @@ def smooth_log(inputs: ReplayInputs, out_path, command_line: str = "", associati
                "outliers": int(res.outliers.sum()), "unmapped_sightings": problem.unmapped,
                "iterations": res.iterations, "converged": res.converged,
                "initial_cost": round(res.initial_cost, 3), "cost": round(res.cost, 3)}
-    meta = _metadata(inputs, command_line, "smooth")
+    meta = output_metadata(inputs, command_line, "smooth")
     meta["smoother"] = json.dumps(summary, sort_keys=True)
     rec = McapRecorder(out_path, inputs.keys, meta)
     try:
