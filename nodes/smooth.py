@@ -6,8 +6,9 @@ which landmarks there are. Each sighting is identified by the scan's own landmar
 association) or by the filter's association (nn, jcbb; sightings it left unassociated are left
 out). The new log holds the inputs, the ground truth and the end-of-stream markers. It also holds
 one smoothed ``estimate/pose`` per input the filter processed, with the same stamp, seq and
-input_seq as the filter's and its marginal covariance, and the smoothed map as one
-``estimate/map`` at the end. ``zslam eval`` scores it like any other log.
+input_seq as the filter's and its marginal covariance; one ``estimate/stats`` per scan saying
+which sightings the smoother used; and the smoothed map as one ``estimate/map`` at the end.
+``zslam eval`` scores it like any other log.
 """
 
 import json
