@@ -206,6 +206,6 @@ def run(args) -> int:
           f"iterations ({summary['seconds']:.1f} s); {summary['outliers']} of {summary['sightings']} sightings "
           f"left out as outliers -> {out}")
     if not summary["converged"]:
-        log.warning("the smoother stopped before converging (iteration limit, or no step lowered the cost): "
-                    "the result is its best estimate so far")
+        log.warning("the smoother stopped before converging (an iteration limit, no step lowering the cost, "
+                    "or outliers still changing): the result is its best estimate so far")
     return 0

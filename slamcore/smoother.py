@@ -74,7 +74,7 @@ class SmoothedRun:
     outliers: np.ndarray  # (M,) bool: sightings left out
     chi2: np.ndarray  # (M,) normalised squared residual of each sighting at the solution
     iterations: int
-    converged: bool  # False: stopped at the iteration limit, or no step lowered the cost
+    converged: bool  # False: an iteration limit was hit, no step lowered the cost, or the gated set kept changing
     cost: float  # final sum of squared normalised residuals (inliers)
     initial_cost: float  # of the initial guess, with every sighting
 
@@ -323,27 +323,30 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
     # first with a Huber loss from the gate on, so the outliers among the trusted sightings cannot
     # hold the solution away from the inliers; then with the gated sightings and the plain loss
     prob.huber = gate if math.isfinite(gate) else None
-    done = [0]
+    iterations = 0
 
     def count(cost: float) -> None:
-        done[0] += 1
+        nonlocal iterations
+        iterations += 1
         if on_iteration is not None:
-            on_iteration(done[0], cost)
+            on_iteration(iterations, cost)
 
     poses, landmarks, converged = _levenberg_marquardt(prob, poses, landmarks, w_odom, max_iterations, count)
     prob.huber = None
-    prob.active = prob.sighting_chi2(poses, landmarks) <= gate
+    active = prob.sighting_chi2(poses, landmarks) <= gate
     for _ in range(max_gate_rounds):
+        prob.active = active
         poses, landmarks, converged = _levenberg_marquardt(prob, poses, landmarks, w_odom, max_iterations, count)
         active = prob.sighting_chi2(poses, landmarks) <= gate
         if np.array_equal(active, prob.active):
             break
-        prob.active = active
+    else:
+        converged = False  # the gated set was still changing; prob.active is the one solved with
     diag, upper, bp, B, C, bl = prob.system(poses, landmarks, w_odom)
     *_, (chol, Y, S) = _solve(diag, upper, bp, B, C, bl)
     pose_covs, lm_covs = _marginals(diag, upper, chol, Y, S)
     return SmoothedRun(poses, pose_covs, ids, landmarks, lm_covs, ~prob.active,
-                       prob.sighting_chi2(poses, landmarks), done[0], converged,
+                       prob.sighting_chi2(poses, landmarks), iterations, converged,
                        prob.cost(poses, landmarks, w_odom), initial_cost)
 
 
