@@ -131,15 +131,16 @@ def smooth_log(inputs: ReplayInputs, out_path, command_line: str = "", associati
         stats_key = inputs.keys.estimate_stats
         stats = iter(_smoothed_stats(problem, res))
         for key, data, released in steps:
-            if key is not None:
+            if key is None:
+                for k, msg in inputs.eos_messages():
+                    rec.write(k, encode(msg))
+            else:
                 rec.write(key, data)
             for k, _ in released:
                 if k == pose_key:
                     rec.write(k, next(smoothed))
                 elif k == stats_key:
                     rec.write(k, next(stats))
-        for key, msg in inputs.eos_messages():
-            rec.write(key, encode(msg))
         last = max(p.stamp_ns for p in problem.filter_poses)
         rec.write(inputs.keys.estimate_map, encode(MapEstimate(stamp_ns=last, seq=0, landmarks=[
             LandmarkEstimate(id=int(lid), x=float(m[0]), y=float(m[1]),

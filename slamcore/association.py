@@ -19,9 +19,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import chdtri
 
 from slamcore.angles import wrap_angles
+from slamcore.consistency import chi2_quantile
 
 NEW = "new"
 IGNORED = "ignored"
@@ -84,10 +84,6 @@ def mahalanobis(pred: Predictions, z: np.ndarray) -> np.ndarray:
     return np.einsum("kna,nab,knb->kn", nu, Sinv, nu)
 
 
-def _threshold(prob: float, dof: int = 2) -> float:
-    return -2.0 * math.log1p(-prob) if dof == 2 else float(chdtri(dof, 1.0 - prob))
-
-
 def _unmatched(d2_row: np.ndarray, new_threshold: float) -> str:
     return NEW if not np.any(d2_row <= new_threshold) else IGNORED
 
@@ -95,7 +91,7 @@ def _unmatched(d2_row: np.ndarray, new_threshold: float) -> str:
 def nearest_neighbour(pred: Predictions, z: np.ndarray, gate_prob: float, new_gate_prob: float) -> list:
     """Per observation: a landmark id, NEW or IGNORED."""
     d2 = mahalanobis(pred, z)
-    gate = _threshold(gate_prob)
+    gate = chi2_quantile(gate_prob)
     out: list = [None] * len(z)
     pairs = sorted((float(d2[i, j]), i, j) for i in range(len(z)) for j in range(len(pred.ids)) if d2[i, j] <= gate)
     used_obs, used_lm = set(), set()
@@ -105,7 +101,7 @@ def nearest_neighbour(pred: Predictions, z: np.ndarray, gate_prob: float, new_ga
         used_obs.add(i)
         used_lm.add(j)
         out[i] = pred.ids[j]
-    new_gate = _threshold(new_gate_prob)
+    new_gate = chi2_quantile(new_gate_prob)
     for i in range(len(z)):
         if out[i] is None:
             out[i] = _unmatched(d2[i], new_gate)
@@ -143,7 +139,7 @@ class _Joint:
     def threshold(self, m: int, prob: float) -> float:
         t = self._thresholds.get(m)
         if t is None:
-            t = self._thresholds[m] = float(chdtri(2 * m, 1.0 - prob))
+            t = self._thresholds[m] = chi2_quantile(prob, 2 * m)
         return t
 
 
@@ -152,7 +148,7 @@ def jcbb(pred: Predictions, z: np.ndarray, gate_prob: float, new_gate_prob: floa
     """Per observation: a landmark id, NEW or IGNORED, from the best jointly compatible hypothesis."""
     k = len(z)
     d2 = mahalanobis(pred, z)
-    gate = _threshold(gate_prob)
+    gate = chi2_quantile(gate_prob)
     cands = [sorted((j for j in range(len(pred.ids)) if d2[i, j] <= gate), key=lambda j: (d2[i, j], j))
              for i in range(k)]
     involved = sorted({j for c in cands for j in c})
@@ -187,5 +183,5 @@ def jcbb(pred: Predictions, z: np.ndarray, gate_prob: float, new_gate_prob: floa
             hyp.pop()
 
     rec(0, [], [], set())
-    new_gate = _threshold(new_gate_prob)
+    new_gate = chi2_quantile(new_gate_prob)
     return [pred.ids[j] if j is not None else _unmatched(d2[i], new_gate) for i, j in enumerate(best["hyp"])]

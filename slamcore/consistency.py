@@ -1,5 +1,7 @@
 """Filter consistency statistics: NEES and NIS with their chi-square acceptance bounds."""
 
+import math
+
 import numpy as np
 from scipy.special import chdtri
 
@@ -22,6 +24,12 @@ def nees(error, cov) -> float:
 def nis(innovation, S) -> float:
     """Normalised innovation squared, nu^T S^-1 nu."""
     return nees(innovation, S)
+
+
+def chi2_quantile(prob: float, dof: int = 2) -> float:
+    """The chi-square(dof) quantile at ``prob``: a gate that passes that share of true matches
+    (closed form for 2 dof, -2 ln(1 - p), which is what every per-sighting gate uses)."""
+    return -2.0 * math.log1p(-prob) if dof == 2 else float(chdtri(dof, 1.0 - prob))
 
 
 def chi2_bounds(dof: int, runs: int = 1, prob: float = 0.95) -> tuple[float, float]:

@@ -23,6 +23,7 @@ from scipy.linalg.lapack import dpotrf as _dpotrf, dtrtri as _dtrtri
 
 from slamcore.angles import wrap_angle, wrap_angles
 from slamcore.blas import syr2k_lower, syrk_lower
+from slamcore.consistency import chi2_quantile
 from slamcore.models import (
     inverse_observation,
     motion,
@@ -57,10 +58,8 @@ class FilterConfig:
 
     @property
     def gate_threshold(self) -> float:
-        """Chi-square quantile with 2 dof at ``gate_prob`` (closed form: -2 ln(1 - p))."""
-        if self.gate_prob is None:
-            return math.inf
-        return -2.0 * math.log1p(-self.gate_prob)
+        """Chi-square quantile with 2 dof at ``gate_prob`` (infinite with the gate off)."""
+        return math.inf if self.gate_prob is None else chi2_quantile(self.gate_prob)
 
 
 @dataclass(frozen=True)

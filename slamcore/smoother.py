@@ -26,6 +26,7 @@ import numpy as np
 from scipy.linalg import cho_solve_banded, cholesky_banded
 
 from slamcore.angles import wrap_angles
+from slamcore.consistency import chi2_quantile
 
 # Per-step floor of the odometry noise: a unicycle step's control noise is rank 2 (no sideways
 # motion at all, nothing at all while stopped), which an information matrix cannot invert.
@@ -140,11 +141,10 @@ class _Problem:
     """Residuals, cost and the Gauss-Newton system of one smoothing problem."""
 
     def __init__(self, prior_pose, prior_std, controls: Controls, sightings: Sightings, landmark_ids,
-                 landmark_prior, pose_noise_std):
+                 landmark_prior):
         self.prior = np.asarray(prior_pose, dtype=float)
         self.prior_w = 1.0 / np.square(np.asarray(prior_std, dtype=float))
         self.u = controls
-        self.pose_noise_std = pose_noise_std
         self.ids = list(landmark_ids)
         self.lm_prior = np.array(landmark_prior, dtype=float).reshape(-1, 2)
         self.lm_prior_w = LANDMARK_PRIOR_STD ** -2
@@ -157,6 +157,11 @@ class _Problem:
         self.huber: float | None = None  # chi-square where the Huber loss turns linear, or None
 
     # -- residuals ---------------------------------------------------------------------------
+    def _prior(self, poses):
+        e = poses[0] - self.prior
+        e[2] = wrap_angles(e[2:3])[0]
+        return e
+
     def _odometry(self, poses):
         """Residuals of ``x_k`` against ``f(x_{k-1}, u_k)`` in the frame of ``x_{k-1}``, with
         what their Jacobians need: (N, 3) residuals, cos and sin of the start heading, the step."""
@@ -183,8 +188,7 @@ class _Problem:
         return np.einsum("ij,ij->i", e * self.rw, e)
 
     def cost(self, poses, landmarks, w_odom) -> float:
-        e0 = poses[0] - self.prior
-        e0[2] = wrap_angles(e0[2:3])[0]
+        e0 = self._prior(poses)
         eo, *_ = self._odometry(poses)
         chi = self.sighting_chi2(poses, landmarks)
         chi = chi[self.active]
@@ -203,9 +207,7 @@ class _Problem:
         diag = np.zeros((n, 3, 3))
         bp = np.zeros((n, 3))
         diag[0] += np.diag(self.prior_w)
-        e0 = poses[0] - self.prior
-        e0[2] = wrap_angles(e0[2:3])[0]
-        bp[0] -= self.prior_w * e0
+        bp[0] -= self.prior_w * self._prior(poses)
         m = len(c)
         j_next = np.zeros((m, 3, 3))  # d e / d x_k
         j_next[:, 0, 0], j_next[:, 0, 1], j_next[:, 1, 0], j_next[:, 1, 1] = c, s, -s, c
@@ -313,13 +315,13 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
     given, is called after every iteration (for progress)."""
     ids = sorted(init_landmarks)
     landmarks = np.array([init_landmarks[i] for i in ids], dtype=float).reshape(-1, 2)
-    prob = _Problem(prior_pose, prior_std, controls, sightings, ids, landmarks, pose_noise_std)
+    prob = _Problem(prior_pose, prior_std, controls, sightings, ids, landmarks)
     if trusted is not None:
         prob.active = np.asarray(trusted, dtype=bool).copy()
     poses = np.array(init_poses, dtype=float)
     w_odom = odometry_information(controls, pose_noise_std)
     initial_cost = prob.cost(poses, landmarks, w_odom)
-    gate = -2.0 * math.log1p(-gate_prob) if gate_prob is not None else math.inf
+    gate = chi2_quantile(gate_prob) if gate_prob is not None else math.inf
     # first with a Huber loss from the gate on, so the outliers among the trusted sightings cannot
     # hold the solution away from the inliers; then with the gated sightings and the plain loss
     prob.huber = gate if math.isfinite(gate) else None

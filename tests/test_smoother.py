@@ -55,7 +55,7 @@ def _random_problem(rng, n_controls=6, n_landmarks=2):
     sightings = Sightings(s[:, 0].astype(int), 10 + s[:, 1].astype(int), s[:, 2], s[:, 3],
                           np.full(len(s), R_STD), np.full(len(s), B_STD))
     prob = _Problem((0.0, 0.0, 0.2), (0.01, 0.01, 0.01), controls, sightings, [10 + j for j in range(n_landmarks)],
-                    lms + 0.1, None)
+                    lms + 0.1)
     return prob, poses, lms
 
 
