@@ -136,25 +136,25 @@ def main():
         res = import_victoria_park(base / "victoria_park_gtsam" / "victoria_park.txt")
         timing, est = run(res, tmp, "victoria_park")
         smooth = smoothed(tmp, "victoria_park")
-        filtered, smoothed_map = map_plausibility(est), map_plausibility(tmp / "victoria_park.smoothed.mcap")
-        print(json.dumps({"dataset": "VictoriaPark", **timing, **smooth, **filtered,
-                          **{f"smoothed_{k}": v for k, v in smoothed_map.items()},
+        filtered, smoothed_log = read_log(est), read_log(tmp / "victoria_park.smoothed.mcap")
+        print(json.dumps({"dataset": "VictoriaPark", **timing, **smooth, **map_plausibility(filtered),
+                          **{f"smoothed_{k}": v for k, v in map_plausibility(smoothed_log).items()},
                           "smoothed_path_from_filtered_max_m": round(float(np.max(np.linalg.norm(
-                              path(est) - path(tmp / "victoria_park.smoothed.mcap"), axis=1))), 2)}))
+                              path(filtered) - path(smoothed_log), axis=1))), 2)}))
 
 
-def path(log: pathlib.Path) -> np.ndarray:
-    return np.array([(p.x, p.y) for p in (decode(PoseEstimate, d) for t, _, _, d in read_log(log).messages
+def path(contents) -> np.ndarray:
+    """The estimated positions of a read log."""
+    return np.array([(p.x, p.y) for p in (decode(PoseEstimate, d) for t, _, _, d in contents.messages
                                           if t.endswith("estimate/pose"))])
 
 
-def map_plausibility(log: pathlib.Path) -> dict:
+def map_plausibility(contents) -> dict:
     """Without ground truth: the sightings used, the map's size, the path's extent and closure, and
     how far the landmarks lie from the path (a tree the laser saw is within its 30-50 m range)."""
-    c = read_log(log)
-    stats = [decode(FilterStats, d) for t, _, _, d in c.messages if t.endswith("estimate/stats")]
-    final_map = [decode(MapEstimate, d) for t, _, _, d in c.messages if t.endswith("estimate/map")][-1]
-    poses = path(log)
+    stats = [decode(FilterStats, d) for t, _, _, d in contents.messages if t.endswith("estimate/stats")]
+    final_map = [decode(MapEstimate, d) for t, _, _, d in contents.messages if t.endswith("estimate/map")][-1]
+    poses = path(contents)
     lm = np.array([(l.x, l.y) for l in final_map.landmarks])
     near = np.min(np.linalg.norm(lm[:, None, :] - poses[None, ::10, :], axis=2), axis=1)
     return {"landmarks": len(final_map.landmarks),

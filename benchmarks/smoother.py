@@ -7,7 +7,6 @@ Usage: python benchmarks/smoother.py --json [--lengths 10000 20000 40000 80000]
 
 import argparse
 import json
-import math
 import pathlib
 import sys
 import time
@@ -18,30 +17,16 @@ from threadpoolctl import threadpool_limits
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from slamcore.simulation import Command, RobotSim, SensorModel, simulate_scan  # noqa: E402
-from slamcore.smoother import Controls, Sightings, smooth  # noqa: E402
+from slamcore.smoother import smooth  # noqa: E402
+from tests.helpers import simulated_run, sightings_of  # noqa: E402
 
 V_STD, W_STD, R_STD, B_STD, DT = 0.05, 0.03, 0.05, 0.01, 0.05
 
 
 def problem(steps: int, rng: np.random.Generator):
-    lms = np.array([(x, y) for x in (-2.0, 2.0, 6.0, 10.0) for y in (-3.0, 3.0, 9.0)])
-    robot = RobotSim((0.0, 0.0, 0.0), [Command(6.0, 1.0, 0.0), Command(2.0, 1.0, math.pi / 4)], True,
-                     V_STD, W_STD, rng)
-    sensor = SensorModel(max_range=5.0, fov=math.pi, range_std=R_STD, bearing_std=B_STD)
-    u, rows, truth = [], [], [robot.pose.copy()]
-    for k in range(steps):
-        u.append(robot.step(k * DT, DT))
-        truth.append(robot.pose.copy())
-        if k % 10 == 9:
-            rows += [(k + 1, lid, r, b) for r, b, lid, _ in simulate_scan(sensor, robot.pose, lms, range(12), rng)]
-    u, s = np.array(u), np.array(rows, dtype=float)
-    controls = Controls(u[:, 0], u[:, 1], np.full(steps, DT), np.full(steps, V_STD), np.full(steps, W_STD))
-    sightings = Sightings(s[:, 0].astype(int), s[:, 1].astype(int), s[:, 2], s[:, 3],
-                          np.full(len(s), R_STD), np.full(len(s), B_STD))
-    truth = np.array(truth)
+    controls, rows, truth, lms = simulated_run(rng, steps, DT, V_STD, W_STD, R_STD, B_STD, scan_every=10)
     init = truth + rng.normal(0, [0.05, 0.05, 0.01], truth.shape)  # a start near the solution
-    return controls, sightings, init, {i: lms[i] + 0.05 for i in range(12)}
+    return controls, sightings_of(rows, R_STD, B_STD), init, {i: lms[i] + 0.05 for i in range(len(lms))}
 
 
 def main():

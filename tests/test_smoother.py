@@ -14,7 +14,7 @@ from nodes.smooth import smooth_log
 from schemas import Keys, MapEstimate, PoseEstimate, decode
 from slamcore import EkfSlam, FilterConfig, Observation, motion, motion_jacobians, observe
 from slamcore.angles import wrap_angle
-from slamcore.simulation import Command, RobotSim, SensorModel, command_at, simulate_scan
+from slamcore.simulation import command_at
 from slamcore.smoother import (
     Controls,
     Sightings,
@@ -25,7 +25,14 @@ from slamcore.smoother import (
     odometry_information,
     smooth,
 )
-from tests.helpers import SMALL_SCENARIO, generate_inputs, run_estimator
+from tests.helpers import (
+    LOOP_COMMANDS,
+    SMALL_SCENARIO,
+    generate_inputs,
+    run_estimator,
+    simulated_run,
+    sightings_of,
+)
 
 V_STD, W_STD, R_STD, B_STD = 0.05, 0.03, 0.05, 0.01
 
@@ -131,30 +138,17 @@ def test_step_and_marginal_covariances_equal_the_dense_solution():
         np.testing.assert_allclose(lm_covs[j], Hinv[i:i + 2, i:i + 2], rtol=1e-7, atol=1e-14)
 
 
-COMMANDS = [Command(6.0, 1.0, 0.0), Command(2.0, 1.0, math.pi / 4)]
-
-
 def _simulate(rng, steps=300, dt=0.1):
     """A seeded run past 12 landmarks: controls, sightings (node, id, r, b), true poses, landmarks."""
-    lms = np.array([(x, y) for x in (-2.0, 2.0, 6.0, 10.0) for y in (-3.0, 3.0, 9.0)])
-    robot = RobotSim((0.0, 0.0, 0.0), COMMANDS, True, V_STD, W_STD, rng)
-    sensor = SensorModel(max_range=5.0, fov=math.pi, range_std=R_STD, bearing_std=B_STD)
-    u, rows, truth = [], [], [robot.pose.copy()]
-    for k in range(steps):
-        u.append(robot.step(k * dt, dt))
-        truth.append(robot.pose.copy())
-        for r, b, lid, _ in simulate_scan(sensor, robot.pose, lms, range(len(lms)), rng):
-            rows.append((k + 1, lid, r, b))
-    u = np.array(u)
-    controls = Controls(u[:, 0], u[:, 1], np.full(steps, dt), np.full(steps, V_STD), np.full(steps, W_STD))
-    return controls, rows, np.array(truth), lms
+    return simulated_run(rng, steps, dt, V_STD, W_STD, R_STD, B_STD)
 
 
-def _filter(controls, rows):
-    """The EKF over the same data: its pose after every control and its final map."""
-    ekf = EkfSlam(FilterConfig(v_std=V_STD, omega_std=W_STD, range_std=R_STD, bearing_std=B_STD,
-                               first_estimate_jacobians=True))
-    poses, covs, by_node = [ekf.pose.copy()], [ekf.pose_cov.copy()], {}
+def _filter(controls, rows, config=None):
+    """The EKF (FEJ, this file's noise, unless ``config``) over the same data: its pose after
+    every control, and the filter at the end."""
+    ekf = EkfSlam(config or FilterConfig(v_std=V_STD, omega_std=W_STD, range_std=R_STD, bearing_std=B_STD,
+                                         first_estimate_jacobians=True))
+    poses, by_node = [ekf.pose.copy()], {}
     for node, lid, r, b in rows:
         by_node.setdefault(node, []).append(Observation(r, b, int(lid)))
     for k in range(len(controls.v)):
@@ -162,24 +156,21 @@ def _filter(controls, rows):
         if k + 1 in by_node:
             ekf.update(by_node[k + 1])
         poses.append(ekf.pose.copy())
-        covs.append(ekf.pose_cov.copy())
-    return np.array(poses), np.array(covs), {lid: ekf.landmark(lid)[0] for lid in ekf.landmark_ids}
+    return np.array(poses), ekf
 
 
-def _sightings(rows):
-    s = np.array(rows, dtype=float)
-    return Sightings(s[:, 0].astype(int), s[:, 1].astype(int), s[:, 2], s[:, 3],
-                     np.full(len(s), R_STD), np.full(len(s), B_STD))
+def _map(ekf) -> dict:
+    return {lid: ekf.landmark(lid)[0] for lid in ekf.landmark_ids}
 
 
 def _smooth(controls, rows, init_poses, init_map, **kw):
-    return smooth((0.0, 0.0, 0.0), (1e-3, 1e-3, 1e-3), controls, _sightings(rows), init_poses, init_map, **kw)
+    return smooth((0.0, 0.0, 0.0), (1e-3, 1e-3, 1e-3), controls, sightings_of(rows, R_STD, B_STD), init_poses, init_map, **kw)
 
 
 def test_noise_free_data_is_solved_exactly_from_a_perturbed_start():
     rng = np.random.default_rng(3)
     controls, rows, truth, lms = _simulate(rng, steps=150)
-    commanded = np.array([command_at(COMMANDS, k * 0.1, True) for k in range(150)])
+    commanded = np.array([command_at(LOOP_COMMANDS, k * 0.1, True) for k in range(150)])
     exact = Controls(commanded[:, 0], commanded[:, 1], controls.dt, controls.v_std, controls.omega_std)
     exact_rows = [(node, lid, *observe(truth[node], lms[lid])) for node, lid, _, _ in rows]
     init = truth + rng.normal(0, [0.2, 0.2, 0.05], truth.shape)
@@ -198,8 +189,8 @@ def test_monte_carlo_smoothed_poses_are_consistent_and_better_than_the_filter():
     for seed in range(runs):
         rng = np.random.default_rng(100 + seed)
         controls, rows, truth, lms = _simulate(rng)
-        fposes, _, fmap = _filter(controls, rows)
-        res = _smooth(controls, rows, fposes, fmap)
+        fposes, ekf = _filter(controls, rows)
+        res = _smooth(controls, rows, fposes, _map(ekf))
         err = res.poses - truth
         err[:, 2] = [wrap_angle(a) for a in err[:, 2]]
         nees.append(np.einsum("ni,ni->n", err, np.linalg.solve(res.pose_covs, err[:, :, None])[:, :, 0]))
@@ -218,7 +209,8 @@ def test_monte_carlo_smoothed_poses_are_consistent_and_better_than_the_filter():
 def test_a_gross_outlier_is_gated_out_and_changes_nothing():
     rng = np.random.default_rng(4)
     controls, rows, _, _ = _simulate(rng, steps=200)
-    fposes, _, fmap = _filter(controls, rows)
+    fposes, ekf = _filter(controls, rows)
+    fmap = _map(ekf)
     bad = len(rows) // 2
     node, lid, r, b = rows[bad]
     with_outlier = rows[:bad] + [(node, lid, r + 1.5, b - 0.5)] + rows[bad:]
@@ -295,26 +287,11 @@ def test_the_last_pose_and_the_map_agree_with_the_filter_when_the_problem_is_nea
     (exactly so for a linear problem): two independent derivations checked against each other."""
     rng = np.random.default_rng(5)
     v_std, w_std, r_std, b_std, q = 1e-3, 1e-3, 1e-3, 1e-4, (2e-3, 2e-3, 1e-3)
-    lms = np.array([(x, y) for x in (-2.0, 2.0, 6.0, 10.0) for y in (-3.0, 3.0, 9.0)])
-    robot = RobotSim((0.0, 0.0, 0.0), COMMANDS, True, v_std, w_std, rng)
-    sensor = SensorModel(max_range=5.0, fov=math.pi, range_std=r_std, bearing_std=b_std)
-    ekf = EkfSlam(FilterConfig(v_std=v_std, omega_std=w_std, range_std=r_std, bearing_std=b_std, pose_noise_std=q))
-    u, rows, poses = [], [], [ekf.pose.copy()]
-    for k in range(120):
-        u.append(robot.step(k * 0.1, 0.1))
-        ekf.predict(*u[-1], 0.1)
-        scan = simulate_scan(sensor, robot.pose, lms, range(len(lms)), rng)
-        ekf.update([Observation(r, b, lid) for r, b, lid, _ in scan])
-        rows += [(k + 1, lid, r, b) for r, b, lid, _ in scan]
-        poses.append(ekf.pose.copy())
-    u = np.array(u)
-    controls = Controls(u[:, 0], u[:, 1], np.full(120, 0.1), np.full(120, v_std), np.full(120, w_std))
-    s = np.array(rows, dtype=float)
-    sightings = Sightings(s[:, 0].astype(int), s[:, 1].astype(int), s[:, 2], s[:, 3],
-                          np.full(len(s), r_std), np.full(len(s), b_std))
-    init_map = {lid: ekf.landmark(lid)[0] for lid in ekf.landmark_ids}
-    res = smooth((0.0, 0.0, 0.0), (1e-3, 1e-3, 1e-3), controls, sightings, np.array(poses), init_map,
-                 pose_noise_std=q)
+    controls, rows, _, _ = simulated_run(rng, 120, 0.1, v_std, w_std, r_std, b_std)
+    poses, ekf = _filter(controls, rows, FilterConfig(v_std=v_std, omega_std=w_std, range_std=r_std,
+                                                      bearing_std=b_std, pose_noise_std=q))
+    sightings = sightings_of(rows, r_std, b_std)
+    res = smooth((0.0, 0.0, 0.0), (1e-3, 1e-3, 1e-3), controls, sightings, poses, _map(ekf), pose_noise_std=q)
     assert res.converged and not res.outliers.any()
 
     def apart(a, b, cov):  # the two means, in sigmas of the filter's estimate
@@ -337,10 +314,8 @@ def test_without_sightings_the_smoother_is_dead_reckoning_with_the_filters_covar
     ekf = EkfSlam(FilterConfig(v_std=V_STD, omega_std=W_STD, pose_noise_std=q, initial_pose_std=(1e-3,) * 3))
     for k in range(40):
         ekf.predict(controls.v[k], controls.omega[k], 0.1)
-    none = np.zeros(0)
-    res = smooth((0.0, 0.0, 0.0), (1e-3,) * 3, controls, Sightings(none.astype(int), none.astype(int), none, none,
-                                                                    none, none),
-                 np.zeros((41, 3)), {}, pose_noise_std=q)
+    res = smooth((0.0, 0.0, 0.0), (1e-3,) * 3, controls, sightings_of([], R_STD, B_STD), np.zeros((41, 3)), {},
+                 pose_noise_std=q)
     assert res.converged and len(res.landmark_ids) == 0
     np.testing.assert_allclose(res.poses[-1], ekf.pose, atol=1e-9)
     np.testing.assert_allclose(res.pose_covs[-1], ekf.pose_cov, rtol=0.01, atol=1e-3 * np.abs(ekf.pose_cov).max())
@@ -350,8 +325,6 @@ def test_sightings_from_the_first_pose_alone_place_the_landmark():
     none = np.zeros(0)
     z = observe((0.0, 0.0, 0.0), (3.0, 1.0))
     res = smooth((0.0, 0.0, 0.0), (1e-3,) * 3, Controls(none, none, none, none, none),
-                 Sightings(np.array([0]), np.array([7]), np.array([z[0]]), np.array([z[1]]), np.array([R_STD]),
-                           np.array([B_STD])),
-                 np.zeros((1, 3)), {7: (2.5, 1.5)})
+                 sightings_of([(0, 7, *z)], R_STD, B_STD), np.zeros((1, 3)), {7: (2.5, 1.5)})
     assert res.converged and res.landmark_ids == [7]
     np.testing.assert_allclose(res.landmarks[0], (3.0, 1.0), atol=1e-6)
