@@ -95,17 +95,16 @@ class SmoothingProblem:
         self.trusted = np.array(trusted, dtype=bool)
         self.init_poses = np.array(init, dtype=float)
         self.initial_pose = inputs.scenario.robot.initial_pose
-        self.initial_pose_std = cfg.initial_pose_std
-        self.pose_noise_std = cfg.pose_noise_std
-        self.gate_prob = cfg.gate_prob
+        self.cfg = cfg
 
     def solve(self, on_iteration=None) -> SmoothedRun:
         size = 3 * len(self.init_poses) * 2 * len(self.mapped) * 8
         if size > MAX_SCHUR_BYTES:
             raise UserError(f"too large to smooth: {len(self.init_poses)} poses x {len(self.mapped)} landmarks "
                             f"needs {size / 2**30:.1f} GiB (limit {MAX_SCHUR_BYTES / 2**30:.0f} GiB)")
-        return smooth(self.initial_pose, self.initial_pose_std, self.controls, self.sightings, self.init_poses,
-                      self.mapped, self.pose_noise_std, self.gate_prob, self.trusted, on_iteration=on_iteration)
+        cfg = self.cfg
+        return smooth(self.initial_pose, cfg.initial_pose_std, self.controls, self.sightings, self.init_poses,
+                      self.mapped, cfg.pose_noise_std, cfg.gate_prob, self.trusted, on_iteration=on_iteration)
 
 
 def smooth_log(inputs: ReplayInputs, out_path, command_line: str = "", association: str | None = None,
