@@ -54,6 +54,10 @@ def _parser() -> argparse.ArgumentParser:
     nd.add_argument("--foxglove", action="store_true", help="recorder: add channels in Foxglove's schemas")
     nd.add_argument("--rrd", help="viewer: save to this .rrd instead of spawning the Rerun viewer")
     nd.add_argument("--association", choices=["known", "nn", "jcbb"], help="estimator: association policy")
+    nd.add_argument("--flow", action="append", default=[], metavar="NODE=KEY[,KEY]",
+                    help="sim, sensor: flow control, stay a window ahead of NODE's acknowledged count of "
+                         "these keys (repeatable; launch sets it)")
+    nd.add_argument("--slow-ms", type=float, default=0.0, help=argparse.SUPPRESS)  # test hook: estimator
     add_zenoh_arguments(nd)
     nd.set_defaults(run=_node)
 
@@ -77,6 +81,7 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--scenario", help="scenario file or name whose [estimator] section to use")
     rp.add_argument("--association", choices=["known", "nn", "jcbb"], help="override the association policy")
     rp.add_argument("--jitter-window", type=int, default=0, help=argparse.SUPPRESS)  # test hook
+    rp.add_argument("--estimator-slow-ms", type=float, default=0.0, help=argparse.SUPPRESS)  # test hook
     add_zenoh_arguments(rp)
     rp.set_defaults(run=_replay, ns=None)
 
@@ -151,7 +156,7 @@ def _launch(args) -> int:
 
 def _node(args) -> int:
     from nodes import common
-    from nodes.runtime import run_node
+    from nodes.runtime import parse_flow, run_node
 
     path, scenario, text = common.load(args.scenario)
     if args.name == "sim":
@@ -159,11 +164,13 @@ def _node(args) -> int:
 
         if args.duration is not None:
             scenario.duration = args.duration
-        body = lambda ctx: sim.run(ctx, scenario, args.rate, args.wait_for)  # noqa: E731
+        flow = parse_flow(args.flow)
+        body = lambda ctx: sim.run(ctx, scenario, args.rate, args.wait_for, flow)  # noqa: E731
     elif args.name == "sensor":
         from nodes import sensor
 
-        body = lambda ctx: sensor.run(ctx, scenario)  # noqa: E731
+        flow = parse_flow(args.flow)
+        body = lambda ctx: sensor.run(ctx, scenario, flow)  # noqa: E731
     elif args.name == "estimator":
         from threadpoolctl import threadpool_limits
 
@@ -173,7 +180,7 @@ def _node(args) -> int:
         cfg = scenario.estimator
         if args.association:
             cfg.association = args.association
-        body = lambda ctx: estimator.run(ctx, cfg, scenario.robot.initial_pose)  # noqa: E731
+        body = lambda ctx: estimator.run(ctx, cfg, scenario.robot.initial_pose, slow_ms=args.slow_ms)  # noqa: E731
     elif args.name == "viewer":
         try:
             from nodes import viewer

@@ -10,13 +10,15 @@ import logging
 import threading
 import time
 
+import msgspec
 import numpy as np
 
-from nodes.reorder import ReorderBuffer
-from nodes.runtime import TIMEOUT, DropCounter, decode_or_drop
+from nodes.reorder import INPUT_STREAMS, ReorderBuffer, StreamSequencer, seq_ranges
+from nodes.runtime import TIMEOUT, Acker, DropCounter, decode_or_drop
 from schemas import (
     EndOfStream,
     FilterStats,
+    Header,
     InputSeq,
     Keys,
     LandmarkEstimate,
@@ -33,7 +35,8 @@ from slamcore.mapping import ManagedMap, MapPolicy, RejectionStreaks
 
 log = logging.getLogger("zslam.estimator")
 
-INPUT_STREAMS = ("odom", "scan")
+GAP_LIMIT = 4096  # messages held behind a missing seq before it is given up as lost
+_header_decoder = msgspec.json.Decoder(Header)
 
 
 def filter_config(cfg: EstimatorConfig) -> FilterConfig:
@@ -69,7 +72,12 @@ class EstimatorLogic:
         self.streaks = (RejectionStreaks(cfg.remap_after_rejections)
                         if self.managed is None and cfg.remap_after_rejections > 0 else None)
         self.remapped = 0
-        self.buffer = ReorderBuffer(INPUT_STREAMS, cfg.stall_timeout)
+        self.buffer = ReorderBuffer(INPUT_STREAMS)
+        self.sequencers = {s: StreamSequencer() for s in INPUT_STREAMS}
+        self.consumed = {s: 0 for s in INPUT_STREAMS}
+        self.dropped = {s: 0 for s in INPUT_STREAMS}
+        self.ever_stalled: set[str] = set()
+        self.gap_limit = GAP_LIMIT
         self.drops = DropCounter(logger)
         self.input_seq = {"odom": -1, "scan": -1}
         self._seq: dict[str, int] = {}
@@ -81,15 +89,16 @@ class EstimatorLogic:
         self._next_map_ns: int | None = None
         self.finished = False
         self._stream_of = {keys.odom: "odom", keys.scan: "scan"}
-        self._max_seq = {s: -1 for s in INPUT_STREAMS}  # highest seq decoded per stream
-        self._eos_pending: dict[str, tuple[int, float]] = {}  # stream -> (last_seq, since)
         self.prepare_ahead = prepare_ahead
         self._prepared = None  # (event, processed count, PreparedPredict, encoded pose)
         self.prepared_used = self.prepared_discarded = 0
 
     # -- inputs -------------------------------------------------------------------------------
-    def on_input(self, key: str, data: bytes, now: float = 0.0) -> list[tuple[str, bytes]]:
-        """Handle one raw payload on the odom or scan key; returns the outputs it released."""
+    def on_input(self, key: str, data: bytes) -> list[tuple[str, bytes]]:
+        """Handle one raw payload on the odom or scan key; returns the outputs it released.
+
+        What is accepted depends only on the stream's messages in seq order (never on arrival
+        order or time), so a live run and a replay of its log accept and refuse the same inputs."""
         stream = self._stream_of.get(key)
         if stream is None:
             self.drops.drop(key, "not an input key")
@@ -97,24 +106,55 @@ class EstimatorLogic:
         if self.finished:
             self.drops.drop(key, "after end of stream")
             return []
-        msg = decode_or_drop(Odometry if stream == "odom" else RangeBearingScan, key, data, self.drops)
-        if msg is None:
+        try:
+            header = _header_decoder.decode(data)
+        except msgspec.ValidationError as exc:
+            self.drops.drop(key, "invalid message", str(exc))
             return []
-        self._max_seq[stream] = max(self._max_seq[stream], msg.seq)
-        out = []
-        cause, late = self.buffer.push(stream, msg.stamp_ns, msg.seq, msg, now)
+        except msgspec.DecodeError as exc:
+            self.drops.drop(key, "malformed JSON", str(exc))
+            return []
+        if header.seq < 0:
+            self.drops.drop(key, "invalid message", f"seq {header.seq} is negative")
+            return []
+        sequencer = self.sequencers[stream]
+        cause = sequencer.offer(header.seq, data)
         if cause:
-            self.drops.drop(key, cause, f"seq {msg.seq} stamp {msg.stamp_ns}")
-        elif late is not None:
-            self.late += 1
-            self.log.warning("late %s seq %d (stream was stalled): consumed out of order", stream, msg.seq)
-            out += self._process(late)
-        for ev in self.buffer.pop_ready(now):
-            out += self._process(ev)
-        pending = self._eos_pending.get(stream)
-        if pending is not None and self._max_seq[stream] >= pending[0]:
-            out += self.end_stream(stream, now)
+            self.drops.drop(key, cause, f"seq {header.seq} stamp {header.stamp_ns}")
+            return []
+        taken = sequencer.take()
+        if len(sequencer) > self.gap_limit:  # a hole that holds up too much: it will not be filled
+            held_from = sequencer.next_seq
+            taken += sequencer.give_up_gaps(sequencer.lowest_held() - 1)
+            self.log.warning("%s: seqs from %d never arrived while %d later ones waited: going on without them",
+                             stream, held_from, self.gap_limit)
+            taken += sequencer.take()
+        out = self._accept(stream, taken)
+        if sequencer.complete:
+            out += self.end_stream(stream)
         self._prepare_head()
+        return out
+
+    def _accept(self, stream: str, taken) -> list[tuple[str, bytes]]:
+        """The stream's next messages (in seq order) into the merge buffer; releases what is ready."""
+        key = self.keys.odom if stream == "odom" else self.keys.scan
+        kind = Odometry if stream == "odom" else RangeBearingScan
+        out = []
+        for seq, data in taken:
+            msg = decode_or_drop(kind, key, data, self.drops)
+            if msg is None:
+                self.dropped[stream] += 1
+                continue
+            cause, late = self.buffer.push(stream, msg.stamp_ns, msg.seq, msg)
+            if cause:
+                self.dropped[stream] += 1
+                self.drops.drop(key, cause, f"seq {msg.seq} stamp {msg.stamp_ns}")
+            elif late is not None:
+                self.late += 1
+                self.log.warning("late %s seq %d (stream was stalled): consumed out of order", stream, msg.seq)
+                out += self._process(late)
+        for ev in self.buffer.pop_ready():
+            out += self._process(ev)
         return out
 
     def _prepare_head(self) -> None:
@@ -131,42 +171,62 @@ class EstimatorLogic:
         pose = self._pose_message(msg.stamp_ns, step.pose, step.pose_cov, msg.seq)
         self._prepared = (head, self.processed, step, encode(pose))
 
-    def on_eos(self, key: str, data: bytes, now: float = 0.0) -> list[tuple[str, bytes]]:
-        """Handle an EndOfStream of a source; the estimator finishes once every input ended."""
+    def on_eos(self, key: str, data: bytes) -> list[tuple[str, bytes]]:
+        """Handle an EndOfStream of a source: its stream ends once every seq up to ``last_seq``
+        is in; the estimator finishes once every input stream ended."""
         msg = decode_or_drop(EndOfStream, key, data, self.drops)
-        if msg is None or msg.stream not in INPUT_STREAMS:
+        if msg is None or msg.stream not in INPUT_STREAMS or self.finished:
             return []
-        if self._max_seq[msg.stream] >= msg.last_seq:
-            return self.end_stream(msg.stream, now)
-        # the marker overtook the stream's last messages: end once they are in (or stall)
-        self._eos_pending[msg.stream] = (msg.last_seq, now)
-        return []
+        sequencer = self.sequencers[msg.stream]
+        if sequencer.last_seq is not None:
+            return []  # a repeated marker: the first one counts
+        stream_key = self.keys.odom if msg.stream == "odom" else self.keys.scan
+        for seq, _ in sequencer.set_end(msg.last_seq):
+            self.drops.drop(stream_key, "seq after the stream's end marker", f"seq {seq}")
+        if sequencer.complete:
+            return self.end_stream(msg.stream)
+        return []  # the marker overtook the stream's last messages: end once they are in
 
-    def end_stream(self, stream: str, now: float = 0.0) -> list[tuple[str, bytes]]:
-        if stream not in INPUT_STREAMS or self.finished:
+    def end_stream(self, stream: str, last_seq: int | None = None) -> list[tuple[str, bytes]]:
+        """End ``stream`` now: nothing more will come. Seqs up to ``last_seq`` (or the end
+        marker's) that never arrived are declared missing, loudly."""
+        if stream not in INPUT_STREAMS or self.finished or self.buffer.ended[stream]:
             return []
-        self._eos_pending.pop(stream, None)
+        sequencer = self.sequencers[stream]
+        if last_seq is not None and sequencer.last_seq is None:
+            sequencer.set_end(last_seq)
+        before = len(sequencer.missing)
+        taken = sequencer.give_up_gaps()
+        lost = sequencer.missing[before:]
+        if lost:
+            self.log.warning("%s: %d seq(s) never arrived: %s", stream, len(lost), seq_ranges(lost))
+        out = self._accept(stream, taken)
         self.buffer.end(stream)
-        out = [o for ev in self.buffer.pop_ready(now) for o in self._process(ev)]
+        out += [o for ev in self.buffer.pop_ready() for o in self._process(ev)]
         if self.buffer.all_ended():
             out += self.finish()
         return out
 
-    def poll(self, now: float) -> list[tuple[str, bytes]]:
-        """Stall detection: call periodically with the current time."""
+    def poll(self, silent_for: dict[str, float]) -> list[tuple[str, bytes]]:
+        """Dead-producer detection in a live run. ``silent_for``: per input stream, how long
+        (seconds) it has had nothing waiting to be read while this estimator was able to read it.
+        A stream whose end marker came but whose last seqs stay silent past ``stall_timeout`` ends
+        with them missing; a stream that blocks the buffer that long is declared stalled."""
         out = []
-        for stream, (last_seq, since) in list(self._eos_pending.items()):
-            if now - since > self.buffer.stall_timeout:
-                self.log.warning("%s ended at seq %d but only %d arrived within %.1f s: ending it",
-                                 stream, last_seq, self._max_seq[stream], self.buffer.stall_timeout)
-                out += self.end_stream(stream, now)
-        newly = self.buffer.check_stalls(now)
-        if not newly:
-            return out
-        for s in newly:
-            self.log.warning("input stream %s stalled for %.1f s: going on without it (non-deterministic)",
-                             s, self.buffer.stall_timeout)
-        return out + [o for ev in self.buffer.pop_ready(now) for o in self._process(ev)]
+        timeout = self.cfg.stall_timeout
+        for stream in INPUT_STREAMS:
+            sequencer = self.sequencers[stream]
+            if (sequencer.last_seq is not None and not self.buffer.ended[stream]
+                    and silent_for.get(stream, 0.0) > timeout):
+                out += self.end_stream(stream)
+        for s in self.buffer.head_blockers():
+            if silent_for.get(s, 0.0) > timeout:
+                self.buffer.stall(s)
+                self.ever_stalled.add(s)
+                self.log.warning("input stream %s silent for %.1f s while the other waits: going on without it "
+                                 "(the run is no longer reproducible)", s, timeout)
+                out += [o for ev in self.buffer.pop_ready() for o in self._process(ev)]
+        return out
 
     def finish(self) -> list[tuple[str, bytes]]:
         """Release everything buffered, publish the final map and the end-of-stream markers."""
@@ -182,6 +242,32 @@ class EstimatorLogic:
                                                         stream=stream, last_seq=last_seq,
                                                         last_stamp_ns=last_stamp)))
         self.finished = True
+        return out
+
+    def accounting(self) -> dict:
+        """Per input stream: its end marker's last seq, how many seqs were consumed by the filter,
+        dropped with a cause, declared missing (the first few named), and held unreleased."""
+        out = {}
+        for s, sq in self.sequencers.items():
+            out[s] = {"last_seq": sq.last_seq, "consumed": self.consumed[s], "dropped": self.dropped[s],
+                      "missing": len(sq.missing), "missing_seqs": sq.missing[:20], "held": len(sq),
+                      "ended": self.buffer.ended[s]}
+        return out
+
+    def problems(self) -> list[str]:
+        """What makes this run incomplete or not reproducible, one phrase each (empty: complete)."""
+        out = []
+        for s, a in self.accounting().items():
+            sq = self.sequencers[s]
+            if a["missing"]:
+                out.append(f"{s}: {a['missing']} input seq(s) never arrived: {seq_ranges(sq.missing)}")
+            if a["last_seq"] is None:
+                out.append(f"{s}: no end-of-stream marker (stream cut short)")
+            elif a["held"] or sq.next_seq <= a["last_seq"]:
+                out.append(f"{s}: ended before seq {a['last_seq']} (at {sq.next_seq})")
+        if self.ever_stalled:
+            out.append(f"input stream(s) stalled: {', '.join(sorted(self.ever_stalled))} "
+                       f"({self.late} consumed late, out of order)")
         return out
 
     # -- processing ---------------------------------------------------------------------------
@@ -206,6 +292,7 @@ class EstimatorLogic:
             self.prepared_discarded += 1
         self.stamp_ns = max(self.stamp_ns, msg.stamp_ns)
         self.processed += 1
+        self.consumed[ev.stream] += 1
         out = []
         if ev.stream == "odom":
             self.input_seq["odom"] = msg.seq
@@ -304,15 +391,20 @@ class EstimatorLogic:
 INPUT_QUEUE = 4096  # inputs waiting per stream before Zenoh is back-pressured
 
 
-async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_period: float = 1.0) -> int:
+POLL_PERIOD = 0.2  # seconds between the event loop's checks for dead producers
+
+
+async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_period: float = 1.0,
+              slow_ms: float = 0.0) -> int:
     """The estimator node: inputs from Zenoh into :class:`EstimatorLogic`, estimates back out.
 
     odom and scan arrive through Zenoh FIFO channels, each read by a thread of this node that
     runs the logic under a lock and publishes the estimate at once: a hop through the event loop
     would add about 0.3 ms to every scan's latency, and no Zenoh callback blocks or calls Zenoh.
     The event loop owns the rest (end-of-stream markers, stall polling, diagnostics,
-    ``estimate/state`` queries, stopping), under the same lock. A full channel back-pressures
-    Zenoh; the node's outputs only flow away from it, so a blocked put cannot deadlock.
+    ``estimate/state`` queries, stopping), under the same lock. Each input taken is
+    acknowledged on ``ack/estimator`` (flow control: sources stay a window ahead). ``slow_ms``
+    (a test option) sleeps that long per input, to prove a slow estimator changes nothing.
     """
     import zenoh
 
@@ -331,23 +423,61 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
         (pose_pubs if key == keys.estimate_pose else ctx.pubs).put_bytes(key, data)
 
     logic = EstimatorLogic(cfg, keys, initial_pose, sink=publish)
+    if slow_ms:
+        log.warning("slowed down by %.1f ms per input (test option)", slow_ms)
+    acker = Acker(ctx.session, keys, "estimator")
+    # per input stream: since when its reader has found nothing to read (None while it has work)
+    idle_since: dict[str, float | None] = {s: None for s in INPUT_STREAMS}
 
     def read_inputs(sub, key: str) -> None:
         """One input stream, on its own thread, until the subscriber is undeclared."""
+        stream = keys.suffix(key)
+        handler = sub.handler
         try:
-            for sample in sub:  # blocks in Zenoh with the GIL released
+            while True:
+                sample = handler.try_recv()
+                if sample is None:
+                    acker.idle()  # the sources learn that everything sent so far was taken
+                    idle_since[stream] = time.monotonic()
+                    try:
+                        sample = handler.recv()  # blocks in Zenoh with the GIL released
+                    except zenoh.ZError:  # undeclared: the node is stopping
+                        return
+                    idle_since[stream] = None
                 data = sample.payload.to_bytes()
                 with lock:
-                    if logic.finished or failure:
-                        continue
+                    if failure:
+                        return
                     t0 = time.perf_counter()
-                    logic.on_input(key, data, time.monotonic())
+                    logic.on_input(key, data)  # after the end it counts the input as dropped
+                    if slow_ms:
+                        time.sleep(slow_ms / 1e3)
                     step_us.append((time.perf_counter() - t0) * 1e6)
                     if logic.finished:
                         ctx.inbox.notify()
+                acker.received(key)
         except Exception as exc:  # a bug, not bad input (that is counted): stop the node with it
             failure.append(exc)
             ctx.inbox.notify()
+
+    last_poll = time.monotonic()
+
+    def silences(now: float) -> dict[str, float]:
+        """How long each input stream has been silent while this node was awake to see it: a poll
+        that comes late (the node was paused, loaded, or busy under the lock) restarts the count,
+        so the estimator's own lost time is never blamed on its inputs."""
+        nonlocal last_poll
+        late = now - last_poll > 3 * POLL_PERIOD
+        last_poll = now
+        out = {}
+        for s, since in idle_since.items():
+            if since is None:
+                out[s] = 0.0
+            else:
+                if late:
+                    idle_since[s] = since = max(since, now)
+                out[s] = now - since
+        return out
 
     queries: asyncio.Queue = asyncio.Queue()
     loop = asyncio.get_running_loop()
@@ -372,9 +502,8 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     # the pose, small and what latency-sensitive subscribers wait for, may take a low-latency link
     pose_pubs = await asyncio.to_thread(ctx.small_message_publishers)
     pose_pubs.get(keys.estimate_pose, "PoseEstimate")
-    for key, schema in ((keys.estimate_map, "MapEstimate"), (keys.estimate_stats, "FilterStats"),
-                        (eos_key, "EndOfStream")):
-        ctx.pubs.get(key, schema)
+    others = ctx.pubs.declare({keys.estimate_map: "MapEstimate", keys.estimate_stats: "FilterStats",
+                               eos_key: "EndOfStream", keys.diag("estimator"): None})
     inputs = [(ctx.session.declare_subscriber(k, zenoh.handlers.FifoChannel(INPUT_QUEUE)), k)
               for k in (keys.odom, keys.scan)]
     readers = [threading.Thread(target=read_inputs, args=(sub, k), name=f"estimator {keys.suffix(k)}", daemon=True)
@@ -384,23 +513,24 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     ctx.subscribe(keys.ns + "/eos/*")
     queryable = ctx.session.declare_queryable(keys.estimate_state, on_query)
     await pose_pubs.wait_matching([keys.estimate_pose], timeout=5.0, required=False)
+    await ctx.pubs.wait_matching(others, timeout=5.0, required=False)
     ctx.ready()
     answering = asyncio.ensure_future(answer_queries())
     next_diag = time.monotonic() + diag_period
     try:
         while True:
-            item = await ctx.inbox.next(timeout=0.2)
+            item = await ctx.inbox.next(timeout=POLL_PERIOD)
             if item is None:  # stopped
                 break
             with lock:
                 if logic.finished or failure:
                     break
-                now = time.monotonic()
                 if item is not TIMEOUT:
-                    logic.on_eos(*item, now)
+                    logic.on_eos(*item)
                     if logic.finished:
                         break
-                logic.poll(now)
+                now = time.monotonic()
+                logic.poll(silences(now))
                 if now >= next_diag:
                     next_diag = now + diag_period
                     ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, step_us))
@@ -416,10 +546,13 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
             logic.finish()  # stopped early: release what arrived, then the end markers
         if logic.drops.total:
             log.info("dropped inputs: %s", dict(logic.drops.counts))
+        for problem in logic.problems():
+            log.warning("incomplete: %s", problem)
         return 0
     finally:
         answering.cancel()
         queryable.undeclare()
+        acker.undeclare()
 
 
 def _diag(logic: EstimatorLogic, step_us: list[float]) -> bytes:
@@ -433,6 +566,8 @@ def _diag(logic: EstimatorLogic, step_us: list[float]) -> bytes:
         "step_us_p50": float(np.median(step_us)) if step_us else None,
         "step_us_max": max(step_us) if step_us else None,
         "drops": logic.drops.counts,
+        "inputs": logic.accounting(),
+        "problems": logic.problems(),
         "stalled": logic.buffer.stalled_streams(),
         "late": logic.late,
         "prepared_steps_used": logic.prepared_used,

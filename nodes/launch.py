@@ -9,6 +9,7 @@ named, the others are stopped in the same order and the recorder still finishes 
 import asyncio
 import contextlib
 import datetime
+import json
 import math
 import os
 import pathlib
@@ -23,7 +24,18 @@ import zenoh
 from nodes import common
 from nodes.mcaplog import read_log
 from nodes.runtime import DEFAULT_ENDPOINT, UserError, open_session, zenoh_config
-from schemas import Keys, LandmarkLayout, MapEstimate, PoseEstimate, Pose2D, SchemaError, decode
+from nodes.reorder import CompletionTracker, seq_ranges
+from schemas import (
+    EndOfStream,
+    Header,
+    Keys,
+    LandmarkLayout,
+    MapEstimate,
+    Pose2D,
+    PoseEstimate,
+    SchemaError,
+    decode,
+)
 
 NODE_ORDER = ("sim", "sensor", "estimator", "viewer", "recorder")  # shutdown order
 EXPECTED_EOS = ["sim:truth/pose", "sim:odom", "sensor:scan", "estimator:estimate/pose",
@@ -152,15 +164,21 @@ async def launch(args) -> int:
             "--out", str(out), "--command-line", command_line, *([] if args.no_foxglove else ["--foxglove"]),
             *sum((["--expect-eos", e] for e in EXPECTED_EOS), [])]), env)
         assoc = ["--association", args.association] if args.association else []
+        viewing = ["viewer"] if args.view else []
+        sim_flow = _flow_args({"sensor": ["truth/pose"], "estimator": ["odom"],
+                               "recorder": ["truth/landmarks", "truth/pose", "odom"],
+                               **{v: ["truth/pose", "odom"] for v in viewing}})
+        sensor_flow = _flow_args({"estimator": ["scan"], "recorder": ["scan", "truth/associations"],
+                                  **{v: ["scan", "truth/associations"] for v in viewing}})
         nodes["estimator"] = Node("estimator", node_argv("estimator", args, endpoint_args, scen + assoc), env)
-        nodes["sensor"] = Node("sensor", node_argv("sensor", args, endpoint_args, scen), env)
+        nodes["sensor"] = Node("sensor", node_argv("sensor", args, endpoint_args, scen + sensor_flow), env)
         if args.view:
             rrd = ["--rrd", args.rrd or str(out.with_suffix(".rrd"))] if (args.rrd or not _display()) else []
             nodes["viewer"] = Node("viewer", node_argv("viewer", args, endpoint_args, scen + rrd), env)
         # the sim starts up alongside the others and publishes once they are all alive
         waits = sum((["--wait-for", n] for n in nodes), [])
         nodes["sim"] = Node("sim", node_argv("sim", args, endpoint_args, scen + [
-            "--rate", str(args.rate), "--duration", str(scenario.duration), *waits]), env)
+            "--rate", str(args.rate), "--duration", str(scenario.duration), *waits, *sim_flow]), env)
         failure = await _wait_alive(nodes, watcher, tuple(n for n in nodes), stop, timeout=60.0)
         if failure is None and not stop.is_set():
             failure = await _monitor(nodes, watcher, stop, progress, scenario, args.rate)
@@ -178,10 +196,18 @@ async def launch(args) -> int:
         watcher.close()
         session.close()
     wall = time.monotonic() - t_start
-    _summary(out, wall, scenario)
+    problems = _summary(out, wall, keys)
     if failure:
         raise UserError(failure)
-    return 130 if interrupts else 0
+    if interrupts:
+        return 130
+    if problems:
+        raise UserError(f"the log is incomplete ({out}): " + "; ".join(problems))
+    return 0
+
+
+def _flow_args(consumers: dict[str, list[str]]) -> list[str]:
+    return sum((["--flow", f"{node}={','.join(keys)}"] for node, keys in consumers.items()), [])
 
 
 def _display() -> bool:
@@ -228,11 +254,46 @@ async def _monitor(nodes, watcher, stop, progress, scenario, rate) -> str | None
         await asyncio.sleep(0.05)
 
 
-def _summary(out: pathlib.Path, wall: float, scenario) -> None:
-    """The closing summary, read back from the log that was written."""
+def verify_log(contents, keys: Keys, expected_eos=EXPECTED_EOS) -> list[str]:
+    """What makes a launch's log incomplete, one phrase each (empty: complete): an expected end
+    marker missing, a gap in a stream below its end marker's last seq, or the estimator's own
+    account of its inputs (a seq never received, a stalled stream)."""
+    tracker = CompletionTracker()
+    pairs = set()
+    diag = None
+    eos_prefix = keys.ns + "/eos/"
+    for topic, _, seq, data in contents.messages:
+        if topic.startswith(eos_prefix):
+            with contextlib.suppress(SchemaError):
+                eos = decode(EndOfStream, data)
+                pairs.add(f"{topic[len(eos_prefix):]}:{eos.stream}")
+                tracker.ended(f"{keys.ns}/{eos.stream}", eos.last_seq)
+        elif topic == keys.diag("estimator"):
+            with contextlib.suppress(ValueError):
+                diag = json.loads(data)
+        else:
+            with contextlib.suppress(SchemaError):
+                tracker.seen(topic, decode(Header, data).seq)
+    problems = []
+    missing_eos = sorted(set(expected_eos) - pairs)
+    if missing_eos:
+        problems.append(f"no end-of-stream marker for {', '.join(missing_eos)}")
+    for key in sorted(tracker.last_seq):
+        gaps = tracker.missing(key)
+        if gaps:
+            problems.append(f"{keys.suffix(key)}: seq(s) missing from the log: {seq_ranges(gaps)}")
+    if diag is None:
+        problems.append("no diagnostics from the estimator: its input accounting is unknown")
+    else:
+        problems += diag.get("problems", [])
+    return problems
+
+
+def _summary(out: pathlib.Path, wall: float, keys: Keys) -> list[str]:
+    """The closing summary, read back from the log that was written; returns what is incomplete."""
     if not out.exists():
         print(f"no log written ({out})")
-        return
+        return [f"no log written ({out})"]
     contents = read_log(out)
     counts: dict[str, int] = {}
     for topic, *_ in contents.messages:
@@ -243,14 +304,14 @@ def _summary(out: pathlib.Path, wall: float, scenario) -> None:
     last_map = None
     for topic, stamp, _, data in contents.messages:
         try:
-            if topic.endswith("/truth/pose"):
+            if topic == keys.truth_pose:
                 p = decode(Pose2D, data)
                 truth[p.stamp_ns] = p
-            elif topic.endswith("/estimate/pose"):
+            elif topic == keys.estimate_pose:
                 est = decode(PoseEstimate, data)
-            elif topic.endswith("/truth/landmarks"):
+            elif topic == keys.truth_landmarks:
                 layout = decode(LandmarkLayout, data)
-            elif topic.endswith("/estimate/map"):
+            elif topic == keys.estimate_map:
                 last_map = decode(MapEstimate, data)
         except SchemaError:
             continue
@@ -268,3 +329,9 @@ def _summary(out: pathlib.Path, wall: float, scenario) -> None:
     if last_map is not None:
         true_n = len(layout.landmarks) if layout else "?"
         print(f"landmarks mapped: {len(last_map.landmarks)} (true: {true_n})")
+    problems = verify_log(contents, keys)
+    if not contents.complete:
+        problems.insert(0, f"cut short: {contents.error}")
+    print("complete: every stream gap-free, every input accounted for" if not problems
+          else f"INCOMPLETE: {'; '.join(problems)}")
+    return problems

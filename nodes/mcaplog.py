@@ -75,11 +75,11 @@ class McapRecorder:
                 else:
                     self.dropped += 1
                     return None
-        if stamp_ns < 0 or seq < 0 or stamp_ns >= 2**64 or seq >= 2**32:
-            self.dropped += 1
-            return None
-        self._writer.add_message(channel_id=self._channel(key), log_time=stamp_ns, publish_time=stamp_ns,
-                                 sequence=seq, data=data)
+        # the payload keeps the true values; MCAP's index fields (u64 time, u32 sequence) get them
+        # clamped into range, so an absurd stamp or seq is still recorded, never silently dropped
+        log_time = min(max(stamp_ns, 0), 2**64 - 1)
+        self._writer.add_message(channel_id=self._channel(key), log_time=log_time, publish_time=log_time,
+                                 sequence=min(max(seq, 0), 2**32 - 1), data=data)
         self.counts[key] = self.counts.get(key, 0) + 1
         self._pending += 1
         if self.foxglove is not None:

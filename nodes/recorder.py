@@ -1,13 +1,15 @@
 """The recorder node: everything under ``{ns}/**`` into an MCAP file, flushed at least every
 ``flush_period`` seconds, finished cleanly on SIGINT/SIGTERM or once the expected end-of-stream
-markers have arrived."""
+markers have arrived. What it has written it acknowledges on ``ack/recorder`` (flow control), and
+the acknowledgements themselves are not recorded: they depend on timing."""
 
 import logging
 import time
 
 from nodes.foxglove import FoxgloveChannels
 from nodes.mcaplog import McapRecorder
-from nodes.runtime import TIMEOUT
+from nodes.reorder import CompletionTracker
+from nodes.runtime import TIMEOUT, Acker
 from schemas import EndOfStream, SchemaError, decode
 
 log = logging.getLogger("zslam.recorder")
@@ -21,12 +23,13 @@ async def run(ctx, out_path: str, metadata: dict[str, str], attachments, expect_
     rec = McapRecorder(out_path, keys, metadata, attachments, FoxgloveChannels(keys) if foxglove else None)
     pending = set(expect_eos)
     eos_prefix = keys.ns + "/eos/"
-    max_seq: dict[str, int] = {}  # key -> highest seq recorded
-    awaited: dict[str, int] = {}  # key -> last seq announced by its end-of-stream marker
+    streams = CompletionTracker()
 
     def complete() -> bool:
-        return not pending and all(max_seq.get(k, -1) >= s for k, s in awaited.items())
+        return not pending and streams.complete()
 
+    acker = Acker(ctx.session, keys, "recorder")
+    ack_prefix = keys.ns + "/ack/"
     ctx.subscribe(keys.all)
     ctx.ready()
     last_flush = time.monotonic()
@@ -36,18 +39,24 @@ async def run(ctx, out_path: str, metadata: dict[str, str], attachments, expect_
             if item is None:
                 # stopped: keep what already arrived
                 for key, data in ctx.inbox.drain():
-                    rec.write(key, data)
+                    if not key.startswith(ack_prefix):
+                        rec.write(key, data)
                 break
             if item is not TIMEOUT:
                 key, data = item
+                if key.startswith(ack_prefix):
+                    continue
                 seq = rec.write(key, data)
-                if seq is not None and seq > max_seq.get(key, -1):
-                    max_seq[key] = seq
+                acker.received(key)
+                if not len(ctx.inbox):
+                    acker.idle()
+                if seq is not None:
+                    streams.seen(key, seq)
                 if expect_eos and key.startswith(eos_prefix):
                     try:
                         eos = decode(EndOfStream, data)
                         pending.discard(f"{key[len(eos_prefix):]}:{eos.stream}")
-                        awaited[f"{keys.ns}/{eos.stream}"] = eos.last_seq
+                        streams.ended(f"{keys.ns}/{eos.stream}", eos.last_seq)
                     except SchemaError:
                         pass
                 if expect_eos and complete():
@@ -58,6 +67,7 @@ async def run(ctx, out_path: str, metadata: dict[str, str], attachments, expect_
                 rec.flush()
                 last_flush = now
     finally:
+        acker.undeclare()
         rec.finish({"dropped_without_header": str(rec.dropped),
                     "complete": "true" if not pending else "false"})
         total = sum(rec.counts.values())

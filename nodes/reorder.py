@@ -1,17 +1,109 @@
-"""Deterministic ordering of the estimator's inputs (DESIGN.md section 5).
+"""Deterministic ordering of the estimator's inputs (DESIGN.md section 5), in two stages.
 
-Events are released in ``(stamp_ns, stream rank, seq)`` order, odom ranked before scan. Each
-stream's stamps must strictly increase; an event is released once every other stream's
-watermark (its last stamp) has reached the event's stamp, or that stream has ended. A stream
-that stays silent past a timeout while it blocks the buffer is declared stalled and stops
-blocking; events it delivers later than what was already released are handed out as *late*.
-Time (``now``) is passed in; nothing here reads a clock.
+1. :class:`StreamSequencer`, one per input stream, puts the stream back in ``seq`` order (every
+   source counts from 0). Each seq is taken exactly once, in order; a seq seen again is a
+   duplicate, a seq past the stream's end marker or too far ahead of the next one is refused. So
+   what is accepted depends only on which messages a stream carried, not on when they arrived.
+   A seq that never comes is *missing*: it is named once the stream is declared ended.
+2. :class:`ReorderBuffer` merges the sequenced streams in ``(stamp_ns, stream rank, seq)`` order,
+   odom ranked before scan. Each stream's accepted stamps strictly increase; an event is released
+   once every other stream's watermark (its last stamp) has reached the event's stamp, or that
+   stream has ended or was declared stalled (a dead producer in a live run). Events a stalled
+   stream delivers later than what was already released are handed out as *late*.
+
+Nothing here reads a clock: stall decisions are taken by the caller.
 """
 
 import heapq
 from dataclasses import dataclass, field
 
 RANKS = {"odom": 0, "scan": 1}
+INPUT_STREAMS = tuple(RANKS)
+
+
+def seq_ranges(seqs: list[int], limit: int = 8) -> str:
+    """'3, 7-9, 12' for [3, 7, 8, 9, 12] (the first ``limit`` runs, then '...')."""
+    runs: list[list[int]] = []
+    for s in seqs:
+        if runs and s == runs[-1][1] + 1:
+            runs[-1][1] = s
+        else:
+            runs.append([s, s])
+    text = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs[:limit])
+    return text + (", ..." if len(runs) > limit else "")
+
+
+class StreamSequencer:
+    """One stream's messages in seq order, each seq once."""
+
+    def __init__(self, max_ahead: int = 65536):
+        self.max_ahead = max_ahead
+        self.next_seq = 0
+        self.last_seq: int | None = None  # from the end marker, once known
+        self._pending: dict[int, object] = {}
+        self.missing: list[int] = []  # seqs declared lost (never received)
+
+    def __len__(self) -> int:
+        return len(self._pending)
+
+    def offer(self, seq: int, item) -> str | None:
+        """Hold ``item`` as the stream's message ``seq``; returns the cause if it is refused."""
+        if seq < self.next_seq or seq in self._pending:
+            return "duplicate seq"
+        if self.last_seq is not None and seq > self.last_seq:
+            return "seq after the stream's end marker"
+        if seq >= self.next_seq + self.max_ahead:
+            return "seq too far ahead of the stream"
+        self._pending[seq] = item
+        return None
+
+    def take(self) -> list[tuple[int, object]]:
+        """The messages now next in seq order (contiguous from ``next_seq``)."""
+        out = []
+        while self.next_seq in self._pending:
+            out.append((self.next_seq, self._pending.pop(self.next_seq)))
+            self.next_seq += 1
+        return out
+
+    def set_end(self, last_seq: int) -> list[tuple[int, object]]:
+        """The stream's last seq is ``last_seq``: returns the held messages past it (refused)."""
+        self.last_seq = last_seq
+        beyond = sorted(s for s in self._pending if s > last_seq)
+        return [(s, self._pending.pop(s)) for s in beyond]
+
+    @property
+    def complete(self) -> bool:
+        """Every seq up to the end marker's has been taken."""
+        return self.last_seq is not None and self.next_seq > self.last_seq
+
+    def give_up_gaps(self, upto: int | None = None) -> list[tuple[int, object]]:
+        """Declare the seqs not received up to ``upto`` (default: the end marker's last seq, or
+        the highest held) missing, and take everything held up to there in order."""
+        if upto is None:
+            upto = self.last_seq if self.last_seq is not None else max(self._pending, default=self.next_seq - 1)
+        out = []
+        while self.next_seq <= upto:
+            item = self._pending.pop(self.next_seq, _ABSENT)
+            if item is _ABSENT:
+                self.missing.append(self.next_seq)
+            else:
+                out.append((self.next_seq, item))
+            self.next_seq += 1
+        return out
+
+    def lowest_held(self) -> int | None:
+        """The lowest seq held back (waiting for an earlier one), if any."""
+        return min(self._pending, default=None)
+
+    def waiting_for(self) -> list[int]:
+        """The seqs not yet received below the highest held one (or the end marker's last)."""
+        top = max(self._pending, default=self.next_seq - 1)
+        if self.last_seq is not None:
+            top = max(top, self.last_seq)
+        return [s for s in range(self.next_seq, top + 1) if s not in self._pending]
+
+
+_ABSENT = object()
 
 
 @dataclass(order=True)
@@ -25,40 +117,31 @@ class Event:
 
 
 class ReorderBuffer:
-    def __init__(self, streams=("odom", "scan"), stall_timeout: float = 5.0):
+    def __init__(self, streams=INPUT_STREAMS):
         self.streams = tuple(streams)
-        self.stall_timeout = stall_timeout
         self._heap: list[Event] = []
         self.watermark: dict[str, int | None] = {s: None for s in self.streams}
-        self.last_seq: dict[str, int] = {s: -1 for s in self.streams}
         self.ended: dict[str, bool] = {s: False for s in self.streams}
         self.stalled: dict[str, bool] = {s: False for s in self.streams}
-        self._last_arrival: dict[str, float | None] = {s: None for s in self.streams}
         self._released: tuple[int, int] | None = None
-        self._waiting_since: float | None = None
 
     def __len__(self) -> int:
         return len(self._heap)
 
-    def push(self, stream: str, stamp_ns: int, seq: int, item, now: float = 0.0):
-        """Add an event. Returns (cause, None) if it is rejected, (None, late_event) if it comes
-        after what was released (a stalled stream), else (None, None)."""
+    def push(self, stream: str, stamp_ns: int, seq: int, item):
+        """Add the stream's next event (in seq order). Returns (cause, None) if it is rejected,
+        (None, late_event) if it comes after what was released (a stalled stream), else
+        (None, None)."""
         wm = self.watermark[stream]
         if wm is not None and stamp_ns <= wm:
-            if seq <= self.last_seq[stream]:
-                return "duplicate", None
             return "stamp not increasing", None
         self.watermark[stream] = stamp_ns
-        self.last_seq[stream] = max(seq, self.last_seq[stream])
-        self._last_arrival[stream] = now
         self.stalled[stream] = False
         ev = Event(stamp_ns, RANKS[stream], seq, stream, item)
         if self._released is not None and (stamp_ns, ev.rank) < self._released:
             ev.late = True
             return None, ev
         heapq.heappush(self._heap, ev)
-        if self._waiting_since is None:
-            self._waiting_since = now
         return None, None
 
     def peek(self) -> Event | None:
@@ -82,32 +165,65 @@ class ReorderBuffer:
                 out.append(s)
         return out
 
-    def pop_ready(self, now: float = 0.0, flush: bool = False) -> list[Event]:
+    def head_blockers(self) -> list[str]:
+        """The streams the next event waits for."""
+        return self._blockers(self._heap[0]) if self._heap else []
+
+    def stall(self, stream: str) -> None:
+        """Stop waiting for ``stream`` (declared dead by the caller) until it delivers again."""
+        self.stalled[stream] = True
+
+    def pop_ready(self, flush: bool = False) -> list[Event]:
         """Release every event whose turn has come (all of them with ``flush``)."""
         out = []
         while self._heap and (flush or not self._blockers(self._heap[0])):
             ev = heapq.heappop(self._heap)
             self._released = (ev.stamp_ns, ev.rank)
             out.append(ev)
-        if not self._heap:
-            self._waiting_since = None
-        elif out or self._waiting_since is None:
-            self._waiting_since = now  # a new head starts waiting
         return out
-
-    def check_stalls(self, now: float) -> list[str]:
-        """Declare streams stalled that block the buffer and were silent past the timeout."""
-        if not self._heap:
-            return []
-        newly = []
-        for s in self._blockers(self._heap[0]):
-            since = self._last_arrival[s]
-            if since is None:
-                since = self._waiting_since if self._waiting_since is not None else now
-            if now - since > self.stall_timeout:
-                self.stalled[s] = True
-                newly.append(s)
-        return newly
 
     def stalled_streams(self) -> list[str]:
         return [s for s in self.streams if self.stalled[s]]
+
+
+class CompletionTracker:
+    """Whether announced streams are complete: each has had its end marker and every seq from 0
+    to the marker's ``last_seq`` (an end marker can overtake its stream's last messages)."""
+
+    def __init__(self):
+        self._next: dict[str, int] = {}  # key -> lowest seq not yet seen
+        self._ahead: dict[str, set[int]] = {}  # key -> seqs seen above it
+        self.last_seq: dict[str, int] = {}  # key -> last seq announced by its end marker
+
+    def seen(self, key: str, seq: int) -> None:
+        nxt = self._next.get(key, 0)
+        if seq < nxt:
+            return
+        ahead = self._ahead.setdefault(key, set())
+        ahead.add(seq)
+        while nxt in ahead:
+            ahead.discard(nxt)
+            nxt += 1
+        self._next[key] = nxt
+
+    def ended(self, key: str, last_seq: int) -> None:
+        self.last_seq.setdefault(key, last_seq)
+
+    def complete(self, keys=None) -> bool:
+        """Every announced stream (or each of ``keys``, which must all be announced) is complete."""
+        keys = self.last_seq.keys() if keys is None else keys
+        return all(k in self.last_seq and self._next.get(k, 0) > self.last_seq[k] for k in keys)
+
+    def missing(self, key: str, limit: int = 20) -> list[int]:
+        """The first seqs up to the end marker's that were not seen."""
+        last = self.last_seq.get(key)
+        if last is None:
+            return []
+        ahead = self._ahead.get(key, set())
+        out = []
+        for s in range(self._next.get(key, 0), last + 1):
+            if s not in ahead:
+                out.append(s)
+                if len(out) >= limit:
+                    break
+        return out

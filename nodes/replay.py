@@ -8,6 +8,7 @@ with --in-process. Either way the new log holds the replayed inputs and the new 
 
 import asyncio
 import contextlib
+import json
 import os
 import pathlib
 import subprocess
@@ -20,7 +21,9 @@ import numpy as np
 from nodes import common
 from nodes.estimator import EstimatorLogic
 from nodes.mcaplog import McapRecorder, read_log
+from nodes.reorder import RANKS, CompletionTracker, seq_ranges
 from nodes.runtime import (
+    FlowControl,
     Inbox,
     Publishers,
     UserError,
@@ -32,7 +35,6 @@ from nodes.runtime import (
 from schemas import EndOfStream, Header, Keys, Odometry, RangeBearingScan, SchemaError, decode, encode
 from schemas.scenario import Scenario, ScenarioError, parse_scenario
 
-RANK = {"odom": 0, "scan": 1}
 
 
 class ReplayInputs:
@@ -47,26 +49,37 @@ class ReplayInputs:
         self.keys = Keys(ns or self.log_ns)
         self.scenario, self.scenario_text = _scenario(contents, scenario_override)
         self.metadata = dict(contents.metadata.get("zslam", {}))
-        events = []
         self.truth = []  # (suffix, stamp, seq, data): copied to the output for evaluation, never fed
-        for topic, stamp, seq, data in contents.messages:
-            stream = topic[len(self.log_ns) + 1:] if topic.startswith(self.log_ns + "/") else None
-            if stream in RANK:
-                events.append((stamp, RANK[stream], seq, len(events), stream, data))
-            elif stream is not None and stream.startswith("truth/"):
-                self.truth.append((stream, stamp, seq, data))
-        events.sort()
-        self.events = [(stream, data) for *_, stream, data in events]
+        self.events: list[tuple[str, bytes]] = []  # (stream, data) in the log's order: arrival order
         self.last_seq = {"odom": -1, "scan": -1}
         self.last_stamp = {"odom": -1, "scan": -1}
-        for stream, data in self.events:
-            kind = Odometry if stream == "odom" else RangeBearingScan
-            try:
-                m = decode(kind, data)
-            except SchemaError:
-                continue
-            if m.seq > self.last_seq[stream]:
-                self.last_seq[stream], self.last_stamp[stream] = m.seq, m.stamp_ns
+        self.end_marker: dict[str, tuple[int, int]] = {}  # stream -> (last_seq, last_stamp) of its source
+        seen: dict[str, set[int]] = {"odom": set(), "scan": set()}
+        eos_prefix = self.log_ns + "/eos/"
+        for topic, stamp, seq, data in contents.messages:
+            stream = topic[len(self.log_ns) + 1:] if topic.startswith(self.log_ns + "/") else None
+            if stream in RANKS:
+                self.events.append((stream, data))
+                try:
+                    h = decode(Header, data)
+                except SchemaError:
+                    continue
+                seen[stream].add(h.seq)
+                if h.seq > self.last_seq[stream]:
+                    self.last_seq[stream], self.last_stamp[stream] = h.seq, h.stamp_ns
+            elif stream is not None and stream.startswith("truth/"):
+                self.truth.append((stream, stamp, seq, data))
+            elif topic.startswith(eos_prefix) and topic != eos_prefix + "estimator":
+                try:
+                    eos = decode(EndOfStream, data)
+                except SchemaError:
+                    continue
+                if eos.stream in RANKS:
+                    self.end_marker.setdefault(eos.stream, (eos.last_seq, eos.last_stamp_ns))
+        for stream, (last_seq, last_stamp) in self.end_marker.items():
+            self.last_seq[stream], self.last_stamp[stream] = last_seq, last_stamp
+        # seqs the log lacks below its end: the replay cannot be complete (it says so at the end)
+        self.holes = {s: [q for q in range(self.last_seq[s] + 1) if q not in seen[s]] for s in RANKS}
 
     def copy_truth(self, rec: McapRecorder) -> None:
         """Ground truth of the source log into the output, so it can be evaluated on its own."""
@@ -105,6 +118,12 @@ class ReplayInputs:
         return [(key, EndOfStream(stamp_ns=max(0, self.last_stamp[s]), seq=i, stream=s,
                                   last_seq=self.last_seq[s], last_stamp_ns=self.last_stamp[s]))
                 for i, s in enumerate(("odom", "scan"))]
+
+    def warn_holes(self) -> None:
+        for stream, holes in self.holes.items():
+            if holes:
+                log.warning("%s: the log lacks %d seq(s) below its last (%d): %s", stream, len(holes),
+                            self.last_seq[stream], seq_ranges(holes))
 
 
 def _find_namespace(contents) -> str:
@@ -157,7 +176,7 @@ def feed(logic: EstimatorLogic, inputs: ReplayInputs, order, progress: common.Pr
             progress.update(i)
     tail = []
     for stream in ("odom", "scan"):
-        tail += logic.end_stream(stream)
+        tail += logic.end_stream(stream, inputs.last_seq[stream])
     yield None, None, tail + logic.finish()
 
 
@@ -180,14 +199,22 @@ def replay_in_process(inputs: ReplayInputs, out_path, command_line: str = "", ji
                 rec.write(k, d)
     finally:
         rec.finish()
-    return {"events": len(order), "seconds": time.perf_counter() - t0, "drops": logic.drops.counts}
+    return {"events": len(order), "seconds": time.perf_counter() - t0, "drops": logic.drops.counts,
+            "problems": logic.problems()}
 
 
 async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, command_line: str = "",
                        jitter_window: int = 0, association: str | None = None, connect=(),
                        zenoh_config_file: str | None = None, progress: common.Progress | None = None,
-                       timeout: float = 120.0) -> dict:
-    """Publish the inputs to a fresh estimator process and record what it answers."""
+                       estimator_slow_ms: float = 0.0, silence_limit: float = 60.0) -> dict:
+    """Publish the inputs to a fresh estimator process and record what it answers.
+
+    Lossless by construction: reliable BLOCK publishers, and flow control (never more than a
+    window of inputs ahead of what the estimator acknowledged), so no queue can overflow however
+    slow the estimator is. Completeness is decided by sequence numbers: the record ends when the
+    estimator's end markers and every seq they announce are in. The only clock is a dead-estimator
+    check: its process exits, its liveliness goes, or nothing at all (not even its once-a-second
+    diagnostics) comes from it for ``silence_limit`` seconds."""
     keys = inputs.keys
     if connect:
         conf = zenoh_config("client", connect, (), zenoh_config_file)
@@ -204,6 +231,7 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
     subs = [inbox.subscribe(session, keys.estimates), inbox.subscribe(session, keys.eos("estimator")),
             inbox.subscribe(session, keys.diag("estimator"))]
     pubs = Publishers(session)
+    fc = FlowControl(session, keys, {"estimator": ["odom", "scan"]})
     rec = McapRecorder(out_path, keys, output_metadata(inputs, command_line, "zenoh"))
     inputs.copy_truth(rec)
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
@@ -217,14 +245,18 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
         argv += ["--association", association]
     if zenoh_config_file:
         argv += ["--zenoh-config", zenoh_config_file]
+    if estimator_slow_ms:
+        argv += ["--slow-ms", str(estimator_slow_ms)]
     proc = subprocess.Popen(argv, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}, stdin=subprocess.DEVNULL,
                             start_new_session=True)
     order = inputs.delivery_order(jitter_window)
+    record = _Record(rec, keys)
     try:
         await _wait(alive, proc, 60.0, "estimator did not come up")
-        await pubs.wait_matching([keys.odom, keys.scan])
+        await pubs.wait_matching(pubs.declare({keys.odom: "Odometry", keys.scan: "RangeBearingScan",
+                                               keys.eos("replay"): "EndOfStream"}))
         t0 = time.perf_counter()
-        rec_task = asyncio.ensure_future(_record(inbox, rec, keys))
+        rec_task = asyncio.ensure_future(record.run(inbox))
         stamps = [_stamp_or_none(d) for _, d in order] if rate > 0 else []
         wall0, stamp0 = time.monotonic(), next((s for s in stamps if s is not None), 0)
         for i, (stream, data) in enumerate(order):
@@ -233,6 +265,7 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
                 delay = wall0 + (stamps[i] - stamp0) / 1e9 / rate - time.monotonic()
                 if delay > 0:
                     await asyncio.sleep(delay)
+            await fc.before_put(key)
             pubs.put_bytes(key, data, "Odometry" if stream == "odom" else "RangeBearingScan")
             rec.write(key, data)
             if i % 200 == 0:
@@ -241,12 +274,10 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
                     progress.update(i)
                 if proc.poll() is not None:
                     raise UserError(f"estimator exited during replay (exit code {proc.returncode})")
+        await fc.drained()  # every input taken: a seq the estimator lacks now is lost, not late
         for key, msg in inputs.eos_messages():
             rec.write(key, pubs.put(key, msg))
-        try:
-            await asyncio.wait_for(asyncio.shield(rec_task), timeout)
-        except TimeoutError:
-            raise UserError(f"estimator did not finish within {timeout:.0f} s") from None
+        await _until_done(rec_task, record, proc, fc, silence_limit)
         seconds = time.perf_counter() - t0
     finally:
         with contextlib.suppress(subprocess.TimeoutExpired):
@@ -259,13 +290,33 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
                 proc.kill()
                 proc.wait()
         rec.finish()
+        fc.close()
         for s in subs:
             s.undeclare()
         live.undeclare()
         pubs.undeclare()
         session.close()
         os.unlink(scenario_file)
-    return {"events": len(order), "seconds": seconds, "estimator_exit": proc.returncode}
+    return {"events": len(order), "seconds": seconds, "estimator_exit": proc.returncode,
+            "problems": record.problems()}
+
+
+async def _until_done(rec_task, record: "_Record", proc, fc: FlowControl, silence_limit: float) -> None:
+    """Wait for the record to complete; fail loudly if the estimator is dead or silent."""
+    while not rec_task.done():
+        await asyncio.wait([rec_task], timeout=0.5)
+        if rec_task.done():
+            break
+        if "estimator" in fc.gone:
+            raise UserError("the estimator's Zenoh session went away before it finished")
+        if proc.poll() is not None:
+            await asyncio.wait([rec_task], timeout=2.0)  # what it sent before exiting
+            if not rec_task.done():
+                raise UserError(f"estimator exited (exit code {proc.returncode}) before its end-of-stream "
+                                f"markers and data were all in")
+        if time.monotonic() - record.last_message > silence_limit:
+            raise UserError(f"nothing from the estimator for {silence_limit:.0f} s (not even diagnostics)")
+    rec_task.result()
 
 
 def _stamp_or_none(data: bytes) -> int | None:
@@ -285,28 +336,53 @@ async def _wait(event: asyncio.Event, proc, timeout: float, what: str) -> None:
         await asyncio.sleep(0.02)
 
 
-async def _record(inbox: Inbox, rec: McapRecorder, keys: Keys) -> None:
-    """Record the estimator's messages until its end-of-stream markers and data are all in."""
-    awaited: dict[str, int] = {}
-    max_seq: dict[str, int] = {}
-    streams = {"estimate/pose", "estimate/map", "estimate/stats"}
-    eos_key = keys.eos("estimator")
-    while True:
-        item = await inbox.next()
-        if item is None:
-            return
-        key, data = item
-        seq = rec.write(key, data)
-        if seq is not None:
-            max_seq[key] = max(seq, max_seq.get(key, -1))
-        if key == eos_key:
-            try:
-                eos = decode(EndOfStream, data)
-                awaited[f"{keys.ns}/{eos.stream}"] = eos.last_seq
-            except SchemaError:
-                pass
-        if len(awaited) == len(streams) and all(max_seq.get(k, -1) >= s for k, s in awaited.items()):
-            return
+class _Record:
+    """The estimator's messages into the output log until its end markers and every seq they
+    announce are in; keeps its last diagnostics (the estimator's own account of its inputs)."""
+
+    STREAMS = ("estimate/pose", "estimate/map", "estimate/stats")
+
+    def __init__(self, rec: McapRecorder, keys: Keys):
+        self.rec = rec
+        self.keys = keys
+        self.tracker = CompletionTracker()
+        self.streams = [f"{keys.ns}/{s}" for s in self.STREAMS]
+        self.last_diag: dict | None = None
+        self.last_message = time.monotonic()
+
+    def done(self) -> bool:
+        return self.tracker.complete(self.streams)
+
+    async def run(self, inbox: Inbox) -> None:
+        eos_key, diag_key = self.keys.eos("estimator"), self.keys.diag("estimator")
+        while not self.done():
+            item = await inbox.next()
+            if item is None:
+                return
+            self.last_message = time.monotonic()
+            key, data = item
+            seq = self.rec.write(key, data)
+            if key == diag_key:
+                with contextlib.suppress(ValueError):
+                    self.last_diag = json.loads(data)
+            elif seq is not None:
+                self.tracker.seen(key, seq)
+            if key == eos_key:
+                with contextlib.suppress(SchemaError):
+                    eos = decode(EndOfStream, data)
+                    self.tracker.ended(f"{self.keys.ns}/{eos.stream}", eos.last_seq)
+
+    def problems(self) -> list[str]:
+        out = []
+        for key in self.streams:
+            missing = self.tracker.missing(key)
+            if missing:
+                out.append(f"{self.keys.suffix(key)}: output seq(s) missing: {seq_ranges(missing)}")
+        if self.last_diag is None:
+            out.append("no diagnostics from the estimator: its input accounting is unknown")
+        else:
+            out += self.last_diag.get("problems", [])
+        return out
 
 
 def default_out(log_path) -> pathlib.Path:
@@ -319,6 +395,7 @@ def run(args) -> int:
     out = pathlib.Path(args.out) if args.out else default_out(args.log)
     if out.resolve() == pathlib.Path(args.log).resolve():
         raise UserError("--out must differ from the log being replayed")
+    inputs.warn_holes()
     command_line = " ".join(["zslam", *sys.argv[1:]])
     progress = common.Progress("replay", len(inputs.events), " events")
     try:
@@ -326,9 +403,12 @@ def run(args) -> int:
             res = replay_in_process(inputs, out, command_line, args.jitter_window, args.association, progress)
         else:
             res = asyncio.run(replay_zenoh(inputs, out, args.rate, command_line, args.jitter_window,
-                                           args.association, args.connect, args.zenoh_config, progress))
+                                           args.association, args.connect, args.zenoh_config, progress,
+                                           args.estimator_slow_ms))
     finally:
         progress.close()
     rate = res["events"] / res["seconds"] if res["seconds"] > 0 else float("inf")
     print(f"replayed {res['events']} input events in {res['seconds']:.2f} s ({rate:.0f} events/s) -> {out}")
+    if res["problems"]:
+        raise UserError(f"replay incomplete ({out} written): " + "; ".join(res["problems"]))
     return 0

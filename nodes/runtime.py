@@ -6,16 +6,19 @@ payload and hand it to the event loop with ``call_soon_threadsafe``.
 """
 
 import asyncio
+import collections
 import contextlib
 import json
 import logging
 import signal
 import socket
 import sys
+import threading
 
+import msgspec
 import zenoh
 
-from schemas import SchemaError, decode, encode
+from schemas import Ack, SchemaError, decode, encode
 
 log = logging.getLogger("zslam")
 
@@ -117,6 +120,13 @@ class Publishers:
             pub = self._pubs[key] = declare_publisher(self.session, key, schema, self.express)
         return pub
 
+    def declare(self, schemas: dict[str, str | None]) -> list[str]:
+        """Declare the publishers of these keys (key -> schema name) now: a publisher declared
+        just before its first put can lose that put while routes are made. Returns the keys."""
+        for key, schema in schemas.items():
+            self.get(key, schema)
+        return list(schemas)
+
     def put(self, key: str, msg) -> bytes:
         data = encode(msg)
         self.put_bytes(key, data, type(msg).__name__)
@@ -154,17 +164,26 @@ TIMEOUT = object()
 
 
 class Inbox:
-    """An asyncio queue fed from Zenoh callback threads: items are (key, payload bytes).
+    """A queue for the event loop fed from Zenoh callback threads: items are (key, payload bytes).
 
+    Wake-ups are coalesced: a burst of samples costs one ``call_soon_threadsafe``, however many
+    samples it holds. (One per sample was seen to fill asyncio's self-pipe, which is also the
+    signal wake-up fd, so that a flood made a node deaf to SIGINT.)
     ``close()`` puts a ``None`` sentinel so a waiting reader wakes up and stops.
     """
 
     def __init__(self, loop: asyncio.AbstractEventLoop):
         self.loop = loop
-        self.queue: asyncio.Queue = asyncio.Queue()
+        self._items: collections.deque = collections.deque()
+        self._lock = threading.Lock()
+        self._wake_pending = False
+        self._ready = asyncio.Event()
+
+    def __len__(self) -> int:
+        return len(self._items)
 
     def close(self) -> None:
-        self.queue.put_nowait(None)
+        self._put(None)
 
     def notify(self) -> None:
         """Wake the reader without an item (it sees ``TIMEOUT``); callable from any thread."""
@@ -172,29 +191,36 @@ class Inbox:
 
     def drain(self) -> list:
         """Everything already queued (sentinels skipped), without waiting."""
-        items = []
-        while not self.queue.empty():
-            item = self.queue.get_nowait()
-            if item is not None and item is not TIMEOUT:
-                items.append(item)
+        with self._lock:
+            items = [i for i in self._items if i is not None and i is not TIMEOUT]
+            self._items.clear()
         return items
 
     async def next(self, timeout: float | None = None):
         """The next item, ``None`` once closed, or ``TIMEOUT`` if nothing came within timeout."""
-        try:
-            return self.queue.get_nowait()
-        except asyncio.QueueEmpty:
-            pass
-        if timeout is None:
-            return await self.queue.get()
-        try:
-            return await asyncio.wait_for(self.queue.get(), timeout)
-        except TimeoutError:
-            return TIMEOUT
+        while True:
+            with self._lock:
+                if self._items:
+                    return self._items.popleft()
+                self._ready.clear()
+            try:
+                await asyncio.wait_for(self._ready.wait(), timeout)
+            except TimeoutError:
+                return TIMEOUT
+
+    def _wake(self) -> None:
+        with self._lock:
+            self._wake_pending = False
+        self._ready.set()
 
     def _put(self, item) -> None:
+        with self._lock:
+            self._items.append(item)
+            if self._wake_pending:
+                return
+            self._wake_pending = True
         try:
-            self.loop.call_soon_threadsafe(self.queue.put_nowait, item)
+            self.loop.call_soon_threadsafe(self._wake)
         except RuntimeError:  # loop closed during shutdown
             pass
 
@@ -203,6 +229,184 @@ class Inbox:
 
     def subscribe(self, session: zenoh.Session, key: str):
         return session.declare_subscriber(key, self.on_sample)
+
+
+WINDOW = 128  # messages a source may send on a key ahead of a consumer's acknowledged count
+ACK_EVERY = 32  # a consumer acknowledges at least this often (and whenever it runs dry)
+
+
+class Acker:
+    """A consumer's half of flow control: counts the messages it has taken off each key and
+    publishes the counts on ``{ns}/ack/{node}``. Thread-safe."""
+
+    def __init__(self, session: zenoh.Session, keys, node: str, every: int = ACK_EVERY):
+        self.keys = keys
+        self.node = node
+        self.every = every
+        self._pub = declare_publisher(session, keys.ack(node), "Ack")
+        self._counts: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._seq = 0
+        self._unsent = 0
+        # a source that waits re-asks for the counts, so no lost ack can stall it
+        self._queryable = session.declare_queryable(keys.ack(node), self._on_query)
+
+    def received(self, key: str) -> None:
+        """One message taken off ``key`` (a full key; keys outside the namespace are ignored)."""
+        suffix = self.keys.suffix(key)
+        if suffix is None:
+            return
+        with self._lock:
+            self._counts[suffix] = self._counts.get(suffix, 0) + 1
+            self._unsent += 1
+            due = self._unsent >= self.every
+        if due:
+            self.send()
+
+    def idle(self) -> None:
+        """Nothing is waiting to be taken: acknowledge what was taken since the last ack."""
+        if self._unsent:
+            self.send()
+
+    def _message(self) -> bytes:
+        msg = Ack(stamp_ns=0, seq=self._seq, node=self.node, received=dict(self._counts))
+        self._seq += 1
+        return encode(msg)
+
+    def send(self) -> None:
+        with self._lock:
+            self._unsent = 0
+            self._pub.put(self._message())
+
+    def _on_query(self, query) -> None:
+        with self._lock:
+            data = self._message()
+        with contextlib.suppress(Exception):
+            query.reply(self.keys.ack(self.node), data)
+
+    def undeclare(self) -> None:
+        for entity in (self._queryable, self._pub):
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+
+
+class FlowControl:
+    """A source's half of flow control: before each put on a key, wait until every consumer of
+    that key has acknowledged all but ``window`` of the messages sent on it, so no queue between
+    them ever holds more than the window, however slow or paused the consumer is. A consumer
+    whose liveliness token goes away is an error (its data would be lost), never a timeout.
+
+    ``consumers`` maps a node name to the key suffixes it consumes (e.g. ``{"estimator": ["odom"]}``).
+    """
+
+    def __init__(self, session: zenoh.Session, keys, consumers: dict[str, list[str]], window: int = WINDOW):
+        self.keys = keys
+        self.window = window
+        self.consumers = {n: set(s) for n, s in consumers.items()}
+        self.sent: dict[str, int] = {}
+        self._acked = {n: {} for n in self.consumers}
+        self._seen_alive: set[str] = set()
+        self.gone: set[str] = set()
+        self._session = session
+        self._loop = asyncio.get_running_loop()
+        self._changed = asyncio.Event()
+        self._decoder = msgspec.json.Decoder(Ack)
+        self._subs = []
+        if self.consumers:
+            self._subs.append(session.declare_subscriber(keys.ns + "/ack/*", self._on_ack))
+            self._subs.append(session.liveliness().declare_subscriber(keys.ns + "/alive/*", self._on_alive,
+                                                                     history=True))
+
+    def _wake(self) -> None:
+        with contextlib.suppress(RuntimeError):
+            self._loop.call_soon_threadsafe(self._changed.set)
+
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        if self._merge(sample.payload.to_bytes()):
+            self._wake()
+
+    def _merge(self, data: bytes) -> bool:
+        try:
+            ack = self._decoder.decode(data)
+        except (msgspec.ValidationError, msgspec.DecodeError):
+            return False
+        counts = self._acked.get(ack.node)
+        if counts is None:
+            return False
+        for suffix, n in ack.received.items():
+            if n > counts.get(suffix, 0):
+                counts[suffix] = n
+        return True
+
+    def _ask(self, nodes: list[str]) -> None:
+        """Query the lagging consumers' current counts (a lost ack must not stall the source)."""
+        for node in nodes:
+            for reply in self._session.get(self.keys.ack(node), timeout=1.0):
+                if reply.ok is not None:
+                    self._merge(reply.ok.payload.to_bytes())
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        if name not in self.consumers:
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._seen_alive.add(name)
+        elif name in self._seen_alive:
+            self.gone.add(name)
+            self._wake()
+
+    def _lagging(self, suffix: str, ahead: int) -> list[str]:
+        n = self.sent.get(suffix, 0)
+        return [c for c, keys in self.consumers.items()
+                if suffix in keys and n - self._acked[c].get(suffix, 0) > ahead]
+
+    async def _wait(self, suffix: str, ahead: int, stop: asyncio.Event | None) -> bool:
+        while True:
+            lagging = self._lagging(suffix, ahead)
+            if not lagging:
+                return True
+            dead = [c for c in lagging if c in self.gone]
+            if dead:
+                raise UserError(f"{', '.join(dead)} went away with {suffix} messages not taken")
+            if stop is not None and stop.is_set():
+                return False
+            self._changed.clear()
+            try:
+                await asyncio.wait_for(self._changed.wait(), 0.5)
+            except TimeoutError:
+                await asyncio.to_thread(self._ask, lagging)
+
+    async def before_put(self, key: str, stop: asyncio.Event | None = None) -> bool:
+        """Wait for room to put one message on ``key``; False if ``stop`` was set meanwhile."""
+        suffix = self.keys.suffix(key)
+        if not await self._wait(suffix, self.window - 1, stop):
+            return False
+        self.sent[suffix] = self.sent.get(suffix, 0) + 1
+        return True
+
+    async def drained(self, stop: asyncio.Event | None = None) -> bool:
+        """Wait until every consumer has taken everything sent (before an end-of-stream marker:
+        then a seq the consumer lacks was lost, not late). False if ``stop`` was set meanwhile."""
+        for suffix in list(self.sent):
+            if not await self._wait(suffix, 0, stop):
+                return False
+        return True
+
+    def close(self) -> None:
+        for s in self._subs:
+            with contextlib.suppress(Exception):
+                s.undeclare()
+
+
+def parse_flow(specs) -> dict[str, list[str]]:
+    """``["estimator=odom,scan", "recorder=odom"]`` -> ``{"estimator": ["odom", "scan"], ...}``."""
+    out: dict[str, list[str]] = {}
+    for spec in specs:
+        node, sep, keys = spec.partition("=")
+        if not sep or not node or not keys:
+            raise UserError(f"--flow wants NODE=KEY[,KEY...], got {spec!r}")
+        out.setdefault(node, []).extend(k for k in keys.split(",") if k)
+    return out
 
 
 class NodeContext:

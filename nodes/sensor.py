@@ -3,7 +3,7 @@
 import logging
 
 from nodes import world
-from nodes.runtime import DropCounter, decode_or_drop
+from nodes.runtime import Acker, DropCounter, FlowControl, decode_or_drop
 from schemas import EndOfStream, Keys, Pose2D, RangeBearing, RangeBearingScan, TruthAssociations
 from schemas.scenario import Scenario
 from slamcore.simulation import simulate_scan
@@ -49,31 +49,46 @@ class SensorLogic:
                                                       last_seq=self.seq - 1, last_stamp_ns=self.last_stamp))]
 
 
-async def run(ctx, scenario: Scenario) -> int:
+async def run(ctx, scenario: Scenario, flow: dict[str, list[str]] | None = None) -> int:
+    """Scans from the sim's true poses, acknowledged on ``ack/sensor``; ``flow`` as for the sim."""
     keys = ctx.keys
     logic = SensorLogic(scenario, keys)
     drops = DropCounter(log)
+    acker = Acker(ctx.session, keys, "sensor")
     ctx.subscribe(keys.truth_pose)
     ctx.subscribe(keys.eos("sim"))
-    await ctx.pubs.wait_matching([keys.scan, keys.truth_associations], required=False)
+    await ctx.pubs.wait_matching(ctx.pubs.declare({
+        keys.scan: "RangeBearingScan", keys.truth_associations: "TruthAssociations",
+        keys.eos("sensor"): "EndOfStream"}), required=False)
+    fc = FlowControl(ctx.session, keys, flow or {})
     ctx.ready()
     last_pose = None
-    while True:
-        item = await ctx.inbox.next()
-        if item is None:
-            break
-        key, data = item
-        if key == keys.truth_pose:
-            pose = decode_or_drop(Pose2D, key, data, drops)
-            if pose is not None:
-                for k, msg in logic.on_pose(pose):
-                    ctx.pubs.put(k, msg)
-        else:
-            eos = decode_or_drop(EndOfStream, key, data, drops)
-            if eos is not None and eos.stream == "truth/pose":
-                last_pose = eos.last_seq
-        if last_pose is not None and logic.last_pose_seq >= last_pose:
-            break
+    try:
+        while True:
+            item = await ctx.inbox.next()
+            if item is None:
+                break
+            key, data = item
+            if key == keys.truth_pose:
+                pose = decode_or_drop(Pose2D, key, data, drops)
+                if pose is not None:
+                    for k, msg in logic.on_pose(pose):
+                        if not await fc.before_put(k, ctx.stop):
+                            break
+                        ctx.pubs.put(k, msg)
+                acker.received(key)
+                if not len(ctx.inbox):
+                    acker.idle()
+            else:
+                eos = decode_or_drop(EndOfStream, key, data, drops)
+                if eos is not None and eos.stream == "truth/pose":
+                    last_pose = eos.last_seq
+            if last_pose is not None and logic.last_pose_seq >= last_pose:
+                break
+        await fc.drained(ctx.stop)
+    finally:
+        fc.close()
+        acker.undeclare()
     for k, msg in logic.end():
         ctx.pubs.put(k, msg)
     return 0

@@ -5,6 +5,7 @@ import logging
 import time
 
 from nodes import world
+from nodes.runtime import FlowControl
 from schemas import EndOfStream, Keys, LandmarkLayout, LandmarkPoint, Odometry, Pose2D
 from schemas.scenario import Scenario
 
@@ -58,29 +59,40 @@ class SimLogic:
         ]
 
 
-async def run(ctx, scenario: Scenario, rate: float, wait_for=()) -> int:
+async def run(ctx, scenario: Scenario, rate: float, wait_for=(), flow: dict[str, list[str]] | None = None) -> int:
     """Publish the scenario's run; ``rate`` is sim time per real time (0: as fast as possible).
-    ``wait_for``: nodes whose liveliness to wait for before starting."""
+    ``wait_for``: nodes whose liveliness to wait for before starting. ``flow``: consumers and the
+    keys they acknowledge; the sim stays a window ahead of each and sends its end markers only
+    once they have taken everything."""
     keys, pubs, stop = ctx.keys, ctx.pubs, ctx.stop
     logic = SimLogic(scenario, keys)
     ctx.ready()
     await ctx.wait_for_nodes(wait_for)
-    await pubs.wait_matching([keys.truth_landmarks, keys.truth_pose, keys.odom])
-    for key, msg in logic.start():
-        pubs.put(key, msg)
-    t0 = time.monotonic()
-    dt = logic.dt_ns / 1e9
-    while not logic.done and not stop.is_set():
-        for key, msg in logic.tick():
+    await pubs.wait_matching(pubs.declare({keys.truth_landmarks: "LandmarkLayout", keys.truth_pose: "Pose2D",
+                                           keys.odom: "Odometry", keys.eos("sim"): "EndOfStream"}))
+    fc = FlowControl(ctx.session, keys, flow or {})
+    try:
+        for key, msg in logic.start():
+            await fc.before_put(key, stop)
             pubs.put(key, msg)
-        if rate > 0:
-            delay = t0 + logic.k * dt / rate - time.monotonic()
-            if delay > 0:
-                await asyncio.sleep(delay)
-        elif logic.k % 50 == 0:
-            await asyncio.sleep(0)
-    if not logic.done:
-        log.info("stopped at tick %d of %d", logic.k, logic.ticks)
+        t0 = time.monotonic()
+        dt = logic.dt_ns / 1e9
+        while not logic.done and not stop.is_set():
+            for key, msg in logic.tick():
+                if not await fc.before_put(key, stop):
+                    break
+                pubs.put(key, msg)
+            if rate > 0:
+                delay = t0 + logic.k * dt / rate - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+            elif logic.k % 50 == 0:
+                await asyncio.sleep(0)
+        if not logic.done:
+            log.info("stopped at tick %d of %d", logic.k, logic.ticks)
+        await fc.drained(stop)
+    finally:
+        fc.close()
     for key, msg in logic.end():
         pubs.put(key, msg)
     return 0

@@ -5,7 +5,8 @@ viewer when there is a display and saves an .rrd file otherwise."""
 import logging
 import pathlib
 
-from nodes.runtime import TIMEOUT
+from nodes.reorder import CompletionTracker
+from nodes.runtime import TIMEOUT, Acker
 from nodes.visual import RerunLogger, has_display, open_recording
 from schemas import EndOfStream, Header, SchemaError, decode
 
@@ -17,10 +18,10 @@ async def run(ctx, rrd: str | None) -> int:
     target = None if (has_display() and not rrd) else pathlib.Path(rrd or f"logs/{keys.ns.replace('/', '_')}.rrd")
     rec = open_recording(keys.ns, target)
     logger = RerunLogger(rec, keys.ns)
+    acker = Acker(ctx.session, keys, "viewer")  # flow control: the sources wait for a slow viewer
     ctx.subscribe(keys.all)
     ctx.ready()
-    awaited: dict[str, int] = {}  # estimator stream key -> its last seq, from the end markers
-    last_seen: dict[str, int] = {}
+    tracker = CompletionTracker()  # the estimator's streams, against its end markers
     eos_key = keys.eos("estimator")
     streams = {f"{keys.ns}/{s}" for s in ("estimate/pose", "estimate/map", "estimate/stats")}
     try:
@@ -33,19 +34,24 @@ async def run(ctx, rrd: str | None) -> int:
             if item is TIMEOUT:
                 continue
             key, data = item
+            if key.startswith(keys.ns + "/ack/"):
+                continue
             logger.on_message(key, data)
+            acker.received(key)
+            if not len(ctx.inbox):
+                acker.idle()
             try:
                 if key == eos_key:
                     eos = decode(EndOfStream, data)
-                    awaited[f"{keys.ns}/{eos.stream}"] = eos.last_seq
+                    tracker.ended(f"{keys.ns}/{eos.stream}", eos.last_seq)
                 elif key in streams:
-                    last_seen[key] = max(last_seen.get(key, -1), decode(Header, data).seq)
+                    tracker.seen(key, decode(Header, data).seq)
             except SchemaError:
                 continue
-            # an end marker can overtake the last messages of its stream: wait for them too
-            if streams <= awaited.keys() and all(last_seen.get(k, -1) >= awaited[k] for k in streams):
+            if tracker.complete(streams):
                 break
     finally:
+        acker.undeclare()
         logger.paths()
         rec.flush()
         if target is not None:

@@ -4,6 +4,7 @@ from schemas.codec import SchemaError, decode, encode, json_schema
 from schemas.keys import Keys, validate_namespace
 from schemas.messages import (
     MESSAGE_TYPES,
+    Ack,
     EndOfStream,
     FilterStats,
     Header,
@@ -23,6 +24,7 @@ from schemas.messages import (
 
 __all__ = [
     "MESSAGE_TYPES",
+    "Ack",
     "EndOfStream",
     "FilterStats",
     "Header",

@@ -51,6 +51,9 @@ class Keys:
     def eos(self, node: str) -> str:
         return f"{self.ns}/eos/{node}"
 
+    def ack(self, node: str) -> str:
+        return f"{self.ns}/ack/{node}"
+
     def alive(self, node: str) -> str:
         return f"{self.ns}/alive/{node}"
 
@@ -66,4 +69,6 @@ class Keys:
             return None
         if suffix.startswith("eos/"):
             return m.EndOfStream
+        if suffix.startswith("ack/"):
+            return m.Ack
         return _SUFFIX_TYPES.get(suffix)

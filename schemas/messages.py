@@ -160,6 +160,17 @@ class TruthAssociations(Message):
     landmark_ids: list[int | None]
 
 
+class Ack(Message):
+    """Flow control (``{ns}/ack/{node}``): how many messages ``node`` has taken off each key it
+    consumes, by key suffix (e.g. ``{"odom": 120, "scan": 40}``). A source stays at most a window
+    ahead of every consumer's count. Timing-dependent: never recorded or compared."""
+
+    stamp_ns: NonNegInt
+    seq: NonNegInt
+    node: str
+    received: dict[str, NonNegInt]
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     t.__name__: t
     for t in (
@@ -173,5 +184,6 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         StateSnapshot,
         EndOfStream,
         TruthAssociations,
+        Ack,
     )
 }

@@ -145,16 +145,80 @@ def test_end_of_stream_that_overtakes_data_waits_for_the_last_message():
     assert out == reference
 
 
-def test_a_missing_stream_is_declared_stalled_after_the_timeout():
+def test_a_stream_silent_past_the_timeout_while_the_other_waits_is_declared_stalled():
     scenario = small_scenario()
     logic = EstimatorLogic(scenario.estimator, KEYS)
     for k in range(1, 4):
-        logic.on_input(KEYS.odom, encode(Odometry(stamp_ns=k * 100, seq=k - 1, v=1.0, omega=0.0, dt=0.1)), now=0.0)
+        logic.on_input(KEYS.odom, encode(Odometry(stamp_ns=k * 100, seq=k - 1, v=1.0, omega=0.0, dt=0.1)))
     assert logic.processed == 0
-    assert logic.poll(now=1.0) == []
-    out = logic.poll(now=scenario.estimator.stall_timeout + 1.0)
+    timeout = scenario.estimator.stall_timeout
+    assert logic.poll({"odom": 0.0, "scan": timeout - 0.1}) == []
+    out = logic.poll({"odom": 0.0, "scan": timeout + 0.1})
     assert logic.processed == 3 and logic.buffer.stalled_streams() == ["scan"]
     assert sum(k == KEYS.estimate_pose for k, _ in out) == 3
+    assert any("stalled: scan" in p for p in logic.problems())
+
+
+def _feed(inputs, order=None):
+    """Inputs (odom, scan, eos) in ``order`` into a fresh estimator; returns (logic, outputs)."""
+    scenario = small_scenario()
+    logic = EstimatorLogic(scenario.estimator, KEYS, scenario.robot.initial_pose)
+    out = []
+    for k, d in (order or inputs):
+        out += logic.on_eos(k, d) if "/eos/" in k else logic.on_input(k, d) if k in (KEYS.odom, KEYS.scan) else []
+    return logic, out
+
+
+def test_seq_order_decides_not_arrival_order():
+    inputs = generate_inputs(small_scenario(), KEYS)
+    data = [(k, d) for k, d in inputs if k in (KEYS.odom, KEYS.scan)]
+    eos = [(k, d) for k, d in inputs if "/eos/" in k]
+    _, reference = _feed(data + eos)
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        shuffled = [data[i] for i in rng.permutation(len(data))]  # streams themselves out of seq order
+        logic, out = _feed(shuffled + eos)
+        assert out == reference and logic.problems() == [] and logic.drops.total == 0
+
+
+def test_hostile_inputs_are_refused_for_the_same_reason_in_any_order_and_change_nothing():
+    inputs = generate_inputs(small_scenario(), KEYS)
+    data = [(k, d) for k, d in inputs if k in (KEYS.odom, KEYS.scan)]
+    eos = [(k, d) for k, d in inputs if "/eos/" in k]
+    odom = [d for k, d in data if k == KEYS.odom]
+    hostile = [(KEYS.odom, encode(Odometry(stamp_ns=50, seq=999_999, v=9.0, omega=0.0, dt=0.1))),  # far ahead
+               (KEYS.odom, encode(Odometry(stamp_ns=10**15, seq=len(odom) + 5, v=9.0, omega=0.0, dt=0.1))),  # past end
+               (KEYS.odom, odom[3]),  # a duplicate
+               (KEYS.scan, b'{"stamp_ns": 1, "seq": 1180591620717411303424}'),  # seq beyond any integer type
+               (KEYS.scan, b'{"stamp_ns": 1, "seq": -4}'),  # a negative seq
+               (KEYS.odom, b'not json')]
+    n_odom = sum(k == KEYS.odom for k, _ in data)
+    _, reference = _feed(data + eos)
+    results = []
+    for at in (0, len(data) // 2, len(data)):
+        logic, out = _feed(data[:at] + hostile + data[at:] + eos)
+        assert logic.accounting()["odom"]["consumed"] == n_odom
+        results.append((out, sorted(logic.drops.counts.items())))
+    assert all(out == reference for out, _ in results)
+    assert results[0][1] == results[1][1] == results[2][1]
+    causes = " ".join(c for c, _ in results[0][1])
+    for cause in ("too far ahead", "after the stream's end marker", "duplicate seq", "malformed JSON",
+                  "invalid message"):
+        assert cause in causes
+
+
+def test_a_seq_that_never_arrives_is_named_when_the_stream_ends():
+    inputs = generate_inputs(small_scenario(), KEYS)
+    data = [(k, d) for k, d in inputs if k in (KEYS.odom, KEYS.scan)]
+    eos = [(k, d) for k, d in inputs if "/eos/" in k]
+    hole = next(i for i, (k, d) in enumerate(data) if k == KEYS.odom and decode(Odometry, d).seq == 40)
+    logic, out = _feed(data[:hole] + data[hole + 1:] + eos)
+    assert not logic.finished  # the end marker came, but seq 40 did not: it waits for it
+    out += logic.poll({"odom": logic.cfg.stall_timeout + 1, "scan": 0.0})  # silence: it is lost
+    assert logic.finished
+    assert logic.accounting()["odom"]["missing_seqs"] == [40]
+    assert logic.problems() == ["odom: 1 input seq(s) never arrived: 40"]
+    assert sum(k == KEYS.estimate_pose for k, _ in out) == len(data) - 1
 
 
 def test_an_unknown_association_policy_is_refused_not_ignored():

@@ -1,8 +1,11 @@
-"""The reorder buffer: deterministic release order, rejection of duplicates, stalls."""
+"""Input ordering: each stream put back in seq order, then merged by stamp; what is accepted
+depends on the streams' messages, never on their arrival order."""
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from nodes.reorder import ReorderBuffer
+from nodes.reorder import CompletionTracker, ReorderBuffer, StreamSequencer, seq_ranges
 
 
 def interleavings(streams, rng, n):
@@ -41,10 +44,10 @@ def test_release_order_is_independent_of_arrival_order():
     assert keys == sorted(keys)  # odom before scan at equal stamps
 
 
-def test_waits_for_every_stream_and_rejects_duplicates():
+def test_merge_waits_for_every_stream_and_refuses_stamps_that_do_not_increase():
     buf = ReorderBuffer()
     buf.push("scan", 100, 0, "s0")
-    assert buf.pop_ready() == []  # odom has not reached 100 yet
+    assert buf.pop_ready() == [] and buf.head_blockers() == ["odom"]
     buf.push("odom", 100, 0, "o0")
     # stamps strictly increase per stream, so no odom <= 100 can still come: both go, odom first
     assert [e.item for e in buf.pop_ready()] == ["o0", "s0"]
@@ -53,18 +56,118 @@ def test_waits_for_every_stream_and_rejects_duplicates():
     assert buf.pop_ready() == []  # waiting for scan to reach 110
     buf.push("scan", 130, 1, "s1")
     assert [e.item for e in buf.pop_ready()] == ["o1", "o2"]
-    assert buf.push("odom", 110, 1, "o1 again") == ("duplicate", None)
     assert buf.push("odom", 105, 3, "older") == ("stamp not increasing", None)
 
 
-def test_a_silent_stream_stalls_and_its_late_events_are_marked():
-    buf = ReorderBuffer(stall_timeout=2.0)
-    buf.push("odom", 10, 0, "o0", now=0.0)
-    buf.push("odom", 20, 1, "o1", now=0.5)
-    assert buf.pop_ready(now=1.0) == [] and buf.check_stalls(1.0) == []
-    assert buf.check_stalls(2.5) == ["scan"]
-    assert [e.item for e in buf.pop_ready(now=2.5)] == ["o0", "o1"]
+def test_a_stream_the_caller_declares_stalled_stops_blocking_and_its_late_events_are_marked():
+    buf = ReorderBuffer()
+    buf.push("odom", 10, 0, "o0")
+    buf.push("odom", 20, 1, "o1")
+    assert buf.pop_ready() == [] and buf.head_blockers() == ["scan"]
+    buf.stall("scan")
+    assert [e.item for e in buf.pop_ready()] == ["o0", "o1"]
     assert buf.stalled_streams() == ["scan"]
-    cause, late = buf.push("scan", 15, 0, "s0", now=3.0)
+    cause, late = buf.push("scan", 15, 0, "s0")
     assert cause is None and late.item == "s0" and late.late
     assert buf.stalled_streams() == []
+
+
+def test_sequencer_takes_each_seq_once_in_order():
+    sq = StreamSequencer(max_ahead=10)
+    assert sq.offer(2, "c") is None and sq.take() == []
+    assert sq.offer(0, "a") is None and sq.take() == [(0, "a")]
+    assert sq.offer(1, "b") is None and sq.take() == [(1, "b"), (2, "c")]
+    assert sq.offer(1, "b again") == "duplicate seq"
+    assert sq.offer(5, "e") is None and sq.offer(5, "e again") == "duplicate seq"
+    assert sq.offer(13, "far") == "seq too far ahead of the stream"
+    assert sq.waiting_for() == [3, 4]
+    assert sq.set_end(4) == [(5, "e")]  # past the end marker: handed back, refused
+    assert sq.offer(9, "after") == "seq after the stream's end marker"
+    assert not sq.complete
+    assert sq.give_up_gaps() == [] and sq.missing == [3, 4] and sq.complete
+
+
+def test_giving_up_a_gap_releases_what_waited_behind_it():
+    sq = StreamSequencer()
+    for seq in (0, 3, 4):
+        sq.offer(seq, seq)
+    assert sq.take() == [(0, 0)]
+    assert sq.lowest_held() == 3
+    assert sq.give_up_gaps(sq.lowest_held() - 1) == [] and sq.missing == [1, 2]
+    assert sq.take() == [(3, 3), (4, 4)]
+
+
+def _run(arrivals, last_seq):
+    """Arrivals of (stream, seq, stamp) through a sequencer per stream and the merge buffer:
+    returns what was released and what was refused, as sets and the release order."""
+    seqs = {s: StreamSequencer(max_ahead=1000) for s in ("odom", "scan")}
+    buf = ReorderBuffer()
+    released, refused = [], []
+
+    def accept(stream, taken):
+        for seq, stamp in taken:
+            cause, _ = buf.push(stream, stamp, seq, (stream, seq))
+            if cause:
+                refused.append((stream, seq, cause))
+
+    for stream, seq, stamp in arrivals:
+        cause = seqs[stream].offer(seq, stamp)
+        if cause:
+            refused.append((stream, seq, cause))
+            continue
+        accept(stream, seqs[stream].take())
+        released += [e.item for e in buf.pop_ready()]
+    for stream, sq in seqs.items():
+        for seq, _ in sq.set_end(last_seq[stream]):
+            refused.append((stream, seq, "after end"))
+        accept(stream, sq.give_up_gaps())
+        buf.end(stream)
+        released += [e.item for e in buf.pop_ready()]
+    return released, sorted(set(refused)), {s: sq.missing for s, sq in seqs.items()}
+
+
+message = st.tuples(st.sampled_from(["odom", "scan"]), st.integers(0, 30), st.integers(0, 400))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(message, max_size=60), st.randoms(use_true_random=False))
+def test_what_is_accepted_and_its_order_do_not_depend_on_arrival_order(messages, rnd):
+    """Duplicates, gaps, old and future stamps included: with distinct messages per (stream,
+    seq), any arrival order that keeps each stream's own order gives the same result as any other."""
+    unique = {}
+    for stream, seq, stamp in messages:
+        unique.setdefault((stream, seq), stamp)
+    per = {s: [(s, q, t) for (st_, q), t in unique.items() if st_ == s] for s in ("odom", "scan")}
+    for s in per:
+        rnd.shuffle(per[s])  # a stream's messages may themselves arrive out of seq order
+    last = {"odom": 25, "scan": 25}
+    rng = np.random.default_rng(rnd.randrange(2**32))
+    results = []
+    for order in interleavings(per, rng, 3):
+        results.append(_run([m for _, m in order], last))
+    shuffled = [m for ms in per.values() for m in ms]
+    rnd.shuffle(shuffled)
+    results.append(_run(shuffled, last))
+    assert all(r == results[0] for r in results)
+    released, refused, missing = results[0]
+    for s in ("odom", "scan"):
+        got = {q for st_, q in released if st_ == s} | {q for st_, q, c in refused if st_ == s}
+        assert got | set(missing[s]) >= set(range(26))  # every seq up to the end is accounted for
+
+
+def test_completion_needs_every_seq_up_to_the_end_marker():
+    t = CompletionTracker()
+    for seq in (0, 1, 3):
+        t.seen("k", seq)
+    t.ended("k", 3)
+    assert not t.complete() and t.missing("k") == [2]
+    t.seen("k", 999)  # a far seq does not stand in for the missing one
+    assert not t.complete()
+    t.seen("k", 2)
+    assert t.complete() and t.missing("k") == []
+    assert not t.complete(["k", "other"])  # a stream without its end marker is not complete
+
+
+def test_seq_ranges_names_runs():
+    assert seq_ranges([3, 7, 8, 9, 12]) == "3, 7-9, 12"
+    assert seq_ranges(list(range(0, 40, 2)), limit=2) == "0, 2, ..."

@@ -8,6 +8,7 @@ import pytest
 
 from nodes.common import resolve_scenario
 from schemas import (
+    Ack,
     MESSAGE_TYPES,
     EndOfStream,
     FilterStats,
@@ -44,6 +45,7 @@ EXAMPLES = [
     StateSnapshot(stamp_ns=1, seq=0, mean=[0.1, 0.2, 0.3], covariance=[1.0] * 9, landmark_ids=[]),
     EndOfStream(stamp_ns=1, seq=0, stream="odom", last_seq=5, last_stamp_ns=100),
     TruthAssociations(stamp_ns=1, seq=0, scan_seq=0, landmark_ids=[3, None]),
+    Ack(stamp_ns=0, seq=3, node="estimator", received={"odom": 120, "scan": 40}),
 ]
 
 
