@@ -50,6 +50,8 @@ def _parser() -> argparse.ArgumentParser:
     nd.add_argument("--out", help="recorder: MCAP file to write")
     nd.add_argument("--expect-eos", action="append", default=[], metavar="NODE:STREAM",
                     help="recorder: finish once these end-of-stream markers arrived")
+    nd.add_argument("--expect-final-diag", action="append", default=[], metavar="NODE",
+                    help="recorder: also wait for this node's final diagnostics")
     nd.add_argument("--command-line", default="", help="recorder: command line to store in the metadata")
     nd.add_argument("--foxglove", action="store_true", help="recorder: add channels in Foxglove's schemas")
     nd.add_argument("--rrd", help="viewer: save to this .rrd instead of spawning the Rerun viewer")
@@ -195,7 +197,7 @@ def _node(args) -> int:
         meta = common.run_metadata(scenario, text, args.command_line, args.ns)
         attachments = [(path.name, "application/toml", text.encode())]
         body = lambda ctx: recorder.run(ctx, args.out, meta, attachments, args.expect_eos,  # noqa: E731
-                                        foxglove=args.foxglove)
+                                        foxglove=args.foxglove, expect_final_diag=args.expect_final_diag)
     return asyncio.run(run_node(args.name, args, body))
 
 

@@ -18,7 +18,6 @@ from nodes.runtime import TIMEOUT, Acker, DropCounter, decode_or_drop
 from schemas import (
     EndOfStream,
     FilterStats,
-    Header,
     InputSeq,
     Keys,
     LandmarkEstimate,
@@ -36,7 +35,6 @@ from slamcore.mapping import ManagedMap, MapPolicy, RejectionStreaks
 log = logging.getLogger("zslam.estimator")
 
 GAP_LIMIT = 4096  # messages held behind a missing seq before it is given up as lost
-_header_decoder = msgspec.json.Decoder(Header)
 
 
 def filter_config(cfg: EstimatorConfig) -> FilterConfig:
@@ -106,21 +104,15 @@ class EstimatorLogic:
         if self.finished:
             self.drops.drop(key, "after end of stream")
             return []
-        try:
-            header = _header_decoder.decode(data)
-        except msgspec.ValidationError as exc:
-            self.drops.drop(key, "invalid message", str(exc))
-            return []
-        except msgspec.DecodeError as exc:
-            self.drops.drop(key, "malformed JSON", str(exc))
-            return []
-        if header.seq < 0:
-            self.drops.drop(key, "invalid message", f"seq {header.seq} is negative")
+        # only a valid message takes its seq: junk with a plausible header never displaces the
+        # real message of that seq, whichever of the two arrives first
+        msg = decode_or_drop(Odometry if stream == "odom" else RangeBearingScan, key, data, self.drops)
+        if msg is None:
             return []
         sequencer = self.sequencers[stream]
-        cause = sequencer.offer(header.seq, data)
+        cause = sequencer.offer(msg.seq, msg)
         if cause:
-            self.drops.drop(key, cause, f"seq {header.seq} stamp {header.stamp_ns}")
+            self.drops.drop(key, cause, f"seq {msg.seq} stamp {msg.stamp_ns}")
             return []
         taken = sequencer.take()
         if len(sequencer) > self.gap_limit:  # a hole that holds up too much: it will not be filled
@@ -138,13 +130,8 @@ class EstimatorLogic:
     def _accept(self, stream: str, taken) -> list[tuple[str, bytes]]:
         """The stream's next messages (in seq order) into the merge buffer; releases what is ready."""
         key = self.keys.odom if stream == "odom" else self.keys.scan
-        kind = Odometry if stream == "odom" else RangeBearingScan
         out = []
-        for seq, data in taken:
-            msg = decode_or_drop(kind, key, data, self.drops)
-            if msg is None:
-                self.dropped[stream] += 1
-                continue
+        for _, msg in taken:
             cause, late = self.buffer.push(stream, msg.stamp_ns, msg.seq, msg)
             if cause:
                 self.dropped[stream] += 1
@@ -418,7 +405,7 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     def publish(key: str, data: bytes) -> None:
         nonlocal final_diag_sent
         if key == eos_key and not final_diag_sent:  # diagnostics go out before the end markers
-            ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, step_us))
+            ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, step_us, final=True))
             final_diag_sent = True
         (pose_pubs if key == keys.estimate_pose else ctx.pubs).put_bytes(key, data)
 
@@ -555,11 +542,12 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
         acker.undeclare()
 
 
-def _diag(logic: EstimatorLogic, step_us: list[float]) -> bytes:
-    """Non-deterministic figures for ``diag/estimator`` (never compared)."""
-    import msgspec
-
+def _diag(logic: EstimatorLogic, step_us: list[float], final: bool = False) -> bytes:
+    """Non-deterministic figures for ``diag/estimator`` (never compared). The ``final`` one, sent
+    with the end markers, has the estimator's last account of its inputs: consumers wait for it
+    (messages on different keys are not ordered with each other)."""
     return msgspec.json.encode({
+        "final": final,
         "wall_time": time.time(),
         "processed": logic.processed,
         "buffered": len(logic.buffer),

@@ -37,6 +37,7 @@ from schemas import (
     decode,
 )
 
+INTERRUPT_GRACE_S = 20.0  # after Ctrl-C, how long the nodes may take to finish from the end markers
 NODE_ORDER = ("sim", "sensor", "estimator", "viewer", "recorder")  # shutdown order
 EXPECTED_EOS = ["sim:truth/pose", "sim:odom", "sensor:scan", "estimator:estimate/pose",
                 "estimator:estimate/map", "estimator:estimate/stats"]
@@ -162,7 +163,7 @@ async def launch(args) -> int:
         scen = ["--scenario", str(path)]
         nodes["recorder"] = Node("recorder", node_argv("recorder", args, endpoint_args, scen + [
             "--out", str(out), "--command-line", command_line, *([] if args.no_foxglove else ["--foxglove"]),
-            *sum((["--expect-eos", e] for e in EXPECTED_EOS), [])]), env)
+            *sum((["--expect-eos", e] for e in EXPECTED_EOS), []), "--expect-final-diag", "estimator"]), env)
         assoc = ["--association", args.association] if args.association else []
         viewing = ["viewer"] if args.view else []
         sim_flow = _flow_args({"sensor": ["truth/pose"], "estimator": ["odom"],
@@ -237,8 +238,11 @@ async def _monitor(nodes, watcher, stop, progress, scenario, rate) -> str | None
     sim_stopped = False
     while True:
         if stop.is_set() and not sim_stopped:
+            # the sim ends its streams where it stopped; the others finish from its end markers,
+            # and whatever has not within the grace is stopped in order by the caller
             nodes["sim"].signal(signal.SIGINT)
             sim_stopped = True
+            deadline = min(deadline, time.monotonic() + INTERRUPT_GRACE_S)
         for name in NODE_ORDER:
             node = nodes.get(name)
             rc = node.returncode if node else None
@@ -247,7 +251,7 @@ async def _monitor(nodes, watcher, stop, progress, scenario, rate) -> str | None
         if all(n.returncode is not None for n in nodes.values()):
             return None
         if time.monotonic() > deadline:
-            return f"run did not finish within {budget:.0f} s"
+            return None if sim_stopped else f"run did not finish within {budget:.0f} s"
         est = watcher.last_estimate
         extra = f"landmarks {est.landmark_count}" if est else ""
         progress.update(watcher.last_truth_ns / 1e9, extra)
@@ -270,7 +274,9 @@ def verify_log(contents, keys: Keys, expected_eos=EXPECTED_EOS) -> list[str]:
                 tracker.ended(f"{keys.ns}/{eos.stream}", eos.last_seq)
         elif topic == keys.diag("estimator"):
             with contextlib.suppress(ValueError):
-                diag = json.loads(data)
+                d = json.loads(data)
+                if d.get("final") or diag is None or not diag.get("final"):
+                    diag = d
         else:
             with contextlib.suppress(SchemaError):
                 tracker.seen(topic, decode(Header, data).seq)
@@ -282,8 +288,8 @@ def verify_log(contents, keys: Keys, expected_eos=EXPECTED_EOS) -> list[str]:
         gaps = tracker.missing(key)
         if gaps:
             problems.append(f"{keys.suffix(key)}: seq(s) missing from the log: {seq_ranges(gaps)}")
-    if diag is None:
-        problems.append("no diagnostics from the estimator: its input accounting is unknown")
+    if diag is None or not diag.get("final"):
+        problems.append("no final diagnostics from the estimator: its input accounting is unknown")
     else:
         problems += diag.get("problems", [])
     return problems

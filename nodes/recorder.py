@@ -3,6 +3,7 @@
 markers have arrived. What it has written it acknowledges on ``ack/recorder`` (flow control), and
 the acknowledgements themselves are not recorded: they depend on timing."""
 
+import json
 import logging
 import time
 
@@ -16,17 +17,19 @@ log = logging.getLogger("zslam.recorder")
 
 
 async def run(ctx, out_path: str, metadata: dict[str, str], attachments, expect_eos: list[str],
-              flush_period: float = 0.5, foxglove: bool = False) -> int:
-    """``expect_eos`` holds ``node:stream`` pairs; once all were recorded the file is finished.
-    ``foxglove`` adds trajectory and map channels in Foxglove's schemas."""
+              flush_period: float = 0.5, foxglove: bool = False, expect_final_diag: list[str] = ()) -> int:
+    """``expect_eos`` holds ``node:stream`` pairs, ``expect_final_diag`` node names: once all those
+    end markers, every seq they announce and those nodes' final diagnostics were recorded, the
+    file is finished. ``foxglove`` adds trajectory and map channels in Foxglove's schemas."""
     keys = ctx.keys
     rec = McapRecorder(out_path, keys, metadata, attachments, FoxgloveChannels(keys) if foxglove else None)
     pending = set(expect_eos)
     eos_prefix = keys.ns + "/eos/"
     streams = CompletionTracker()
+    final_diag = {keys.diag(n) for n in expect_final_diag}
 
     def complete() -> bool:
-        return not pending and streams.complete()
+        return not pending and not final_diag and streams.complete()
 
     acker = Acker(ctx.session, keys, "recorder")
     ack_prefix = keys.ns + "/ack/"
@@ -52,6 +55,8 @@ async def run(ctx, out_path: str, metadata: dict[str, str], attachments, expect_
                     acker.idle()
                 if seq is not None:
                     streams.seen(key, seq)
+                if key in final_diag and _is_final(data):
+                    final_diag.discard(key)
                 if expect_eos and key.startswith(eos_prefix):
                     try:
                         eos = decode(EndOfStream, data)
@@ -69,7 +74,14 @@ async def run(ctx, out_path: str, metadata: dict[str, str], attachments, expect_
     finally:
         acker.undeclare()
         rec.finish({"dropped_without_header": str(rec.dropped),
-                    "complete": "true" if not pending else "false"})
+                    "complete": "true" if complete() else "false"})
         total = sum(rec.counts.values())
         log.info("wrote %d messages on %d channels to %s", total, len(rec.counts), out_path)
     return 0
+
+
+def _is_final(diag: bytes) -> bool:
+    try:
+        return json.loads(diag).get("final") is True
+    except (ValueError, AttributeError):
+        return False

@@ -351,7 +351,7 @@ class _Record:
         self.last_message = time.monotonic()
 
     def done(self) -> bool:
-        return self.tracker.complete(self.streams)
+        return self.tracker.complete(self.streams) and self.last_diag is not None and self.last_diag.get("final")
 
     async def run(self, inbox: Inbox) -> None:
         eos_key, diag_key = self.keys.eos("estimator"), self.keys.diag("estimator")
@@ -364,7 +364,9 @@ class _Record:
             seq = self.rec.write(key, data)
             if key == diag_key:
                 with contextlib.suppress(ValueError):
-                    self.last_diag = json.loads(data)
+                    diag = json.loads(data)
+                    if not (self.last_diag or {}).get("final"):
+                        self.last_diag = diag
             elif seq is not None:
                 self.tracker.seen(key, seq)
             if key == eos_key:
@@ -378,8 +380,8 @@ class _Record:
             missing = self.tracker.missing(key)
             if missing:
                 out.append(f"{self.keys.suffix(key)}: output seq(s) missing: {seq_ranges(missing)}")
-        if self.last_diag is None:
-            out.append("no diagnostics from the estimator: its input accounting is unknown")
+        if not (self.last_diag or {}).get("final"):
+            out.append("no final diagnostics from the estimator: its input accounting is unknown")
         else:
             out += self.last_diag.get("problems", [])
         return out

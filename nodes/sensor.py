@@ -44,9 +44,12 @@ class SensorLogic:
         self.last_stamp = pose.stamp_ns
         return [(self.keys.scan, scan), (self.keys.truth_associations, truth)]
 
-    def end(self) -> list:
-        return [(self.keys.eos("sensor"), EndOfStream(stamp_ns=max(self.last_stamp, 0), seq=0, stream="scan",
-                                                      last_seq=self.seq - 1, last_stamp_ns=self.last_stamp))]
+    def end(self, sent: tuple[int, int] | None = None) -> list:
+        """The end marker; ``sent``: (seq, stamp) of the last scan actually published (default:
+        the last one made)."""
+        seq, stamp = sent if sent is not None else (self.seq - 1, self.last_stamp)
+        return [(self.keys.eos("sensor"), EndOfStream(stamp_ns=max(stamp, 0), seq=0, stream="scan",
+                                                      last_seq=seq, last_stamp_ns=stamp))]
 
 
 async def run(ctx, scenario: Scenario, flow: dict[str, list[str]] | None = None) -> int:
@@ -63,6 +66,7 @@ async def run(ctx, scenario: Scenario, flow: dict[str, list[str]] | None = None)
     fc = FlowControl(ctx.session, keys, flow or {})
     ctx.ready()
     last_pose = None
+    sent = (-1, -1)  # (seq, stamp) of the last scan published
     try:
         while True:
             item = await ctx.inbox.next()
@@ -76,6 +80,8 @@ async def run(ctx, scenario: Scenario, flow: dict[str, list[str]] | None = None)
                         if not await fc.before_put(k, ctx.stop):
                             break
                         ctx.pubs.put(k, msg)
+                        if k == keys.scan:
+                            sent = (msg.seq, msg.stamp_ns)
                 acker.received(key)
                 if not len(ctx.inbox):
                     acker.idle()
@@ -89,6 +95,6 @@ async def run(ctx, scenario: Scenario, flow: dict[str, list[str]] | None = None)
     finally:
         fc.close()
         acker.undeclare()
-    for k, msg in logic.end():
+    for k, msg in logic.end(sent):
         ctx.pubs.put(k, msg)
     return 0

@@ -49,14 +49,21 @@ class SimLogic:
         self.odom_seq += 1
         return [(self.keys.truth_pose, self._pose()), (self.keys.odom, odom)]
 
-    def end(self) -> list:
-        eos = self.keys.eos("sim")
+    def end(self, sent: dict[str, tuple[int, int]] | None = None) -> list:
+        """The end markers; ``sent``: key -> (seq, stamp) of the last message actually published
+        (a run stopped mid-tick did not publish all of the tick). Default: everything ticked."""
         last = self.k * self.dt_ns
-        return [
-            (eos, EndOfStream(stamp_ns=last, seq=0, stream="truth/pose", last_seq=self.k, last_stamp_ns=last)),
-            (eos, EndOfStream(stamp_ns=last, seq=1, stream="odom", last_seq=self.odom_seq - 1,
-                              last_stamp_ns=last if self.odom_seq else -1)),
-        ]
+        if sent is None:
+            sent = {self.keys.truth_pose: (self.k, last)}
+            if self.odom_seq:
+                sent[self.keys.odom] = (self.odom_seq - 1, last)
+        eos = self.keys.eos("sim")
+        out = []
+        for i, (stream, key) in enumerate((("truth/pose", self.keys.truth_pose), ("odom", self.keys.odom))):
+            seq, stamp = sent.get(key, (-1, -1))
+            out.append((eos, EndOfStream(stamp_ns=max(stamp, 0), seq=i, stream=stream, last_seq=seq,
+                                         last_stamp_ns=stamp)))
+        return out
 
 
 async def run(ctx, scenario: Scenario, rate: float, wait_for=(), flow: dict[str, list[str]] | None = None) -> int:
@@ -71,17 +78,24 @@ async def run(ctx, scenario: Scenario, rate: float, wait_for=(), flow: dict[str,
     await pubs.wait_matching(pubs.declare({keys.truth_landmarks: "LandmarkLayout", keys.truth_pose: "Pose2D",
                                            keys.odom: "Odometry", keys.eos("sim"): "EndOfStream"}))
     fc = FlowControl(ctx.session, keys, flow or {})
+    sent: dict[str, tuple[int, int]] = {}  # key -> (seq, stamp) of the last message published
+
+    async def publish(key, msg) -> bool:
+        if not await fc.before_put(key, stop):
+            return False
+        pubs.put(key, msg)
+        sent[key] = (msg.seq, msg.stamp_ns)
+        return True
+
     try:
         for key, msg in logic.start():
-            await fc.before_put(key, stop)
-            pubs.put(key, msg)
+            await publish(key, msg)
         t0 = time.monotonic()
         dt = logic.dt_ns / 1e9
         while not logic.done and not stop.is_set():
             for key, msg in logic.tick():
-                if not await fc.before_put(key, stop):
+                if not await publish(key, msg):
                     break
-                pubs.put(key, msg)
             if rate > 0:
                 delay = t0 + logic.k * dt / rate - time.monotonic()
                 if delay > 0:
@@ -93,6 +107,6 @@ async def run(ctx, scenario: Scenario, rate: float, wait_for=(), flow: dict[str,
         await fc.drained(stop)
     finally:
         fc.close()
-    for key, msg in logic.end():
+    for key, msg in logic.end(sent):
         pubs.put(key, msg)
     return 0

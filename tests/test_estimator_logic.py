@@ -191,6 +191,8 @@ def test_hostile_inputs_are_refused_for_the_same_reason_in_any_order_and_change_
                (KEYS.odom, odom[3]),  # a duplicate
                (KEYS.scan, b'{"stamp_ns": 1, "seq": 1180591620717411303424}'),  # seq beyond any integer type
                (KEYS.scan, b'{"stamp_ns": 1, "seq": -4}'),  # a negative seq
+               (KEYS.odom, b'{"stamp_ns": 5, "seq": 4, "v": "fast"}'),  # a real seq, an invalid body
+               (KEYS.scan, b'{"stamp_ns": 1, "seq": 0, "observations": [{"range": -1, "bearing": 0}]}'),
                (KEYS.odom, b'not json')]
     n_odom = sum(k == KEYS.odom for k, _ in data)
     _, reference = _feed(data + eos)

@@ -22,32 +22,50 @@ from nodes.mcaplog import McapRecorder, read_log
 from nodes.replay import ReplayInputs, replay_in_process
 from nodes.runtime import free_tcp_endpoint, zenoh_config
 from schemas import InputSeq, Keys, PoseEstimate, Pose2D, StateSnapshot, decode, encode
+from tests.conftest import descendants, kill_tree, snapshot, still_running
 from tests.helpers import generate_inputs, run_estimator, small_scenario
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 ZSLAM = [sys.executable, "-m", "nodes"]
 
 
+_STARTED: list | None = None  # the running test's `processes` list (see conftest)
+
+
 @pytest.fixture
-def ns():
-    name = f"t{uuid.uuid4().hex[:10]}"
-    yield name
-    # anything of this test still running (nodes are started in their own sessions)
-    subprocess.run(["pkill", "-9", "-f", f"nodes .*--ns {name}( |$)"], check=False)
+def ns(processes):
+    """A namespace of this test's own; what it starts through `launch` is stopped by PID after."""
+    global _STARTED
+    _STARTED = processes
+    yield f"t{uuid.uuid4().hex[:10]}"
+    _STARTED = None
 
 
 def launch(ns, out, *extra, endpoint=None):
     endpoint = endpoint or free_tcp_endpoint()
     argv = [*ZSLAM, "launch", "--ns", ns, "--out", str(out), "--listen", endpoint, *extra]
-    return subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), endpoint
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if _STARTED is not None:
+        _STARTED.append(proc)
+    return proc, endpoint
+
+
+def start(argv, **kw):
+    """A zslam command in the background, stopped by PID after the test."""
+    proc = subprocess.Popen([*ZSLAM, *argv], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+    _STARTED.append(proc)
+    return proc
 
 
 def finish(proc, timeout=120):
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
+        kill_tree(proc)
+        try:
+            out, err = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:  # the pipes are held by orphaned children
+            out, err = "", "(output held open by orphaned node processes)"
         pytest.fail(f"launch did not finish: {err[-2000:]}")
     return proc.returncode, out, err
 
@@ -172,19 +190,26 @@ def test_garbage_on_the_bus_is_dropped_and_estimates_equal_a_replay_of_the_valid
     assert math.hypot(est.x - truth[est.stamp_ns].x, est.y - truth[est.stamp_ns].y) < 0.5
 
 
-def _pid_of(ns, node):
-    res = subprocess.run(["pgrep", "-f", f"nodes node {node} --ns {ns}"], capture_output=True, text=True)
-    pids = [int(p) for p in res.stdout.split()]
-    return pids[0] if pids else None
+def _pid_of(parent, node):
+    """The PID of the process below ``parent`` running ``zslam node NODE``."""
+    for pid in descendants(parent.pid):
+        try:
+            argv = pathlib.Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"node" in argv and argv[argv.index(b"node") + 1:argv.index(b"node") + 2] == [node.encode()]:
+            return pid
+    return None
 
 
 @pytest.mark.parametrize("victim", ["estimator", "recorder"])
 def test_a_killed_node_is_named_and_the_log_stays_readable(ns, tmp_path, victim):
     out = tmp_path / "run.mcap"
     proc, _ = launch(ns, out, "--rate", "1", "--duration", "60")
-    wait_for(lambda: out.exists() and out.stat().st_size > 20_000 or proc.poll() is not None, 60, "log data")
-    time.sleep(1.5)
-    pid = _pid_of(ns, victim)
+    wait_for(lambda: proc.poll() is not None or (out.exists() and out.stat().st_size > 20_000
+                                                  and summarize(out)["channels"].get(f"{ns}/odom", {}).get("count", 0) > 5),
+             60, "log data")
+    pid = _pid_of(proc, victim)
     assert pid, "node process not found"
     os.kill(pid, signal.SIGKILL)
     rc, _, stderr = finish(proc, timeout=90)
@@ -204,22 +229,97 @@ def test_a_killed_node_is_named_and_the_log_stays_readable(ns, tmp_path, victim)
         assert info["complete"] is True  # the recorder finished its file after the others stopped
 
 
-def test_replay_over_zenoh_at_full_speed_of_10k_inputs_loses_nothing(ns, tmp_path):
-    scenario = small_scenario(duration=500.0)
-    keys = Keys(ns)
-    inputs = [(k, d) for k, d in generate_inputs(scenario, keys) if k in (keys.odom, keys.scan)]
-    assert len(inputs) >= 10_000
-    _, outputs = run_estimator(scenario, keys, inputs, eos=False)
-    rec = McapRecorder(tmp_path / "big.mcap", keys)
+def _log_of(tmp_path, keys, duration, name="big.mcap", drop=lambda k, d: False):
+    """A log of the small scenario's inputs and estimates (made in-process), minus ``drop``ped inputs."""
+    scenario = small_scenario(duration=duration)
+    inputs = [(k, d) for k, d in generate_inputs(scenario, keys) if k in (keys.odom, keys.scan) or "/eos/" in k]
+    _, outputs = run_estimator(scenario, keys, inputs)
+    rec = McapRecorder(tmp_path / name, keys)
     for k, d in inputs + outputs:
-        rec.write(k, d)
+        if not drop(k, d):
+            rec.write(k, d)
     rec.finish()
-    res = subprocess.run([*ZSLAM, "replay", str(tmp_path / "big.mcap"), "--out", str(tmp_path / "r.mcap"),
-                          "--rate", "0", "--ns", ns], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    return tmp_path / name, sum(k in (keys.odom, keys.scan) for k, _ in inputs)
+
+
+def _replay(src, out, *extra, timeout=600):
+    return subprocess.run([*ZSLAM, "replay", str(src), "--out", str(out), *extra], cwd=ROOT, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_replay_over_zenoh_at_full_speed_of_10k_inputs_loses_nothing(ns, tmp_path):
+    keys = Keys(ns)
+    src, n = _log_of(tmp_path, keys, 500.0)
+    assert n >= 10_000
+    res = _replay(src, tmp_path / "r.mcap", "--rate", "0")
     assert res.returncode == 0, res.stderr
     c = counts(tmp_path / "r.mcap")
-    assert c[keys.odom] + c[keys.scan] == len(inputs) and c[keys.estimate_pose] == len(inputs)
-    assert compare(tmp_path / "big.mcap", tmp_path / "r.mcap") is None
+    assert c[keys.odom] + c[keys.scan] == n and c[keys.estimate_pose] == n
+    assert compare(src, tmp_path / "r.mcap") is None
+
+
+def test_replay_over_zenoh_under_cpu_load_is_identical_every_time(ns, tmp_path, cpu_load):
+    keys = Keys(ns)
+    src, n = _log_of(tmp_path, keys, 500.0)
+    for i in range(3):
+        out = tmp_path / f"r{i}.mcap"
+        res = _replay(src, out)
+        assert res.returncode == 0, res.stderr
+        assert compare(src, out) is None, f"replay {i} differs"
+    assert all(p.poll() is None for p in cpu_load)  # the load lasted the whole test
+
+
+def test_a_slowed_estimator_makes_replay_slower_not_different(ns, tmp_path):
+    src, n = _log_of(tmp_path, Keys(ns), 60.0)
+    res = _replay(src, tmp_path / "slow.mcap", "--estimator-slow-ms", "3")
+    assert res.returncode == 0, res.stderr
+    assert compare(src, tmp_path / "slow.mcap") is None
+
+
+@pytest.mark.parametrize("path", ["zenoh", "in-process"])
+def test_a_seq_missing_from_the_log_makes_replay_exit_nonzero_naming_it(ns, tmp_path, path):
+    keys = Keys(ns)
+    hole = lambda k, d: k == keys.odom and json.loads(d)["seq"] == 40  # noqa: E731
+    src, _ = _log_of(tmp_path, keys, 12.0, drop=hole)
+    res = _replay(src, tmp_path / "r.mcap", *(["--in-process"] if path == "in-process" else []))
+    assert res.returncode != 0
+    last = res.stderr.strip().splitlines()[-1]
+    assert "replay incomplete" in last and "odom: 1 input seq(s) never arrived: 40" in last, res.stderr
+    assert "the log lacks 1 seq(s)" in res.stderr  # said up front too
+
+
+def test_an_estimator_paused_longer_than_the_stall_timeout_changes_nothing(ns, tmp_path):
+    keys = Keys(ns)
+    src, n = _log_of(tmp_path, keys, 60.0)
+    out = tmp_path / "r.mcap"
+    proc = start(["replay", str(src), "--out", str(out), "--rate", "4"])  # about 15 s
+    wait_for(lambda: _pid_of(proc, "estimator") is not None and out.exists() and out.stat().st_size > 0, 60,
+             "the estimator")
+    pid = _pid_of(proc, "estimator")
+    time.sleep(1.0)  # let it get going: the pause must fall in the middle of the stream
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(small_scenario().estimator.stall_timeout + 2.0)  # the pause itself is what is tested
+    os.kill(pid, signal.SIGCONT)
+    stdout, stderr = proc.communicate(timeout=300)
+    if proc.returncode == 0:
+        assert compare(src, out) is None
+    else:  # a loud failure is allowed, a different log with exit 0 is not
+        assert stderr.strip().splitlines()[-1].startswith("zslam: error:"), stderr
+    assert proc.returncode == 0, stderr  # and with flow control, it is in fact complete
+
+
+def test_ctrl_c_stops_every_node_of_a_flat_out_run(ns, tmp_path):
+    out = tmp_path / "run.mcap"
+    proc, _ = launch(ns, out, "--rate", "0", "--duration", "3000")
+    wait_for(lambda: proc.poll() is not None or len(descendants(proc.pid)) >= 4 and out.exists()
+             and out.stat().st_size > 200_000, 120, "a running pipeline")
+    nodes = snapshot(proc)
+    assert len(nodes) >= 4
+    proc.send_signal(signal.SIGINT)
+    rc, stdout, stderr = finish(proc, timeout=120)
+    assert rc == 130, stderr
+    assert still_running(nodes) == []
+    assert summarize(out)["complete"] is True  # the recorder finished its file
 
 
 def test_cli_errors_are_one_line_with_nonzero_exit(tmp_path):
