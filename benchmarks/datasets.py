@@ -19,15 +19,15 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from nodes.estimator import filter_config  # noqa: E402
-from nodes.evaluate import Evaluation, align_se2  # noqa: E402
-from nodes.importers import import_mrclam, import_victoria_park, write_import  # noqa: E402
-from nodes.mcaplog import read_log  # noqa: E402
-from nodes.replay import ReplayInputs, replay_in_process  # noqa: E402
-from nodes.runtime import UserError  # noqa: E402
-from nodes.smooth import smooth_log  # noqa: E402
 from schemas import FilterStats, Keys, MapEstimate, PoseEstimate, decode  # noqa: E402
+from schemas.errors import ZslamError  # noqa: E402
 from schemas.scenario import parse_scenario  # noqa: E402
 from slamcore import EkfSlam, Observation  # noqa: E402
+from zslam.evaluate import Evaluation, align_se2  # noqa: E402
+from zslam.importers import import_mrclam, import_victoria_park, write_import  # noqa: E402
+from zslam.logread import read_log  # noqa: E402
+from zslam.replay import ReplayInputs, replay_in_process  # noqa: E402
+from zslam.smooth import smooth_log  # noqa: E402
 
 
 def run(res, tmp: pathlib.Path, name: str) -> tuple[dict, pathlib.Path]:
@@ -46,7 +46,7 @@ def smoothed(tmp: pathlib.Path, name: str) -> dict:
               "smooth_outliers": summary["outliers"], "smooth_sightings": summary["sightings"]}
     try:
         rep = Evaluation(out).report()
-    except UserError:  # no ground truth (Victoria Park)
+    except ZslamError:  # no ground truth (Victoria Park)
         return fields
     return {**fields, "smoothed_ate_aligned_rmse_m": round(rep["ate_aligned_rmse_m"], 4),
             "smoothed_improvement_over_dead_reckoning": round(rep["improvement_over_dead_reckoning"], 2),
@@ -99,7 +99,8 @@ def known_map_localisation(res) -> dict:
     scan_t = np.array(scan_t, dtype=float)
     last = np.searchsorted(scan_t, est[:, 0], side="right") - 1
     since = np.where(last >= 0, est[:, 0] - scan_t[np.maximum(last, 0)], np.inf) / 1e9
-    return {"known_map_ate_aligned_rmse_m": round(float(np.sqrt(np.mean(np.sum((est[:, 1:] @ R.T + t - gt) ** 2, 1)))), 4),
+    aligned_rmse = float(np.sqrt(np.mean(np.sum((est[:, 1:] @ R.T + t - gt) ** 2, 1))))
+    return {"known_map_ate_aligned_rmse_m": round(aligned_rmse, 4),
             "time_over_5s_from_a_sighting": round(float(np.mean(since > 5.0)), 3)}
 
 
@@ -155,7 +156,7 @@ def map_plausibility(contents) -> dict:
     stats = [decode(FilterStats, d) for t, _, _, d in contents.messages if t.endswith("estimate/stats")]
     final_map = [decode(MapEstimate, d) for t, _, _, d in contents.messages if t.endswith("estimate/map")][-1]
     poses = path(contents)
-    lm = np.array([(l.x, l.y) for l in final_map.landmarks])
+    lm = np.array([(m.x, m.y) for m in final_map.landmarks])
     near = np.min(np.linalg.norm(lm[:, None, :] - poses[None, ::10, :], axis=2), axis=1)
     return {"landmarks": len(final_map.landmarks),
             "sightings_accepted": sum(s.accepted for s in stats),

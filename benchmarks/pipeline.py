@@ -28,13 +28,12 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from nodes.common import load  # noqa: E402
-from nodes.info import summarize  # noqa: E402
 from nodes.runtime import Inbox, Publishers, free_tcp_endpoint, open_session, zenoh_config  # noqa: E402
 from schemas import Keys, PoseEstimate, decode  # noqa: E402
 from schemas.scenario import RandomLandmarks  # noqa: E402
 from tests.helpers import generate_inputs  # noqa: E402
-
+from zslam.common import load  # noqa: E402
+from zslam.info import summarize  # noqa: E402
 
 WAKE_PROBE = """
 import sys, time
@@ -78,7 +77,7 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
 
     sub = session.declare_subscriber(keys.estimate_pose, on_estimate)
     pubs = Publishers(session, express=express)
-    proc = subprocess.Popen([sys.executable, "-m", "nodes", "node", "estimator", "--ns", ns, "--connect", endpoint,
+    proc = subprocess.Popen([sys.executable, "-m", "zslam", "node", "estimator", "--ns", ns, "--connect", endpoint,
                              *(["--express"] if express else [])],
                             cwd=ROOT, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}, stderr=subprocess.DEVNULL)
     sent: dict[int, float] = {}
@@ -93,7 +92,7 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
         await asyncio.sleep(0.5)
         t0 = time.perf_counter()
         dt = 1.0 / scenario.rate_hz
-        for i, (key, data) in enumerate(inputs):
+        for _i, (key, data) in enumerate(inputs):
             if key == keys.scan:
                 seq = json.loads(data)["seq"]
                 sent[seq] = time.perf_counter()
@@ -115,7 +114,8 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
         pubs.undeclare()
         session.close()
     lat = np.array([(received[s] - sent[s]) * 1e3 for s in sent if s in received])
-    return {"rate_x_realtime": rate if rate else "flat out", "express": express, "scans": len(sent), "estimates_for_scans": len(lat),
+    return {"rate_x_realtime": rate if rate else "flat out", "express": express, "scans": len(sent),
+            "estimates_for_scans": len(lat),
             "latency_p50_ms": round(float(np.percentile(lat, 50)), 3),
             "latency_p99_ms": round(float(np.percentile(lat, 99)), 3),
             "input_events_per_s": round(len(inputs) / total),  # until the last estimate arrived
@@ -126,7 +126,7 @@ def launch_rate0() -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = pathlib.Path(tmp) / "run.mcap"
         t0 = time.perf_counter()
-        res = subprocess.run([sys.executable, "-m", "nodes", "launch", "--rate", "0", "--out", str(out), "--ns",
+        res = subprocess.run([sys.executable, "-m", "zslam", "launch", "--rate", "0", "--out", str(out), "--ns",
                               "bench_launch", "--listen", free_tcp_endpoint()], cwd=ROOT, capture_output=True,
                              text=True, timeout=600)
         wall = time.perf_counter() - t0

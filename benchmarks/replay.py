@@ -9,15 +9,15 @@ Usage: python benchmarks/replay.py --json [--duration 300] [--tries 10] [--long]
 
 import argparse
 import json
+import pathlib
 import re
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
-import pathlib
 
-ZSLAM = [sys.executable, "-m", "nodes"]
+ZSLAM = [sys.executable, "-m", "zslam"]
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 BURN = "import time\nend = time.monotonic() + 1800\nwhile time.monotonic() < end:\n    pass\n"
 

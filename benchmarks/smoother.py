@@ -18,7 +18,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from slamcore.smoother import smooth  # noqa: E402
-from tests.helpers import simulated_run, sightings_of  # noqa: E402
+from tests.helpers import sightings_of, simulated_run  # noqa: E402
 
 V_STD, W_STD, R_STD, B_STD, DT = 0.05, 0.03, 0.05, 0.01, 0.05
 

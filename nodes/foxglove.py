@@ -9,8 +9,8 @@ import math
 
 import msgspec
 
-from nodes.visual import ellipse
 from schemas import Keys, LandmarkLayout, MapEstimate, Pose2D, PoseEstimate, SchemaError, decode
+from slamcore.consistency import covariance_ellipse as ellipse
 
 _TIME = {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
                                           "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},

@@ -8,7 +8,7 @@ import logging
 import time
 
 from nodes.foxglove import FoxgloveChannels
-from nodes.mcaplog import McapRecorder
+from nodes.mcapwriter import McapRecorder
 from nodes.reorder import CompletionTracker
 from nodes.runtime import TIMEOUT, Acker
 from schemas import EndOfStream, SchemaError, decode

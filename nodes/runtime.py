@@ -19,6 +19,7 @@ import msgspec
 import zenoh
 
 from schemas import Ack, SchemaError, decode, encode
+from schemas.errors import ZslamError
 
 log = logging.getLogger("zslam")
 
@@ -26,18 +27,17 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LINGER_S = 0.5
 
 
-class UserError(Exception):
-    """An error to show the user as one line, with a non-zero exit."""
-
-
 def setup_logging(name: str, verbose: bool = False) -> None:
+    """Log to stderr with the process's name; ``verbose`` turns on debug for zslam's own loggers
+    only (Zenoh, matplotlib and the rest stay at warnings)."""
     logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
+        level=logging.WARNING,
         format=f"%(asctime)s {name} %(levelname)s %(message)s",
         datefmt="%H:%M:%S",
         stream=sys.stderr,
         force=True,
     )
+    logging.getLogger("zslam").setLevel(logging.DEBUG if verbose else logging.INFO)
 
 
 def free_tcp_endpoint() -> str:
@@ -63,7 +63,7 @@ def zenoh_config(mode: str, connect=(), listen=(), config_file: str | None = Non
         try:
             conf = zenoh.Config.from_file(config_file)
         except Exception as exc:  # zenoh raises its own ZError
-            raise UserError(f"cannot load Zenoh config {config_file}: {exc}") from None
+            raise ZslamError(f"cannot load Zenoh config {config_file}: {exc}") from None
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
@@ -86,7 +86,7 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as exc:
-        raise UserError(f"cannot open Zenoh session: {exc}") from None
+        raise ZslamError(f"cannot open Zenoh session: {exc}") from None
 
 
 def declare_publisher(session: zenoh.Session, key: str, schema: str | None = None, express: bool = False):
@@ -147,7 +147,7 @@ class Publishers:
             while not pub.matching_status:
                 if loop.time() > deadline:
                     if required:
-                        raise UserError(f"no subscriber for {key} after {timeout:.0f} s")
+                        raise ZslamError(f"no subscriber for {key} after {timeout:.0f} s")
                     log.warning("no subscriber for %s yet after %.0f s: publishing anyway", key, timeout)
                     return False
                 await asyncio.sleep(0.01)
@@ -367,7 +367,7 @@ class FlowControl:
                 return True
             dead = [c for c in lagging if c in self.gone]
             if dead:
-                raise UserError(f"{', '.join(dead)} went away with {suffix} messages not taken")
+                raise ZslamError(f"{', '.join(dead)} went away with {suffix} messages not taken")
             if stop is not None and stop.is_set():
                 return False
             self._changed.clear()
@@ -404,7 +404,7 @@ def parse_flow(specs) -> dict[str, list[str]]:
     for spec in specs:
         node, sep, keys = spec.partition("=")
         if not sep or not node or not keys:
-            raise UserError(f"--flow wants NODE=KEY[,KEY...], got {spec!r}")
+            raise ZslamError(f"--flow wants NODE=KEY[,KEY...], got {spec!r}")
         out.setdefault(node, []).extend(k for k in keys.split(",") if k)
     return out
 
@@ -465,7 +465,7 @@ class NodeContext:
             alive = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
             missing -= alive
             if missing and (self.stop.is_set() or loop.time() > deadline):
-                raise UserError(f"nodes not ready after {timeout:.0f} s: {', '.join(sorted(missing))}")
+                raise ZslamError(f"nodes not ready after {timeout:.0f} s: {', '.join(sorted(missing))}")
             if missing:
                 await asyncio.sleep(0.02)
 
@@ -503,8 +503,10 @@ async def run_node(name: str, args, body) -> int:
     conf = zenoh_config(mode, args.connect, args.listen, args.zenoh_config)
     session = await asyncio.to_thread(open_session, conf)
     loop = asyncio.get_running_loop()
-    low_latency = zenoh_config("client", args.connect, (), low_latency=True) if mode == "client" and not args.zenoh_config else None
-    ctx = NodeContext(name, session, keys, loop, express=getattr(args, "express", False), low_latency_config=low_latency)
+    low_latency = (zenoh_config("client", args.connect, (), low_latency=True)
+                   if mode == "client" and not args.zenoh_config else None)
+    ctx = NodeContext(name, session, keys, loop, express=getattr(args, "express", False),
+                      low_latency_config=low_latency)
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, ctx.request_stop)
     try:

@@ -1,13 +1,13 @@
 """The viewer node (``zslam launch --view``): everything under ``{ns}/**`` streamed live into
-Rerun, through the same :class:`~nodes.visual.RerunLogger` as ``zslam view``. It spawns the Rerun
+Rerun, through the same :class:`~nodes.rerun_logger.RerunLogger` as ``zslam view``. It spawns the Rerun
 viewer when there is a display and saves an .rrd file otherwise."""
 
 import logging
 import pathlib
 
 from nodes.reorder import CompletionTracker
+from nodes.rerun_logger import RerunLogger, has_display, open_recording
 from nodes.runtime import TIMEOUT, Acker
-from nodes.visual import RerunLogger, has_display, open_recording
 from schemas import EndOfStream, Header, SchemaError, decode
 
 log = logging.getLogger("zslam.viewer")

@@ -4,13 +4,9 @@ import functools
 
 import msgspec
 
+from schemas.errors import SchemaError
 from schemas.finite import check_finite
 from schemas.messages import MESSAGE_TYPES
-
-
-class SchemaError(ValueError):
-    """A payload that is not a valid message of the expected type (the reason is the message)."""
-
 
 _encoder = msgspec.json.Encoder()
 

@@ -11,7 +11,6 @@ from typing import Annotated
 
 import msgspec
 
-
 NonNegInt = Annotated[int, msgspec.Meta(ge=0)]
 NonNegFloat = Annotated[float, msgspec.Meta(ge=0.0)]
 PosFloat = Annotated[float, msgspec.Meta(gt=0.0)]

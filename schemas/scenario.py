@@ -10,6 +10,7 @@ import tomllib
 
 import msgspec
 
+from schemas.errors import ScenarioError
 from schemas.messages import LandmarkPoint
 
 
@@ -122,10 +123,6 @@ class Scenario(Strict):
             problems.append("estimator.remap_after_rejections must be >= 0")
         if problems:
             raise ValueError("; ".join(problems))
-
-
-class ScenarioError(ValueError):
-    """A scenario file that cannot be read or is invalid (one-line reason)."""
 
 
 def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:

@@ -37,3 +37,11 @@ def chi2_bounds(dof: int, runs: int = 1, prob: float = 0.95) -> tuple[float, flo
     tail = 0.5 * (1.0 - prob)
     # chdtri(k, q) is the chi-square(k) quantile with upper tail q (scipy.special imports fast)
     return float(chdtri(runs * dof, 1.0 - tail)) / runs, float(chdtri(runs * dof, tail)) / runs
+
+
+def covariance_ellipse(mean, cov2, sigma: float = 2.0, points: int = 36) -> np.ndarray:
+    """Closed outline (points+1 x 2) of the sigma-ellipse of a 2x2 covariance."""
+    vals, vecs = np.linalg.eigh(np.asarray(cov2, dtype=float))
+    t = np.linspace(0.0, 2.0 * math.pi, points + 1)
+    circle = np.stack([np.cos(t), np.sin(t)], axis=1)
+    return np.asarray(mean, dtype=float) + sigma * (circle * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T

@@ -15,11 +15,12 @@ place on its leading ``n x n`` block:
 The gauge is fixed by the prior on the initial pose (seed section 6).
 """
 
-from dataclasses import dataclass, field
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg.lapack import dpotrf as _dpotrf, dtrtri as _dtrtri
+from scipy.linalg.lapack import dpotrf as _dpotrf
+from scipy.linalg.lapack import dtrtri as _dtrtri
 
 from slamcore.angles import wrap_angle, wrap_angles
 from slamcore.blas import syr2k_lower, syrk_lower

@@ -1,7 +1,8 @@
 """Map management for unknown data association: associate a scan, update the filter, found new
 landmarks, promote a provisional one once it has been seen ``promote_after`` times, and delete it
 if it was predicted visible but not seen ``delete_after`` times before that, or not promoted within
-``provisional_lifetime`` scans (an M-of-N track confirmation, so clutter does not grow the map). World frame, SI units, radians; deterministic.
+``provisional_lifetime`` scans (an M-of-N track confirmation, so clutter does not grow the map).
+World frame, SI units, radians; deterministic.
 
 For known association, :class:`RejectionStreaks` names the landmarks the map has wrong.
 """

@@ -13,7 +13,6 @@ from schemas.scenario import parse_scenario
 from slamcore.simulation import Command, RobotSim, SensorModel, simulate_scan
 from slamcore.smoother import Controls, Sightings
 
-
 SMALL_SCENARIO = """
 name = "small"
 seed = 3

@@ -110,8 +110,8 @@ def ekf_slam_update_landmark(y, P, z, landmark_id, R_meas):
     K = P @ H.T @ np.linalg.inv(S)
     y_upd = y + K @ innov
     y_upd[2] = wrap_angle(y_upd[2])
-    I = np.eye(n, dtype=float)
-    P_upd = (I - K @ H) @ P @ (I - K @ H).T + K @ R_meas @ K.T
+    eye = np.eye(n, dtype=float)
+    P_upd = (eye - K @ H) @ P @ (eye - K @ H).T + K @ R_meas @ K.T
     return y_upd, P_upd
 
 

@@ -4,13 +4,13 @@ import math
 
 import numpy as np
 
-from nodes.evaluate import Evaluation
-from nodes.mcaplog import McapRecorder
+from nodes.mcapwriter import McapRecorder
 from schemas import Keys
 from slamcore import EkfSlam, FilterConfig, observe
 from slamcore.association import IGNORED, NEW, jcbb, nearest_neighbour, predict_all
 from slamcore.mapping import ManagedMap, MapPolicy
 from tests.helpers import generate_inputs, run_estimator, small_scenario
+from zslam.evaluate import Evaluation
 
 R_VAR, B_VAR = 0.1**2, 0.02**2
 

@@ -11,11 +11,11 @@ import zipfile
 import numpy as np
 import pytest
 
-from nodes.evaluate import Evaluation, align_se2
-from nodes.importers import DatasetError, import_mrclam, import_victoria_park, write_import
-from nodes.mcaplog import read_log
-from nodes.replay import ReplayInputs, replay_in_process
 from schemas import Keys, LandmarkLayout, Odometry, Pose2D, RangeBearingScan
+from zslam.evaluate import Evaluation, align_se2
+from zslam.importers import DatasetError, import_mrclam, import_victoria_park, write_import
+from zslam.logread import read_log
+from zslam.replay import ReplayInputs, replay_in_process
 
 DATA = pathlib.Path(__file__).parent / "data"
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -34,7 +34,7 @@ def test_mrclam_import_counts_and_first_messages():
     assert res.counts["measurements of another robot (dropped)"] == robots == 24
     assert res.counts["observations"] == len(rows) - robots
     by_kind = {}
-    for key, msg in res.messages:
+    for _key, msg in res.messages:
         by_kind.setdefault(type(msg), []).append(msg)
     assert len(by_kind[LandmarkLayout][0].landmarks) == 15
     assert {lm.id for lm in by_kind[LandmarkLayout][0].landmarks} == set(range(6, 21))
@@ -136,14 +136,14 @@ def test_eval_on_a_real_slice_matches_evo(tmp_path):
     assert rep["landmarks_true"] == 15 and rep["estimates"] > 800
     assert 0 < rep["ate_aligned_rmse_m"] <= rep["ate_rmse_m"] < 0.5
     assert rep["dead_reckoning_ate_rmse_m"] > 0
-    res_cli = subprocess.run([sys.executable, "-m", "nodes", "export-tum", str(tmp_path / "est.mcap"),
+    res_cli = subprocess.run([sys.executable, "-m", "zslam", "export-tum", str(tmp_path / "est.mcap"),
                               "--out-dir", str(tmp_path / "tum")], cwd=ROOT, capture_output=True, text=True)
     assert res_cli.returncode == 0, res_cli.stderr
     ref, est = tmp_path / "tum" / "truth.tum", tmp_path / "tum" / "estimate.tum"
     assert evo_rmse(tmp_path, ref, est, align=True) == pytest.approx(rep["ate_aligned_rmse_m"], rel=1e-6)
     assert evo_rmse(tmp_path, ref, est, align=False) == pytest.approx(rep["ate_rmse_m"], rel=1e-6)
     # the same log through the CLI
-    res_cli = subprocess.run([sys.executable, "-m", "nodes", "eval", str(tmp_path / "est.mcap"), "--json"],
+    res_cli = subprocess.run([sys.executable, "-m", "zslam", "eval", str(tmp_path / "est.mcap"), "--json"],
                              cwd=ROOT, capture_output=True, text=True)
     assert json.loads(res_cli.stdout)["ate_aligned_rmse_m"] == pytest.approx(rep["ate_aligned_rmse_m"])
     assert read_log(tmp_path / "est.mcap").complete

@@ -164,7 +164,8 @@ class World:
         for i, lm in enumerate(self.landmarks):
             z = observe(self.pose, lm)
             if z[0] < max_range:
-                obs.append(Observation(z[0] + self.rng.normal(0, range_std), wrap_angle(z[1] + self.rng.normal(0, bearing_std)), i))
+                obs.append(Observation(z[0] + self.rng.normal(0, range_std),
+                                       wrap_angle(z[1] + self.rng.normal(0, bearing_std)), i))
         return odom, obs
 
 
@@ -230,7 +231,8 @@ def test_monte_carlo_nees_and_nis_within_95_percent_bounds():
         rng = np.random.default_rng(1000 + r)
         world = World(rng)
         world.landmarks = np.random.default_rng(99).uniform(-6, 6, size=(8, 2))
-        ekf = EkfSlam(FilterConfig(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02, gate_prob=None), world.pose)
+        cfg = FilterConfig(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02, gate_prob=None)
+        ekf = EkfSlam(cfg, world.pose)
         for k in range(steps):
             odom, obs = world.step()
             ekf.predict(*odom)

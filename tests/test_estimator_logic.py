@@ -6,8 +6,18 @@ import numpy as np
 import pytest
 
 from nodes.estimator import EstimatorLogic
-from schemas import (FilterStats, Keys, MapEstimate, Odometry, PoseEstimate, Pose2D, RangeBearing, RangeBearingScan,
-                     decode, encode)
+from schemas import (
+    FilterStats,
+    Keys,
+    MapEstimate,
+    Odometry,
+    Pose2D,
+    PoseEstimate,
+    RangeBearing,
+    RangeBearingScan,
+    decode,
+    encode,
+)
 from slamcore import EkfSlam
 from tests.helpers import generate_inputs, run_estimator, small_scenario
 
@@ -70,7 +80,8 @@ def _merge_odometry_pairs(inputs):
             pending = msg
             continue
         dt = pending.dt + msg.dt
-        out.append((key, encode(Odometry(stamp_ns=msg.stamp_ns, seq=seq, v=(pending.v * pending.dt + msg.v * msg.dt) / dt,
+        v = (pending.v * pending.dt + msg.v * msg.dt) / dt
+        out.append((key, encode(Odometry(stamp_ns=msg.stamp_ns, seq=seq, v=v,
                                          omega=(pending.omega * pending.dt + msg.omega * msg.dt) / dt, dt=dt))))
         pending, seq = None, seq + 1
     return out

@@ -9,12 +9,13 @@ import textwrap
 
 from mcap.reader import make_reader
 
-from nodes.diff import compare
-from nodes.info import summarize
-from nodes.mcaplog import McapRecorder, read_log
-from nodes.replay import ReplayInputs, replay_in_process
+from nodes.mcapwriter import McapRecorder
 from schemas import Keys
 from tests.helpers import generate_inputs, run_estimator, small_scenario
+from zslam.diff import compare
+from zslam.info import summarize
+from zslam.logread import read_log
+from zslam.replay import ReplayInputs, replay_in_process
 
 KEYS = Keys("m")
 
@@ -41,7 +42,7 @@ def test_layout_channels_schemas_times_and_metadata(tmp_path):
         assert topics[KEYS.odom].name == "Odometry" and topics[KEYS.odom].encoding == "jsonschema"
         assert json.loads(topics[KEYS.estimate_pose].data)["title"] == "PoseEstimate"
         assert all(c.message_encoding == "json" for c in summary.channels.values())
-        for schema, channel, message in reader.iter_messages(topics=[KEYS.odom]):
+        for _schema, _channel, message in reader.iter_messages(topics=[KEYS.odom]):
             body = json.loads(message.data)
             assert message.log_time == message.publish_time == body["stamp_ns"]
             assert message.sequence == body["seq"]
@@ -56,7 +57,7 @@ def test_layout_channels_schemas_times_and_metadata(tmp_path):
 
 WRITER = textwrap.dedent("""
     import sys, time
-    from nodes.mcaplog import McapRecorder
+    from nodes.mcapwriter import McapRecorder
     from schemas import Keys, Odometry, encode
     keys = Keys("m")
     rec = McapRecorder(sys.argv[1], keys)

@@ -65,7 +65,8 @@ def test_motion_is_continuous_through_omega_zero():
     straight = motion(pose, 1.3, 0.0, 0.5)
     for w in [1e-14, 1e-12, 1e-11, 1e-9, -1e-12, -1e-9]:
         np.testing.assert_allclose(motion(pose, 1.3, w, 0.5), straight, atol=2 * abs(w) + 1e-15)
-        np.testing.assert_allclose(motion_jacobians(pose, 1.3, w, 0.5)[1], motion_jacobians(pose, 1.3, 0.0, 0.5)[1], atol=1e-8)
+        np.testing.assert_allclose(motion_jacobians(pose, 1.3, w, 0.5)[1], motion_jacobians(pose, 1.3, 0.0, 0.5)[1],
+                                   atol=1e-8)
     # the seed's closed form loses digits just above its 1e-12 switch; ours does not
     assert np.abs(motion(pose, 1.3, 2e-12, 0.5) - straight).max() < 1e-11
 

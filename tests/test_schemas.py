@@ -6,10 +6,9 @@ import math
 import msgspec
 import pytest
 
-from nodes.common import resolve_scenario
 from schemas import (
-    Ack,
     MESSAGE_TYPES,
+    Ack,
     EndOfStream,
     FilterStats,
     InputSeq,
@@ -31,6 +30,7 @@ from schemas import (
     json_schema,
 )
 from schemas.scenario import ScenarioError, load_scenario, parse_scenario
+from zslam.common import resolve_scenario
 
 EXAMPLES = [
     Pose2D(stamp_ns=5, seq=1, x=1.5, y=-2.0, theta=math.pi),

@@ -7,10 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from nodes.evaluate import Evaluation
-from nodes.mcaplog import McapRecorder, read_log
-from nodes.replay import ReplayInputs
-from nodes.smooth import smooth_log
+from nodes.mcapwriter import McapRecorder
 from schemas import Keys, MapEstimate, PoseEstimate, decode
 from slamcore import EkfSlam, FilterConfig, Observation, motion, motion_jacobians, observe
 from slamcore.angles import wrap_angle
@@ -30,9 +27,13 @@ from tests.helpers import (
     SMALL_SCENARIO,
     generate_inputs,
     run_estimator,
-    simulated_run,
     sightings_of,
+    simulated_run,
 )
+from zslam.evaluate import Evaluation
+from zslam.logread import read_log
+from zslam.replay import ReplayInputs
+from zslam.smooth import smooth_log
 
 V_STD, W_STD, R_STD, B_STD = 0.05, 0.03, 0.05, 0.01
 
@@ -164,7 +165,8 @@ def _map(ekf) -> dict:
 
 
 def _smooth(controls, rows, init_poses, init_map, **kw):
-    return smooth((0.0, 0.0, 0.0), (1e-3, 1e-3, 1e-3), controls, sightings_of(rows, R_STD, B_STD), init_poses, init_map, **kw)
+    return smooth((0.0, 0.0, 0.0), (1e-3, 1e-3, 1e-3), controls, sightings_of(rows, R_STD, B_STD), init_poses,
+                  init_map, **kw)
 
 
 def test_noise_free_data_is_solved_exactly_from_a_perturbed_start():

@@ -16,17 +16,18 @@ import numpy as np
 import pytest
 import zenoh
 
-from nodes.diff import compare
-from nodes.info import summarize
-from nodes.mcaplog import McapRecorder, read_log
-from nodes.replay import ReplayInputs, replay_in_process
+from nodes.mcapwriter import McapRecorder
 from nodes.runtime import free_tcp_endpoint, zenoh_config
-from schemas import InputSeq, Keys, PoseEstimate, Pose2D, StateSnapshot, decode, encode
+from schemas import InputSeq, Keys, Pose2D, PoseEstimate, StateSnapshot, decode, encode
 from tests.conftest import descendants, kill_tree, snapshot, still_running
 from tests.helpers import generate_inputs, run_estimator, small_scenario
+from zslam.diff import compare
+from zslam.info import summarize
+from zslam.logread import read_log
+from zslam.replay import ReplayInputs, replay_in_process
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-ZSLAM = [sys.executable, "-m", "nodes"]
+ZSLAM = [sys.executable, "-m", "zslam"]
 
 
 _STARTED: list | None = None  # the running test's `processes` list (see conftest)
@@ -206,8 +207,10 @@ def _pid_of(parent, node):
 def test_a_killed_node_is_named_and_the_log_stays_readable(ns, tmp_path, victim):
     out = tmp_path / "run.mcap"
     proc, _ = launch(ns, out, "--rate", "1", "--duration", "60")
-    wait_for(lambda: proc.poll() is not None or (out.exists() and out.stat().st_size > 20_000
-                                                  and summarize(out)["channels"].get(f"{ns}/odom", {}).get("count", 0) > 5),
+    def logged_odom():
+        return summarize(out)["channels"].get(f"{ns}/odom", {}).get("count", 0)
+
+    wait_for(lambda: proc.poll() is not None or (out.exists() and out.stat().st_size > 20_000 and logged_odom() > 5),
              60, "log data")
     pid = _pid_of(proc, victim)
     assert pid, "node process not found"

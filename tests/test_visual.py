@@ -12,9 +12,10 @@ import jsonschema
 import pytest
 
 from nodes.foxglove import FoxgloveChannels
-from nodes.mcaplog import McapRecorder, read_log
+from nodes.mcapwriter import McapRecorder
 from schemas import Keys
 from tests.helpers import generate_inputs, run_estimator, small_scenario
+from zslam.logread import read_log
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 KEYS = Keys("v")
@@ -32,7 +33,7 @@ def run_log(tmp_path_factory):
         rec.write(k, d)
     rec.finish()
     counts = {}
-    for k, d in inputs + outputs:
+    for k, _ in inputs + outputs:
         counts[k] = counts.get(k, 0) + 1
     scans_with_dof = sum(1 for k, d in outputs if k == KEYS.estimate_stats and json.loads(d)["dof"] > 0)
     return path, counts, scans_with_dof
@@ -42,7 +43,7 @@ def test_rerun_recording_has_the_entities_and_counts(run_log, tmp_path):
     rerun_chunk = pytest.importorskip("rerun.chunk")
     path, counts, scans_with_dof = run_log
     rrd = tmp_path / "run.rrd"
-    res = subprocess.run([sys.executable, "-m", "nodes", "view", str(path), "--rrd", str(rrd)], cwd=ROOT,
+    res = subprocess.run([sys.executable, "-m", "zslam", "view", str(path), "--rrd", str(rrd)], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     reader = rerun_chunk.RrdReader(rrd)
@@ -59,7 +60,8 @@ def test_rerun_recording_has_the_entities_and_counts(run_log, tmp_path):
     assert rows["/plots/nees"] == n_stamps and rows["/plots/position_error"] == n_stamps
     assert rows["/plots/nis"] == scans_with_dof
     assert rows["/world/estimate/observations"] == counts[KEYS.scan]
-    assert rows["/world/estimate/landmarks"] == rows["/world/estimate/landmark_ellipses"] >= counts[KEYS.estimate_map] - 1
+    ellipses = rows["/world/estimate/landmark_ellipses"]
+    assert rows["/world/estimate/landmarks"] == ellipses >= counts[KEYS.estimate_map] - 1
     assert "/world/truth/landmarks" in static
     assert rows["/world/estimate/trajectory"] >= 10 and rows["/world/truth/trajectory"] >= 10
     env = {**os.environ, "XDG_CONFIG_HOME": str(tmp_path), "XDG_DATA_HOME": str(tmp_path), "HOME": str(tmp_path)}
@@ -110,7 +112,7 @@ def test_foxglove_channels_follow_foxglove_schemas(run_log):
         summary = make_reader(f).get_summary()
     schemas = {c.topic: json.loads(summary.schemas[c.schema_id].data) for c in summary.channels.values()}
     seen = 0
-    for topic, stamp, _, data in contents.messages:
+    for topic, _stamp, _, data in contents.messages:
         if topic not in fox:
             continue
         msg = json.loads(data)
@@ -136,7 +138,7 @@ def test_plot_writes_a_png_of_the_requested_size(run_log, tmp_path):
     pytest.importorskip("matplotlib")
     path, _, _ = run_log
     out = tmp_path / "run.png"
-    res = subprocess.run([sys.executable, "-m", "nodes", "plot", str(path), "--out", str(out), "--width", "1200",
+    res = subprocess.run([sys.executable, "-m", "zslam", "plot", str(path), "--out", str(out), "--width", "1200",
                           "--height", "700"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert png_size(out) == (1200, 700)

@@ -19,10 +19,8 @@ import time
 import msgspec
 import numpy as np
 
-from nodes import common
-from nodes.mcaplog import McapRecorder
-from nodes.replay import ReplayInputs, estimator_logic, feed, output_metadata
-from nodes.runtime import UserError, log
+from nodes.mcapwriter import McapRecorder
+from nodes.runtime import log
 from schemas import (
     FilterStats,
     LandmarkEstimate,
@@ -34,7 +32,10 @@ from schemas import (
     decode,
     encode,
 )
+from schemas.errors import ZslamError
 from slamcore.smoother import Controls, Sightings, SmoothedRun, smooth
+from zslam import common
+from zslam.replay import ReplayInputs, estimator_logic, feed, output_metadata
 
 MAX_SCHUR_BYTES = 2 << 30  # the dense pose-landmark block of the solver
 
@@ -100,7 +101,7 @@ class SmoothingProblem:
     def solve(self, on_iteration=None) -> SmoothedRun:
         size = 3 * len(self.init_poses) * 2 * len(self.mapped) * 8
         if size > MAX_SCHUR_BYTES:
-            raise UserError(f"too large to smooth: {len(self.init_poses)} poses x {len(self.mapped)} landmarks "
+            raise ZslamError(f"too large to smooth: {len(self.init_poses)} poses x {len(self.mapped)} landmarks "
                             f"needs {size / 2**30:.1f} GiB (limit {MAX_SCHUR_BYTES / 2**30:.0f} GiB)")
         cfg = self.cfg
         return smooth(self.initial_pose, cfg.initial_pose_std, self.controls, self.sightings, self.init_poses,
@@ -114,7 +115,7 @@ def smooth_log(inputs: ReplayInputs, out_path, command_line: str = "", associati
     steps = list(feed(estimator_logic(inputs, association), inputs, inputs.events, progress))
     problem = SmoothingProblem(inputs, [kd for *_, released in steps for kd in released])
     if not problem.filter_poses:
-        raise UserError("the log has no odometry or scans the estimator could use")
+        raise ZslamError("the log has no odometry or scans the estimator could use")
     res = problem.solve(on_iteration)
     summary = {"poses": len(res.poses), "landmarks": len(res.landmark_ids), "sightings": len(res.outliers),
                "outliers": int(res.outliers.sum()), "unmapped_sightings": problem.unmapped,
@@ -188,7 +189,7 @@ def run(args) -> int:
     inputs = ReplayInputs(args.log, args.scenario)
     out = pathlib.Path(args.out) if args.out else default_out(args.log)
     if out.resolve() == pathlib.Path(args.log).resolve():
-        raise UserError("--out must differ from the log being smoothed")
+        raise ZslamError("--out must differ from the log being smoothed")
     filtering = common.Progress("filter", len(inputs.events), " events")
     smoothing = common.Progress("smooth", 0, " iterations")
 

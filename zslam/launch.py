@@ -21,10 +21,8 @@ import time
 
 import zenoh
 
-from nodes import common
-from nodes.mcaplog import read_log
-from nodes.runtime import DEFAULT_ENDPOINT, UserError, open_session, zenoh_config
 from nodes.reorder import CompletionTracker, seq_ranges
+from nodes.runtime import DEFAULT_ENDPOINT, open_session, zenoh_config
 from schemas import (
     EndOfStream,
     Header,
@@ -36,6 +34,9 @@ from schemas import (
     SchemaError,
     decode,
 )
+from schemas.errors import ZslamError
+from zslam import common
+from zslam.logread import read_log
 
 INTERRUPT_GRACE_S = 20.0  # after Ctrl-C, how long the nodes may take to finish from the end markers
 NODE_ORDER = ("sim", "sensor", "estimator", "viewer", "recorder")  # shutdown order
@@ -118,17 +119,17 @@ class Watcher:
 
 
 def node_argv(name: str, args, endpoint_args: list[str], extra: list[str]) -> list[str]:
-    return [sys.executable, "-m", "nodes", "node", name, "--ns", args.ns, *endpoint_args, *extra]
+    return [sys.executable, "-m", "zslam", "node", name, "--ns", args.ns, *endpoint_args, *extra]
 
 
 async def launch(args) -> int:
     path, scenario, text = common.load(args.scenario)
     if args.duration is not None:
         if not (args.duration > 0 and math.isfinite(args.duration)):
-            raise UserError("--duration must be > 0")
+            raise ZslamError("--duration must be > 0")
         scenario.duration = args.duration
     if args.rate < 0 or not math.isfinite(args.rate):
-        raise UserError("--rate must be >= 0 (0: as fast as possible)")
+        raise ZslamError("--rate must be >= 0 (0: as fast as possible)")
     keys = Keys(args.ns)
     out = pathlib.Path(args.out) if args.out else default_log_path()
     if args.connect:
@@ -199,11 +200,11 @@ async def launch(args) -> int:
     wall = time.monotonic() - t_start
     problems = _summary(out, wall, keys)
     if failure:
-        raise UserError(failure)
+        raise ZslamError(failure)
     if interrupts:
         return 130
     if problems:
-        raise UserError(f"the log is incomplete ({out}): " + "; ".join(problems))
+        raise ZslamError(f"the log is incomplete ({out}): " + "; ".join(problems))
     return 0
 
 
@@ -266,7 +267,7 @@ def verify_log(contents, keys: Keys, expected_eos=EXPECTED_EOS) -> list[str]:
     pairs = set()
     diag = None
     eos_prefix = keys.ns + "/eos/"
-    for topic, _, seq, data in contents.messages:
+    for topic, _, _seq, data in contents.messages:
         if topic.startswith(eos_prefix):
             with contextlib.suppress(SchemaError):
                 eos = decode(EndOfStream, data)
@@ -308,7 +309,7 @@ def _summary(out: pathlib.Path, wall: float, keys: Keys) -> list[str]:
     est = None
     layout = None
     last_map = None
-    for topic, stamp, _, data in contents.messages:
+    for topic, _stamp, _, data in contents.messages:
         try:
             if topic == keys.truth_pose:
                 p = decode(Pose2D, data)

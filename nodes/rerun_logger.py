@@ -1,7 +1,6 @@
-"""Pictures of a run: ``zslam view`` (a Rerun recording) and ``zslam plot`` (a static PNG, from
-the same :class:`~nodes.evaluate.Evaluation` as ``zslam eval``). World frame, metres, radians,
-time in seconds. Covariance ellipses are 2-sigma outlines of the 2x2 position covariance
-(correlated, so rotated)."""
+"""Rerun recordings of a run, message by message: what the viewer node streams live and what
+``zslam view`` writes from a log. World frame, metres, radians, time in seconds. Covariance
+ellipses are 2-sigma outlines of the 2x2 position covariance (correlated, so rotated)."""
 
 import math
 import os
@@ -9,9 +8,6 @@ import pathlib
 
 import numpy as np
 
-from nodes.common import Progress
-from nodes.mcaplog import read_log
-from nodes.runtime import UserError
 from schemas import (
     FilterStats,
     LandmarkLayout,
@@ -23,15 +19,7 @@ from schemas import (
     decode,
 )
 from slamcore.angles import wrap_angles
-from slamcore.consistency import chi2_bounds
-
-
-def ellipse(mean, cov2, sigma: float = 2.0, points: int = 36) -> np.ndarray:
-    """Closed outline (points+1 x 2) of the sigma-ellipse of a 2x2 covariance."""
-    vals, vecs = np.linalg.eigh(np.asarray(cov2, dtype=float))
-    t = np.linspace(0.0, 2.0 * math.pi, points + 1)
-    circle = np.stack([np.cos(t), np.sin(t)], axis=1)
-    return np.asarray(mean, dtype=float) + sigma * (circle * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T
+from slamcore.consistency import covariance_ellipse as ellipse
 
 
 def _decimate(points: np.ndarray, max_points: int = 2000) -> np.ndarray:
@@ -191,95 +179,3 @@ def open_recording(recording_id: str, rrd: pathlib.Path | None):
 
 def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
-def write_rerun(path, rrd: pathlib.Path | None) -> dict[str, int]:
-    """Replay a log's messages in stamp order into a Rerun recording; returns rows per entity."""
-    contents = read_log(path)
-    ns = next((t[: -len("/estimate/pose")] for t in contents.channels if t.endswith("/estimate/pose")), None)
-    if ns is None:
-        raise UserError(f"{path} has no estimate/pose channel to show")
-    rec = open_recording(pathlib.Path(path).stem, rrd)
-    logger = RerunLogger(rec, ns)
-    progress = Progress("view", len(contents.messages), " messages")
-    for i, (topic, _, _, data) in enumerate(sorted(contents.messages, key=lambda m: (m[1], m[2]))):
-        logger.on_message(topic, data)
-        if i % 2000 == 0:
-            progress.update(i)
-    progress.close()
-    logger.paths()
-    rec.flush()
-    if rrd is not None:
-        rec.disconnect()
-    return logger.logged
-
-
-def run_view(args) -> int:
-    if has_display() and not args.rrd:
-        write_rerun(args.log, None)
-        print("opened the Rerun viewer")
-        return 0
-    rrd = pathlib.Path(args.rrd or pathlib.Path(args.log).with_suffix(".rrd"))
-    write_rerun(args.log, rrd)
-    why = "" if args.rrd else " (no display here: open it with `rerun FILE` where there is one)"
-    print(f"wrote {rrd}{why}")
-    return 0
-
-
-def run_plot(args) -> int:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.gridspec import GridSpec
-
-    from nodes.evaluate import Evaluation
-
-    ev = Evaluation(args.log)
-    name = pathlib.Path(args.log).stem
-    fig = plt.figure(figsize=(args.width / args.dpi, args.height / args.dpi), dpi=args.dpi)
-    gs = GridSpec(2, 2, width_ratios=[3, 2], figure=fig)
-    ax = fig.add_subplot(gs[:, 0])
-    ax.plot(ev.truth[:, 1], ev.truth[:, 2], color="tab:green", lw=1.2, label="truth")
-    ax.plot(ev.est[:, 0], ev.est[:, 1], color="tab:blue", lw=1.2, label="estimate")
-    if len(ev.dr):
-        ax.plot(ev.dr[:, 1], ev.dr[:, 2], color="0.6", lw=0.8, ls="--", label="dead reckoning")
-    if ev.true_landmarks:
-        xy = np.array(list(ev.true_landmarks.values()))
-        ax.scatter(xy[:, 0], xy[:, 1], marker="x", color="0.3", s=30, label="true landmarks", zorder=3)
-    lms = ev.final_map
-    if lms:
-        ax.scatter([lm.x for lm in lms], [lm.y for lm in lms], color="tab:red", s=12, label="estimated landmarks",
-                   zorder=4)
-        for lm in lms:
-            ring = ellipse((lm.x, lm.y), [[lm.covariance[0], lm.covariance[1]], [lm.covariance[1], lm.covariance[2]]])
-            ax.plot(ring[:, 0], ring[:, 1], color="tab:red", lw=0.6)
-    ring = ellipse(ev.est[-1, :2], ev.est_cov[-1, :2, :2])
-    ax.plot(ring[:, 0], ring[:, 1], color="tab:blue", lw=1.0)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title(f"{name}: map and trajectories (ellipses 2 sigma)")
-    ax.legend(loc="best", fontsize=8)
-    ax.grid(alpha=0.3)
-    t = (ev.est_t - ev.est_t[0]) / 1e9
-    ax_e = fig.add_subplot(gs[0, 1])
-    ax_n = fig.add_subplot(gs[1, 1], sharex=ax_e)
-    ax_e.plot(t, ev.position_errors(), color="tab:blue", lw=0.8)
-    ax_n.semilogy(t, np.maximum(ev.nees(), 1e-6), color="tab:purple", lw=0.6, label="NEES")
-    lo, hi = chi2_bounds(3, 1)
-    ax_n.axhspan(lo, hi, color="tab:green", alpha=0.15, label="95% bounds (3 dof)")
-    ax_n.set_ylim(bottom=1e-2)
-    ax_n.legend(loc="upper right", fontsize=8)
-    ax_e.set_ylabel("position error [m]")
-    ax_e.grid(alpha=0.3)
-    ax_n.set_ylabel("pose NEES")
-    ax_n.set_xlabel("time [s]")
-    ax_n.grid(alpha=0.3)
-    fig.tight_layout()
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=args.dpi)
-    plt.close(fig)
-    print(f"wrote {out} ({args.width}x{args.height})")
-    return 0

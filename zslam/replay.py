@@ -18,23 +18,15 @@ import time
 
 import numpy as np
 
-from nodes import common
 from nodes.estimator import EstimatorLogic
-from nodes.mcaplog import McapRecorder, read_log
+from nodes.mcapwriter import McapRecorder
 from nodes.reorder import RANKS, CompletionTracker, seq_ranges
-from nodes.runtime import (
-    FlowControl,
-    Inbox,
-    Publishers,
-    UserError,
-    free_tcp_endpoint,
-    log,
-    open_session,
-    zenoh_config,
-)
-from schemas import EndOfStream, Header, Keys, Odometry, RangeBearingScan, SchemaError, decode, encode
+from nodes.runtime import FlowControl, Inbox, Publishers, free_tcp_endpoint, log, open_session, zenoh_config
+from schemas import EndOfStream, Header, Keys, SchemaError, decode, encode
+from schemas.errors import ZslamError
 from schemas.scenario import Scenario, ScenarioError, parse_scenario
-
+from zslam import common
+from zslam.logread import read_log
 
 
 class ReplayInputs:
@@ -131,7 +123,7 @@ def _find_namespace(contents) -> str:
         for suffix in ("/odom", "/scan"):
             if topic.endswith(suffix):
                 return topic[: -len(suffix)]
-    raise UserError("log has no odom or scan channel to replay")
+    raise ZslamError("log has no odom or scan channel to replay")
 
 
 def _scenario(contents, override: str | None) -> tuple[Scenario, str]:
@@ -147,7 +139,7 @@ def _scenario(contents, override: str | None) -> tuple[Scenario, str]:
     try:
         return parse_scenario(text, "scenario stored in the log"), text
     except ScenarioError as exc:
-        raise UserError(str(exc)) from None
+        raise ZslamError(str(exc)) from None
 
 
 def output_metadata(inputs: ReplayInputs, command_line: str, mode: str) -> dict[str, str]:
@@ -237,7 +229,7 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
         f.write(inputs.scenario_text)
         scenario_file = f.name
-    argv = [sys.executable, "-m", "nodes", "node", "estimator", "--ns", keys.ns,
+    argv = [sys.executable, "-m", "zslam", "node", "estimator", "--ns", keys.ns,
             *sum((["--connect", e] for e in endpoints), [])]
     if inputs.scenario_text:
         argv += ["--scenario", scenario_file]
@@ -273,7 +265,7 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
                 if progress:
                     progress.update(i)
                 if proc.poll() is not None:
-                    raise UserError(f"estimator exited during replay (exit code {proc.returncode})")
+                    raise ZslamError(f"estimator exited during replay (exit code {proc.returncode})")
         await fc.drained()  # every input taken: a seq the estimator lacks now is lost, not late
         for key, msg in inputs.eos_messages():
             rec.write(key, pubs.put(key, msg))
@@ -308,14 +300,14 @@ async def _until_done(rec_task, record: "_Record", proc, fc: FlowControl, silenc
         if rec_task.done():
             break
         if "estimator" in fc.gone:
-            raise UserError("the estimator's Zenoh session went away before it finished")
+            raise ZslamError("the estimator's Zenoh session went away before it finished")
         if proc.poll() is not None:
             await asyncio.wait([rec_task], timeout=2.0)  # what it sent before exiting
             if not rec_task.done():
-                raise UserError(f"estimator exited (exit code {proc.returncode}) before its end-of-stream "
+                raise ZslamError(f"estimator exited (exit code {proc.returncode}) before its end-of-stream "
                                 f"markers and data were all in")
         if time.monotonic() - record.last_message > silence_limit:
-            raise UserError(f"nothing from the estimator for {silence_limit:.0f} s (not even diagnostics)")
+            raise ZslamError(f"nothing from the estimator for {silence_limit:.0f} s (not even diagnostics)")
     rec_task.result()
 
 
@@ -330,9 +322,9 @@ async def _wait(event: asyncio.Event, proc, timeout: float, what: str) -> None:
     deadline = time.monotonic() + timeout
     while not event.is_set():
         if proc.poll() is not None:
-            raise UserError(f"{what} (exit code {proc.returncode})")
+            raise ZslamError(f"{what} (exit code {proc.returncode})")
         if time.monotonic() > deadline:
-            raise UserError(f"{what} within {timeout:.0f} s")
+            raise ZslamError(f"{what} within {timeout:.0f} s")
         await asyncio.sleep(0.02)
 
 
@@ -396,7 +388,7 @@ def run(args) -> int:
     inputs = ReplayInputs(args.log, args.scenario, args.ns)
     out = pathlib.Path(args.out) if args.out else default_out(args.log)
     if out.resolve() == pathlib.Path(args.log).resolve():
-        raise UserError("--out must differ from the log being replayed")
+        raise ZslamError("--out must differ from the log being replayed")
     inputs.warn_holes()
     command_line = " ".join(["zslam", *sys.argv[1:]])
     progress = common.Progress("replay", len(inputs.events), " events")
@@ -412,5 +404,5 @@ def run(args) -> int:
     rate = res["events"] / res["seconds"] if res["seconds"] > 0 else float("inf")
     print(f"replayed {res['events']} input events in {res['seconds']:.2f} s ({rate:.0f} events/s) -> {out}")
     if res["problems"]:
-        raise UserError(f"replay incomplete ({out} written): " + "; ".join(res["problems"]))
+        raise ZslamError(f"replay incomplete ({out} written): " + "; ".join(res["problems"]))
     return 0

@@ -2,7 +2,7 @@
 
 import json
 
-from nodes.mcaplog import read_log
+from zslam.logread import read_log
 
 COMPARED = ("estimate/pose", "estimate/map", "estimate/stats")
 

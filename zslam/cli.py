@@ -3,10 +3,13 @@ comparing and inspecting logs. Errors are one line on stderr with a non-zero exi
 
 import argparse
 import asyncio
+import importlib.metadata
 import json
 import sys
+import traceback
 
-from nodes.runtime import DEFAULT_ENDPOINT, UserError, add_zenoh_arguments, setup_logging
+from nodes.runtime import DEFAULT_ENDPOINT, add_zenoh_arguments, setup_logging
+from schemas.errors import ZslamError
 
 EPILOG = f"""Nodes connect to {DEFAULT_ENDPOINT} unless --connect says otherwise.
 Examples:
@@ -18,10 +21,18 @@ Examples:
 """
 
 
+def _version() -> str:
+    try:
+        return importlib.metadata.version("zslam")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="zslam", description="Filter-based SLAM over Zenoh, logged to MCAP.",
                                 epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging of zslam, tracebacks of errors")
+    p.add_argument("--version", action="version", version=f"zslam {_version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     la = sub.add_parser("launch", help="run the whole pipeline as separate processes",
@@ -151,14 +162,14 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _launch(args) -> int:
-    from nodes.launch import launch
+    from zslam.launch import launch
 
     return asyncio.run(launch(args))
 
 
 def _node(args) -> int:
-    from nodes import common
     from nodes.runtime import parse_flow, run_node
+    from zslam import common
 
     path, scenario, text = common.load(args.scenario)
     if args.name == "sim":
@@ -187,13 +198,13 @@ def _node(args) -> int:
         try:
             from nodes import viewer
         except ImportError:
-            raise UserError("the viewer needs rerun-sdk: pip install 'zslam[viz]'") from None
+            raise ZslamError("the viewer needs rerun-sdk: pip install 'zslam[viz]'") from None
         body = lambda ctx: viewer.run(ctx, args.rrd)  # noqa: E731
     else:
         from nodes import recorder
 
         if not args.out:
-            raise UserError("recorder needs --out FILE.mcap")
+            raise ZslamError("recorder needs --out FILE.mcap")
         meta = common.run_metadata(scenario, text, args.command_line, args.ns)
         attachments = [(path.name, "application/toml", text.encode())]
         body = lambda ctx: recorder.run(ctx, args.out, meta, attachments, args.expect_eos,  # noqa: E731
@@ -210,30 +221,30 @@ def _schema(args) -> int:
     try:
         print(json.dumps(json_schema(args.name), indent=2))
     except KeyError as exc:
-        raise UserError(exc.args[0]) from None
+        raise ZslamError(exc.args[0]) from None
     return 0
 
 
 def _echo(args) -> int:
-    from nodes.echo import echo
+    from zslam.echo import echo
 
     return asyncio.run(echo(args))
 
 
 def _replay(args) -> int:
-    from nodes.replay import run
+    from zslam.replay import run
 
     return run(args)
 
 
 def _smooth(args) -> int:
-    from nodes.smooth import run
+    from zslam.smooth import run
 
     return run(args)
 
 
 def _diff(args) -> int:
-    from nodes.diff import run
+    from zslam.diff import run
 
     return run(args)
 
@@ -241,8 +252,8 @@ def _diff(args) -> int:
 def _import(args) -> int:
     import pathlib
 
-    from nodes import common, importers
     from schemas import Keys
+    from zslam import common, importers
 
     keys = Keys(args.ns)
     progress = common.Progress(f"reading {pathlib.Path(args.path).name}", 0, " lines")
@@ -250,12 +261,10 @@ def _import(args) -> int:
     try:
         if args.dataset == "mrclam":
             if not 1 <= args.robot <= 5:
-                raise UserError("--robot must be 1..5")
+                raise ZslamError("--robot must be 1..5")
             res = importers.import_mrclam(args.path, args.robot, tick, keys)
         else:
             res = importers.import_victoria_park(args.path, args.step, tick, keys, args.odometry_noise_scale)
-    except importers.DatasetError as exc:
-        raise UserError(str(exc)) from None
     finally:
         progress.close()
     importers.write_import(res, args.out, keys, f"{args.dataset}:{args.path}", " ".join(["zslam", *sys.argv[1:]]))
@@ -266,61 +275,58 @@ def _import(args) -> int:
 
 
 def _eval(args) -> int:
-    from nodes.evaluate import run_eval
+    from zslam.evaluate import run_eval
 
     return run_eval(args)
 
 
 def _export_tum(args) -> int:
-    from nodes.evaluate import run_export_tum
+    from zslam.evaluate import run_export_tum
 
     return run_export_tum(args)
 
 
 def _view(args) -> int:
     try:
-        from nodes.visual import run_view
         import rerun  # noqa: F401
+
+        from zslam.view import run
     except ImportError:
-        raise UserError("zslam view needs rerun-sdk: pip install 'zslam[viz]'") from None
-    return run_view(args)
+        raise ZslamError("zslam view needs rerun-sdk: pip install 'zslam[viz]'") from None
+    return run(args)
 
 
 def _plot(args) -> int:
     try:
         import matplotlib  # noqa: F401
     except ImportError:
-        raise UserError("zslam plot needs matplotlib: pip install 'zslam[viz]'") from None
-    from nodes.visual import run_plot
+        raise ZslamError("zslam plot needs matplotlib: pip install 'zslam[viz]'") from None
+    from zslam.plot import run
 
-    return run_plot(args)
+    return run(args)
 
 
 def _info(args) -> int:
-    from nodes.info import info
+    from zslam.info import info
 
     return info(args)
 
 
 def main(argv=None) -> int:
-    from nodes.mcaplog import LogError
-    from schemas.scenario import ScenarioError
-
+    """Run one command. A :class:`ZslamError` is one line on stderr and exit code 2 (with -v,
+    also its traceback); any other exception is a bug: its traceback and exit code 1."""
     args = _parser().parse_args(argv)
     setup_logging(getattr(args, "name", None) or args.command, args.verbose)
     try:
         return args.run(args) or 0
-    except (UserError, ScenarioError, LogError, ValueError) as exc:
+    except ZslamError as exc:
+        if args.verbose:
+            traceback.print_exc()
         print(f"zslam: error: {exc}", file=sys.stderr)
-        return 2 if isinstance(exc, (ScenarioError, ValueError)) else 1
+        return 2
     except KeyboardInterrupt:
         return 130
-    except BrokenPipeError:
-        return 0
-    except Exception as exc:  # anything unexpected still ends as one line (traceback with -v)
-        if args.verbose:
-            import traceback
-
-            traceback.print_exc()
-        print(f"zslam: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+    except Exception:  # a bug: show where
+        traceback.print_exc()
+        print("zslam: internal error (the traceback above is a bug: please report it)", file=sys.stderr)
         return 1

@@ -21,7 +21,7 @@ from decimal import Decimal, InvalidOperation
 
 import numpy as np
 
-from nodes.mcaplog import McapRecorder
+from nodes.mcapwriter import McapRecorder
 from schemas import (
     Keys,
     LandmarkLayout,
@@ -32,12 +32,9 @@ from schemas import (
     RangeBearingScan,
     encode,
 )
+from schemas.errors import DatasetError
 from slamcore.angles import wrap_angle, wrap_angles
 from slamcore.models import motion
-
-
-class DatasetError(ValueError):
-    """Malformed dataset input: names the file, the line and the reason."""
 
 
 @dataclass
@@ -497,8 +494,8 @@ map_period = 10.0
 
 def write_import(res: ImportResult, out, keys: Keys, source: str, command_line: str) -> None:
     """Write an import as an MCAP log in the project's layout, streams in stamp order."""
-    from nodes.common import run_metadata
     from schemas.scenario import parse_scenario
+    from zslam.common import run_metadata
 
     meta = run_metadata(parse_scenario(res.scenario_toml), res.scenario_toml, command_line, keys.ns)
     meta["source"] = source

@@ -2,13 +2,13 @@
 
 import json
 
-from nodes.mcaplog import read_log
+from zslam.logread import read_log
 
 
 def summarize(path) -> dict:
     c = read_log(path)
     channels = {}
-    for topic, stamp, seq, _ in c.messages:
+    for topic, stamp, _seq, _ in c.messages:
         ch = channels.setdefault(topic, {"schema": c.channels.get(topic, ""), "count": 0,
                                          "first_ns": stamp, "last_ns": stamp})
         ch["count"] += 1

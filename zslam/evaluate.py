@@ -13,8 +13,6 @@ import pathlib
 import numpy as np
 from scipy.stats import chi2
 
-from nodes.mcaplog import read_log
-from nodes.runtime import UserError
 from schemas import (
     FilterStats,
     LandmarkLayout,
@@ -26,9 +24,11 @@ from schemas import (
     TruthAssociations,
     decode,
 )
+from schemas.errors import ZslamError
 from schemas.scenario import Scenario, parse_scenario
 from slamcore.angles import wrap_angles
 from slamcore.models import motion
+from zslam.logread import read_log
 
 
 def _decoded(contents, suffix, kind):
@@ -77,7 +77,7 @@ class Evaluation:
         self.complete = contents.complete
         truth = _decoded(contents, "truth/pose", Pose2D)
         if len(truth) < 2:
-            raise UserError(f"{path} has no truth/pose channel to evaluate against")
+            raise ZslamError(f"{path} has no truth/pose channel to evaluate against")
         self.truth = np.array(sorted((p.stamp_ns, p.x, p.y, p.theta) for p in truth), dtype=float)
         by_stamp = {}
         for e in _decoded(contents, "estimate/pose", PoseEstimate):
@@ -85,7 +85,7 @@ class Evaluation:
         lo, hi = self.truth[0, 0], self.truth[-1, 0]
         ests = [by_stamp[s] for s in sorted(by_stamp) if lo <= s <= hi]
         if not ests:
-            raise UserError(f"{path} has no estimate/pose inside the truth's time span")
+            raise ZslamError(f"{path} has no estimate/pose inside the truth's time span")
         self.est_t = np.array([e.stamp_ns for e in ests], dtype=float)
         self.est = np.array([(e.x, e.y, e.theta) for e in ests])
         self.est_cov = np.array([e.covariance for e in ests]).reshape(-1, 3, 3)
@@ -183,7 +183,8 @@ class Evaluation:
             Rd, td = align_se2(dxy, dgt)
             out["dead_reckoning_ate_rmse_m"] = _rmse(dxy - dgt)
             out["dead_reckoning_ate_aligned_rmse_m"] = _rmse(dxy @ Rd.T + td - dgt)
-            out["improvement_over_dead_reckoning"] = out["dead_reckoning_ate_aligned_rmse_m"] / out["ate_aligned_rmse_m"]
+            dead_reckoning = out["dead_reckoning_ate_aligned_rmse_m"]
+            out["improvement_over_dead_reckoning"] = dead_reckoning / out["ate_aligned_rmse_m"]
         nees = self.nees()
         out["nees_mean"] = float(nees.mean())
         out["nees_within_95_percent"] = float(np.mean(nees <= chi2.ppf(0.95, 3)))

@@ -1,0 +1,5 @@
+import sys
+
+from zslam.cli import main
+
+sys.exit(main())

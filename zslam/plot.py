@@ -1,0 +1,68 @@
+"""``zslam plot``: a static PNG of a run from the same :class:`~zslam.evaluate.Evaluation` as
+``zslam eval``: map with trajectories, landmarks and 2-sigma ellipses; position error and NEES."""
+
+import pathlib
+
+import numpy as np
+
+from slamcore.consistency import chi2_bounds
+from slamcore.consistency import covariance_ellipse as ellipse
+
+
+def run(args) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.gridspec import GridSpec
+
+    from zslam.evaluate import Evaluation
+
+    ev = Evaluation(args.log)
+    name = pathlib.Path(args.log).stem
+    fig = plt.figure(figsize=(args.width / args.dpi, args.height / args.dpi), dpi=args.dpi)
+    gs = GridSpec(2, 2, width_ratios=[3, 2], figure=fig)
+    ax = fig.add_subplot(gs[:, 0])
+    ax.plot(ev.truth[:, 1], ev.truth[:, 2], color="tab:green", lw=1.2, label="truth")
+    ax.plot(ev.est[:, 0], ev.est[:, 1], color="tab:blue", lw=1.2, label="estimate")
+    if len(ev.dr):
+        ax.plot(ev.dr[:, 1], ev.dr[:, 2], color="0.6", lw=0.8, ls="--", label="dead reckoning")
+    if ev.true_landmarks:
+        xy = np.array(list(ev.true_landmarks.values()))
+        ax.scatter(xy[:, 0], xy[:, 1], marker="x", color="0.3", s=30, label="true landmarks", zorder=3)
+    lms = ev.final_map
+    if lms:
+        ax.scatter([lm.x for lm in lms], [lm.y for lm in lms], color="tab:red", s=12, label="estimated landmarks",
+                   zorder=4)
+        for lm in lms:
+            ring = ellipse((lm.x, lm.y), [[lm.covariance[0], lm.covariance[1]], [lm.covariance[1], lm.covariance[2]]])
+            ax.plot(ring[:, 0], ring[:, 1], color="tab:red", lw=0.6)
+    ring = ellipse(ev.est[-1, :2], ev.est_cov[-1, :2, :2])
+    ax.plot(ring[:, 0], ring[:, 1], color="tab:blue", lw=1.0)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"{name}: map and trajectories (ellipses 2 sigma)")
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
+    t = (ev.est_t - ev.est_t[0]) / 1e9
+    ax_e = fig.add_subplot(gs[0, 1])
+    ax_n = fig.add_subplot(gs[1, 1], sharex=ax_e)
+    ax_e.plot(t, ev.position_errors(), color="tab:blue", lw=0.8)
+    ax_n.semilogy(t, np.maximum(ev.nees(), 1e-6), color="tab:purple", lw=0.6, label="NEES")
+    lo, hi = chi2_bounds(3, 1)
+    ax_n.axhspan(lo, hi, color="tab:green", alpha=0.15, label="95% bounds (3 dof)")
+    ax_n.set_ylim(bottom=1e-2)
+    ax_n.legend(loc="upper right", fontsize=8)
+    ax_e.set_ylabel("position error [m]")
+    ax_e.grid(alpha=0.3)
+    ax_n.set_ylabel("pose NEES")
+    ax_n.set_xlabel("time [s]")
+    ax_n.grid(alpha=0.3)
+    fig.tight_layout()
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=args.dpi)
+    plt.close(fig)
+    print(f"wrote {out} ({args.width}x{args.height})")
+    return 0
