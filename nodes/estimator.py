@@ -422,15 +422,15 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
         handler = sub.handler
         try:
             while True:
-                sample = handler.try_recv()
-                if sample is None:
-                    acker.idle()  # the sources learn that everything sent so far was taken
-                    idle_since[stream] = time.monotonic()
-                    try:
+                try:
+                    sample = handler.try_recv()
+                    if sample is None:
+                        acker.idle()  # the sources learn that everything sent so far was taken
+                        idle_since[stream] = time.monotonic()
                         sample = handler.recv()  # blocks in Zenoh with the GIL released
-                    except zenoh.ZError:  # undeclared: the node is stopping
-                        return
-                    idle_since[stream] = None
+                        idle_since[stream] = None
+                except zenoh.ZError:  # the subscriber was undeclared: the node is stopping
+                    return
                 data = sample.payload.to_bytes()
                 with lock:
                     if failure:

@@ -10,6 +10,7 @@ import collections
 import contextlib
 import json
 import logging
+import re
 import signal
 import socket
 import sys
@@ -83,10 +84,28 @@ def zenoh_config(mode: str, connect=(), listen=(), config_file: str | None = Non
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open``, with its failures as one line that says what to do."""
     try:
         return zenoh.open(conf)
-    except Exception as exc:
-        raise ZslamError(f"cannot open Zenoh session: {exc}") from None
+    except Exception as exc:  # zenoh raises its own ZError with a path into its Rust sources
+        raise ZslamError(_session_error(conf, str(exc))) from None
+
+
+def _session_error(conf: zenoh.Config, reason: str) -> str:
+    def endpoints(key: str) -> str:
+        try:
+            return ", ".join(json.loads(conf.get_json(key))) or "(none)"
+        except Exception:
+            return "(unknown)"
+
+    if "Address already in use" in reason or "os error 98" in reason:
+        return (f"cannot listen on {endpoints('listen/endpoints')}: the address is in use (another zslam launch, "
+                f"or a Zenoh router?); pick a free one with --listen tcp/127.0.0.1:PORT, or join that one with "
+                f"--connect")
+    if "Unable to connect" in reason:
+        return (f"cannot connect to {endpoints('connect/endpoints')}: nothing answers there; start `zslam launch` "
+                f"(or a Zenoh router) first, or point --connect at one")
+    return "cannot open Zenoh session: " + re.sub(r"\s+at /\S+", "", reason).strip()
 
 
 def declare_publisher(session: zenoh.Session, key: str, schema: str | None = None, express: bool = False):
@@ -486,7 +505,8 @@ class NodeContext:
 def add_zenoh_arguments(parser) -> None:
     parser.add_argument("--ns", default="zslam", help="key namespace (default: zslam)")
     parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                        help=f"Zenoh endpoint to connect to, e.g. {DEFAULT_ENDPOINT} (repeatable)")
+                        help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT}, where "
+                             f"`zslam launch` listens)")
     parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                         help="Zenoh endpoint to listen on (peer mode)")
     parser.add_argument("--zenoh-config", metavar="FILE", help="a full Zenoh JSON5 config to start from")
@@ -499,11 +519,12 @@ async def run_node(name: str, args, body) -> int:
     from schemas import Keys
 
     keys = Keys(args.ns)
-    mode = "client" if args.connect and not args.listen else "peer"
-    conf = zenoh_config(mode, args.connect, args.listen, args.zenoh_config)
+    connect = args.connect or ([] if args.listen or args.zenoh_config else [DEFAULT_ENDPOINT])
+    mode = "client" if connect and not args.listen else "peer"
+    conf = zenoh_config(mode, connect, args.listen, args.zenoh_config)
     session = await asyncio.to_thread(open_session, conf)
     loop = asyncio.get_running_loop()
-    low_latency = (zenoh_config("client", args.connect, (), low_latency=True)
+    low_latency = (zenoh_config("client", connect, (), low_latency=True)
                    if mode == "client" and not args.zenoh_config else None)
     ctx = NodeContext(name, session, keys, loop, express=getattr(args, "express", False),
                       low_latency_config=low_latency)

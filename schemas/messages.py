@@ -1,7 +1,8 @@
 """The messages of DESIGN.md section 4 (SI units, radians wrapped to (-pi, pi], stamps in ns).
 
 Every message has ``stamp_ns`` (logical time, never receive time) and ``seq`` (per-publisher
-counter from 0). Decoding is strict (unknown fields are an error) and every float must be finite:
+counter from 0). Decoding checks types and ranges but ignores unknown fields (a newer publisher's
+appended fields), and every float must be finite:
 msgspec's JSON decoder already refuses NaN tokens and out-of-range numbers, and ``encode``
 refuses a message holding NaN or infinity (which JSON would carry as null).
 Schema changes are append-only: new fields get defaults.
@@ -18,11 +19,12 @@ Cov3x3 = Annotated[list[float], msgspec.Meta(min_length=9, max_length=9)]
 Cov2x2Upper = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
 
 
-class Message(msgspec.Struct, forbid_unknown_fields=True):
-    """Base of all wire messages."""
+class Message(msgspec.Struct):
+    """Base of all wire messages. Decoding ignores fields it does not know, so an older node
+    reads a newer node's messages (schema changes are append-only, new fields with defaults)."""
 
 
-class Part(msgspec.Struct, forbid_unknown_fields=True):
+class Part(msgspec.Struct):
     """Base of nested records (checked by their message)."""
 
 

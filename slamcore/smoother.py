@@ -137,7 +137,7 @@ def odometry_information(controls: Controls, pose_noise_std=None) -> np.ndarray:
     return np.linalg.inv(q)
 
 
-class _Problem:
+class Problem:
     """Residuals, cost and the Gauss-Newton system of one smoothing problem."""
 
     def __init__(self, prior_pose, prior_std, controls: Controls, sightings: Sightings, landmark_ids,
@@ -268,7 +268,7 @@ def _banded(diag: np.ndarray, upper: np.ndarray) -> np.ndarray:
     return ab
 
 
-def _solve(diag, upper, bp, B, C, bl):
+def solve_normal_equations(diag, upper, bp, B, C, bl):
     """The Gauss-Newton step by the Schur complement on the landmarks; also what the marginals need."""
     chol = cholesky_banded(_banded(diag, upper), lower=True, check_finite=False)
     Y = cho_solve_banded((chol, True), B, check_finite=False) if B.shape[1] else B  # A^-1 B
@@ -279,7 +279,7 @@ def _solve(diag, upper, bp, B, C, bl):
     return dp.reshape(-1, 3), dl.reshape(-1, 2), (chol, Y, S)
 
 
-def _marginals(diag, upper, chol, Y, S) -> tuple[np.ndarray, np.ndarray]:
+def marginal_covariances(diag, upper, chol, Y, S) -> tuple[np.ndarray, np.ndarray]:
     """Marginal covariances: pose blocks of H^-1 and the landmark blocks (S^-1)."""
     n = len(diag)
     # diagonal blocks of the banded Cholesky factor: L_kk L_kk^T = D_k of block elimination
@@ -315,7 +315,7 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
     given, is called after every iteration (for progress)."""
     ids = sorted(init_landmarks)
     landmarks = np.array([init_landmarks[i] for i in ids], dtype=float).reshape(-1, 2)
-    prob = _Problem(prior_pose, prior_std, controls, sightings, ids, landmarks)
+    prob = Problem(prior_pose, prior_std, controls, sightings, ids, landmarks)
     if trusted is not None:
         prob.active = np.asarray(trusted, dtype=bool).copy()
     poses = np.array(init_poses, dtype=float)
@@ -345,14 +345,14 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
     else:
         converged = False  # the gated set was still changing; prob.active is the one solved with
     diag, upper, bp, B, C, bl = prob.system(poses, landmarks, w_odom)
-    *_, (chol, Y, S) = _solve(diag, upper, bp, B, C, bl)
-    pose_covs, lm_covs = _marginals(diag, upper, chol, Y, S)
+    *_, (chol, Y, S) = solve_normal_equations(diag, upper, bp, B, C, bl)
+    pose_covs, lm_covs = marginal_covariances(diag, upper, chol, Y, S)
     return SmoothedRun(poses, pose_covs, ids, landmarks, lm_covs, ~prob.active,
                        prob.sighting_chi2(poses, landmarks), iterations, converged,
                        prob.cost(poses, landmarks, w_odom), initial_cost)
 
 
-def _levenberg_marquardt(prob: _Problem, poses, landmarks, w_odom, max_iterations: int, count):
+def _levenberg_marquardt(prob: Problem, poses, landmarks, w_odom, max_iterations: int, count):
     """Levenberg-Marquardt from (poses, landmarks): the solution and whether it converged;
     ``count(cost)`` after each iteration."""
     lam = 1e-6
@@ -367,7 +367,7 @@ def _levenberg_marquardt(prob: _Problem, poses, landmarks, w_odom, max_iteration
             damped[:, idx, idx] *= 1.0 + lam
             Cd = C.copy()
             Cd[np.diag_indices_from(Cd)] *= 1.0 + lam
-            dp, dl, _ = _solve(damped, upper, bp, B, Cd, bl)
+            dp, dl, _ = solve_normal_equations(damped, upper, bp, B, Cd, bl)
             new_poses = poses + dp
             new_poses[:, 2] = wrap_angles(new_poses[:, 2])
             new_lms = landmarks + dl

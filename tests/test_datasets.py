@@ -126,6 +126,7 @@ def evo_rmse(tmp_path, ref, est, align):
         return json.loads(z.read("stats.json"))["rmse"]
 
 
+@pytest.mark.slow
 def test_eval_on_a_real_slice_matches_evo(tmp_path):
     pytest.importorskip("evo")
     src = tmp_path / "slice.mcap"

@@ -225,7 +225,7 @@ def test_gauge_invariance_under_a_rigid_transform_of_the_world():
 
 def test_monte_carlo_nees_and_nis_within_95_percent_bounds():
     runs, steps = 60, 25
-    nees_sum = np.zeros(steps)
+    nees_all = np.zeros((runs, steps))
     nis_sum, nis_dof = np.zeros(steps), np.zeros(steps)
     for r in range(runs):
         rng = np.random.default_rng(1000 + r)
@@ -237,10 +237,10 @@ def test_monte_carlo_nees_and_nis_within_95_percent_bounds():
             odom, obs = world.step()
             ekf.predict(*odom)
             res = ekf.update(obs)
-            nees_sum[k] += nees(pose_error(ekf.pose, world.pose), ekf.pose_cov)
+            nees_all[r, k] = nees(pose_error(ekf.pose, world.pose), ekf.pose_cov)
             nis_sum[k] += res.nis
             nis_dof[k] += res.dof
-    avg_nees = nees_sum / runs
+    avg_nees = nees_all.mean(axis=0)
     lo, hi = chi2_bounds(3, runs)
     # each step's run-average is a chi-square(3 * runs) / runs sample: ~95% should fall inside
     inside = np.mean((avg_nees >= lo) & (avg_nees <= hi))
@@ -250,9 +250,10 @@ def test_monte_carlo_nees_and_nis_within_95_percent_bounds():
 
     ok = [(chi2.ppf(0.025, d) <= s <= chi2.ppf(0.975, d)) for s, d in zip(nis_sum, nis_dof) if d > 0]
     assert np.mean(ok) >= 0.85, nis_sum / np.maximum(nis_dof, 1)
-    # and the whole horizon's average NEES is inside its bounds as well
-    lo_all, hi_all = chi2_bounds(3, runs)
-    assert lo_all <= avg_nees.mean() <= hi_all
+    # the whole horizon: a run's steps are correlated, but runs are independent, so the runs'
+    # time-averaged NEES have a mean whose standard error is measured across runs
+    per_run = nees_all.mean(axis=1)
+    assert abs(per_run.mean() - 3.0) < 3.0 * per_run.std(ddof=1) / np.sqrt(runs), per_run.mean()
 
 
 def test_per_observation_noise_overrides_the_scans():
@@ -351,6 +352,7 @@ def test_first_estimate_jacobians_gain_no_heading_information_without_a_prior_ma
     assert lowest[False] < 0.1, lowest
 
 
+@pytest.mark.slow
 def test_first_estimate_jacobians_stay_consistent_where_the_standard_ekf_grows_overconfident():
     runs, steps = 30, 200
     noise = dict(v_std=0.2, omega_std=0.1, range_std=0.1, bearing_std=0.02)

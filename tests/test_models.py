@@ -4,6 +4,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from slamcore import inverse_observation, motion, motion_jacobians, observe, observe_jacobians
 from slamcore.angles import wrap_angle, wrap_angles
@@ -105,3 +107,15 @@ def test_inverse_observation_inverts_and_its_jacobians_match():
         assert wrap_angle(zz[1] - z[1]) == pytest.approx(0.0, abs=1e-9)
         np.testing.assert_allclose(gx, numeric_jacobian(lambda p: inverse_observation(p, z)[0], pose), atol=1e-6)
         np.testing.assert_allclose(gz, numeric_jacobian(lambda q: inverse_observation(pose, q)[0], z), atol=1e-6)
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.floats(-1e6, 1e6, allow_nan=False))
+def test_wrapping_any_angle_lands_in_range_a_whole_number_of_turns_away(a):
+    w = wrap_angle(a)
+    assert -math.pi < w <= math.pi
+    turns = (a - w) / (2 * math.pi)
+    assert abs(turns - round(turns)) < 1e-9 * max(1.0, abs(a))
+    if -math.pi < a <= math.pi:
+        assert w == a  # in-range angles are left exact
+    assert wrap_angles(np.full(20, a))[0] == w == wrap_angles(np.array([a]))[0]  # both array paths agree

@@ -5,6 +5,8 @@ import math
 
 import msgspec
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from schemas import (
     MESSAGE_TYPES,
@@ -71,7 +73,6 @@ def test_every_message_type_has_an_example():
         (b'{"stamp_ns": 1, "seq": 0, "v": null, "omega": 0, "dt": 0.1}', "got `null`"),
         (b'{"stamp_ns": 1, "seq": 0, "v": 1e999, "omega": 0, "dt": 0.1}', "out of range"),
         (b'{"stamp_ns": 1, "seq": 0, "v": NaN, "omega": 0, "dt": 0.1}', "malformed"),
-        (b'{"stamp_ns": 1, "seq": 0, "v": 1, "omega": 0, "dt": 0.1, "zzz": 1}', "unknown field `zzz`"),
         (b'{"stamp_ns": 1, "seq": 0, "v": 1, "omega": 0, "dt": 0}', "> 0.0"),
         (b'{"stamp_ns": -5, "seq": 0, "v": 1, "omega": 0, "dt": 0.1}', ">= 0"),
         (b'[1, 2, 3]', "Expected `object`"),
@@ -81,6 +82,54 @@ def test_bad_odometry_is_refused_with_a_clear_reason(payload, reason):
     with pytest.raises(SchemaError, match=None) as exc:
         decode(Odometry, payload)
     assert reason in str(exc.value)
+
+
+def test_an_older_decoder_reads_a_newer_nodes_message():
+    """Schema evolution across hosts: a newer publisher appends fields (top level and nested); this
+    version's decoder takes the fields it knows and ignores the rest."""
+
+    class RangeBearingV2(msgspec.Struct):
+        range: float
+        bearing: float
+        landmark_id: int | None = None
+        range_std: float | None = None
+        bearing_std: float | None = None
+        intensity: float = 0.0  # appended in "v2"
+
+    class ScanV2(msgspec.Struct):
+        stamp_ns: int
+        seq: int
+        observations: list[RangeBearingV2]
+        range_std: float | None = None
+        bearing_std: float | None = None
+        sensor_frame: str = "laser"  # appended in "v2"
+
+    newer = msgspec.json.encode(ScanV2(stamp_ns=7, seq=3, observations=[RangeBearingV2(2.0, 0.5, 4, intensity=0.9)],
+                                       sensor_frame="front"))
+    assert b"sensor_frame" in newer and b"intensity" in newer
+    assert decode(RangeBearingScan, newer) == RangeBearingScan(
+        stamp_ns=7, seq=3, observations=[RangeBearing(range=2.0, bearing=0.5, landmark_id=4)])
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2**63 - 1), st.integers(0, 2**63 - 1), finite, finite, st.floats(-math.pi, math.pi))
+def test_any_finite_pose_round_trips_bit_exactly(stamp, seq, x, y, theta):
+    msg = Pose2D(stamp_ns=stamp, seq=seq, x=x, y=y, theta=theta)
+    data = encode(msg)
+    assert decode(Pose2D, data) == msg and encode(decode(Pose2D, data)) == data
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(finite, min_size=9, max_size=9), st.integers(0, 8), st.sampled_from([math.nan, math.inf, -math.inf]))
+def test_any_non_finite_number_is_refused_where_it_is(cov, at, bad):
+    cov[at] = bad
+    est = PoseEstimate(stamp_ns=1, seq=0, x=0.0, y=0.0, theta=0.0, covariance=cov, landmark_count=0,
+                       input_seq=InputSeq(odom=0, scan=0))
+    with pytest.raises(SchemaError, match=rf"covariance\[{at}\]"):
+        encode(est)
 
 
 def test_non_finite_numbers_are_refused_on_encode():

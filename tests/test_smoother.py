@@ -14,13 +14,13 @@ from slamcore.angles import wrap_angle
 from slamcore.simulation import command_at
 from slamcore.smoother import (
     Controls,
+    Problem,
     Sightings,
-    _marginals,
-    _Problem,
-    _solve,
     control_jacobian,
+    marginal_covariances,
     odometry_information,
     smooth,
+    solve_normal_equations,
 )
 from tests.helpers import (
     LOOP_COMMANDS,
@@ -62,7 +62,7 @@ def _random_problem(rng, n_controls=6, n_landmarks=2):
     s = np.array(rows)
     sightings = Sightings(s[:, 0].astype(int), 10 + s[:, 1].astype(int), s[:, 2], s[:, 3],
                           np.full(len(s), R_STD), np.full(len(s), B_STD))
-    prob = _Problem((0.0, 0.0, 0.2), (0.01, 0.01, 0.01), controls, sightings, [10 + j for j in range(n_landmarks)],
+    prob = Problem((0.0, 0.0, 0.2), (0.01, 0.01, 0.01), controls, sightings, [10 + j for j in range(n_landmarks)],
                     lms + 0.1)
     return prob, poses, lms
 
@@ -125,11 +125,11 @@ def test_step_and_marginal_covariances_equal_the_dense_solution():
     prob, poses, lms = _random_problem(rng, n_controls=15, n_landmarks=3)
     w_odom = odometry_information(prob.u)
     diag, upper, bp, B, C, bl = prob.system(poses, lms, w_odom)
-    dp, dl, (chol, Y, S) = _solve(diag, upper, bp, B, C, bl)
+    dp, dl, (chol, Y, S) = solve_normal_equations(diag, upper, bp, B, C, bl)
     H = _dense(diag, upper, B, C)
     np.testing.assert_allclose(np.r_[dp.ravel(), dl.ravel()], np.linalg.solve(H, np.r_[bp.ravel(), bl.ravel()]),
                                rtol=1e-8, atol=1e-12)
-    pose_covs, lm_covs = _marginals(diag, upper, chol, Y, S)
+    pose_covs, lm_covs = marginal_covariances(diag, upper, chol, Y, S)
     Hinv = np.linalg.inv(H)
     n = len(poses)
     for k in range(n):
@@ -186,6 +186,7 @@ def test_noise_free_data_is_solved_exactly_from_a_perturbed_start():
     assert not cut_short.converged and cut_short.cost > res.cost
 
 
+@pytest.mark.slow
 def test_monte_carlo_smoothed_poses_are_consistent_and_better_than_the_filter():
     runs, nees, ate_filter, ate_smooth = 100, [], [], []
     for seed in range(runs):

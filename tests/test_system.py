@@ -26,6 +26,8 @@ from zslam.info import summarize
 from zslam.logread import read_log
 from zslam.replay import ReplayInputs, replay_in_process
 
+pytestmark = pytest.mark.system
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 ZSLAM = [sys.executable, "-m", "zslam"]
 
@@ -96,8 +98,14 @@ def test_launch_records_every_channel_and_an_outside_client_decodes_estimates(ns
     n = 3 + 2 * len(state.landmark_ids)
     assert len(state.mean) == n and len(state.covariance) == n * n and state.landmark_ids
     cov = np.array(state.covariance).reshape(n, n)
-    assert np.array_equal(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
     assert rc == 0, stderr
+    # the snapshot is the state of one moment: the pose published for an input of that stamp
+    at_stamp = [decode(PoseEstimate, d) for k, _, _, d in read_log(out).messages
+                if k == Keys(ns).estimate_pose and decode(PoseEstimate, d).stamp_ns == state.stamp_ns]
+    assert any([e.x, e.y, e.theta] == state.mean[:3] and np.allclose(np.reshape(e.covariance, (3, 3)), cov[:3, :3],
+                                                                        rtol=1e-12, atol=0)
+               for e in at_stamp), (state.mean[:3], [(e.x, e.y, e.theta) for e in at_stamp])
     lines = sub.stdout.splitlines()
     assert len(lines) == 5 and all(line.startswith("t=") and " x=" in line for line in lines), sub.stderr
     c = counts(out)

@@ -39,6 +39,7 @@ def run_log(tmp_path_factory):
     return path, counts, scans_with_dof
 
 
+@pytest.mark.slow
 def test_rerun_recording_has_the_entities_and_counts(run_log, tmp_path):
     rerun_chunk = pytest.importorskip("rerun.chunk")
     path, counts, scans_with_dof = run_log
@@ -134,6 +135,7 @@ def png_size(path):
     return struct.unpack(">II", head[16:24])
 
 
+@pytest.mark.slow
 def test_plot_writes_a_png_of_the_requested_size(run_log, tmp_path):
     pytest.importorskip("matplotlib")
     path, _, _ = run_log

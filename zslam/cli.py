@@ -13,9 +13,11 @@ from schemas.errors import ZslamError
 
 EPILOG = f"""Nodes connect to {DEFAULT_ENDPOINT} unless --connect says otherwise.
 Examples:
+  zslam scenarios                        the scenarios launch can run by name
   zslam launch                           run the default scenario, log to logs/<UTC>.mcap
   zslam launch --rate 0 --out run.mcap   as fast as possible
-  zslam echo zslam/estimate/pose         print live estimates as JSON lines
+  zslam echo estimate/pose               print live estimates as JSON lines
+  zslam get                              the estimator's full state (mean, covariance) once
   zslam replay run.mcap --out again.mcap && zslam diff run.mcap again.mcap
   zslam smooth run.mcap --out smooth.mcap && zslam eval smooth.mcap
 """
@@ -79,10 +81,22 @@ def _parser() -> argparse.ArgumentParser:
     sc.set_defaults(run=_schema)
 
     ec = sub.add_parser("echo", help="print messages on a key as JSON lines")
-    ec.add_argument("key", help="key expression, e.g. zslam/estimate/pose or 'zslam/**'")
+    ec.add_argument("key", help="key expression under --ns, e.g. estimate/pose or '**' (a key already starting "
+                                "with the namespace is taken as is)")
     ec.add_argument("--count", type=int, help="stop after this many messages")
     add_zenoh_arguments(ec)
     ec.set_defaults(run=_echo)
+
+    gt = sub.add_parser("get", help="query a queryable once (the estimator's full state) and print the replies",
+                        description="Prints each reply as a JSON line. estimate/state holds the full mean, "
+                                    "covariance (row-major) and landmark ids at the estimator's latest stamp.")
+    gt.add_argument("key", nargs="?", default="estimate/state", help="key under --ns (default: estimate/state)")
+    gt.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for replies (default 10)")
+    add_zenoh_arguments(gt)
+    gt.set_defaults(run=_get)
+
+    sl = sub.add_parser("scenarios", help="list the scenarios that launch can run by name")
+    sl.set_defaults(run=_scenarios)
 
     rp = sub.add_parser("replay", help="feed a log's inputs to a fresh estimator and record the result",
                         description="Takes only the odom and scan channels of LOG; the estimator config comes "
@@ -229,6 +243,20 @@ def _echo(args) -> int:
     from zslam.echo import echo
 
     return asyncio.run(echo(args))
+
+
+def _get(args) -> int:
+    from zslam.echo import get
+
+    return asyncio.run(get(args))
+
+
+def _scenarios(args) -> int:
+    from zslam.common import list_scenarios
+
+    for name, path, about in list_scenarios():
+        print(f"{name:<12} {about}  ({path})")
+    return 0
 
 
 def _replay(args) -> int:

@@ -24,6 +24,19 @@ def resolve_scenario(name: str | None) -> pathlib.Path:
     raise ScenarioError(f"no scenario file {name!r} (looked in ./scenarios and {REPO_SCENARIOS})")
 
 
+def list_scenarios() -> list[tuple[str, pathlib.Path, str]]:
+    """(name, path, first comment line) of every scenario findable by name, ./scenarios first."""
+    out, seen = [], set()
+    for base in (pathlib.Path.cwd() / "scenarios", REPO_SCENARIOS):
+        for path in sorted(base.glob("*.toml")):
+            if path.stem in seen:
+                continue
+            seen.add(path.stem)
+            first = next((ln.lstrip("# ").strip() for ln in path.read_text().splitlines() if ln.startswith("#")), "")
+            out.append((path.stem, path, first))
+    return out
+
+
 def load(name: str | None):
     path = resolve_scenario(name)
     scenario, text = load_scenario(path)

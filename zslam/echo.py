@@ -1,4 +1,6 @@
-"""``zslam echo KEY``: decode and print messages from the live bus, one JSON line each."""
+"""``zslam echo KEY`` and ``zslam get [KEY]``: messages from the live bus, and answers of its
+queryables (``estimate/state``), one JSON line each. KEY is relative to --ns unless it already
+starts with it."""
 
 import asyncio
 import json
@@ -6,18 +8,51 @@ import signal
 
 from nodes.runtime import DEFAULT_ENDPOINT, Inbox, open_session, zenoh_config
 from schemas import Keys, SchemaError, decode
+from schemas.errors import ZslamError
+
+
+def in_namespace(key: str, ns: str) -> str:
+    """``key`` under namespace ``ns`` (as given if it already starts with it)."""
+    return key if key == ns or key.startswith(ns + "/") else f"{ns}/{key.lstrip('/')}"
+
+
+async def get(args) -> int:
+    """Query KEY (default estimate/state) once and print every reply as a JSON line."""
+    conf = zenoh_config("client", args.connect or [DEFAULT_ENDPOINT], (), args.zenoh_config)
+    session = await asyncio.to_thread(open_session, conf)
+    key = in_namespace(args.key, args.ns)
+    try:
+        replies = await asyncio.to_thread(lambda: list(session.get(key, timeout=args.timeout)))
+    finally:
+        session.close()
+    answered = 0
+    for reply in replies:
+        if reply.ok is None:
+            print(json.dumps({"key": key, "error": reply.err.payload.to_bytes().decode("utf-8", "replace")}))
+            continue
+        data = reply.ok.payload.to_bytes()
+        try:
+            print(json.dumps({"key": str(reply.ok.key_expr), "message": json.loads(data)}, separators=(",", ":")))
+        except ValueError:
+            print(json.dumps({"key": str(reply.ok.key_expr), "payload": data.decode("utf-8", "replace")}))
+        answered += 1
+    if not answered:
+        raise ZslamError(f"no answer from {key} within {args.timeout:g} s: is an estimator running in namespace "
+                         f"{args.ns!r}?")
+    return 0
 
 
 async def echo(args) -> int:
     connect = args.connect or [DEFAULT_ENDPOINT]
     conf = zenoh_config("client", connect, (), args.zenoh_config)
     session = await asyncio.to_thread(open_session, conf)
-    keys = Keys(args.key.split("/", 1)[0]) if "/" in args.key and "*" not in args.key.split("/", 1)[0] else None
+    key = in_namespace(args.key, args.ns)
+    keys = Keys(args.ns)
     loop = asyncio.get_running_loop()
     inbox = Inbox(loop)
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, inbox.close)
-    sub = inbox.subscribe(session, args.key)
+    sub = inbox.subscribe(session, key)
     seen = 0
     try:
         while args.count is None or seen < args.count:

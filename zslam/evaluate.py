@@ -7,6 +7,7 @@ estimator's initial pose); landmark error of the final map against ``truth/landm
 """
 
 import json
+import logging
 import math
 import pathlib
 
@@ -29,6 +30,8 @@ from schemas.scenario import Scenario, parse_scenario
 from slamcore.angles import wrap_angles
 from slamcore.models import motion
 from zslam.logread import read_log
+
+log = logging.getLogger("zslam.evaluate")
 
 
 def _decoded(contents, suffix, kind):
@@ -72,24 +75,30 @@ def _scenario_of(contents) -> Scenario:
 class Evaluation:
     """Everything eval and export-tum need, extracted from one log."""
 
-    def __init__(self, path):
+    def __init__(self, path, require_truth: bool = True):
+        """Without ``require_truth`` a log with no truth/pose is taken too (``has_truth`` False):
+        the estimate and map only, for pictures."""
         contents = read_log(path)
         self.complete = contents.complete
+        if not contents.complete:
+            log.warning("%s was cut short (%s): using what was written before the cut", path, contents.error)
         truth = _decoded(contents, "truth/pose", Pose2D)
-        if len(truth) < 2:
+        self.has_truth = len(truth) >= 2
+        if not self.has_truth and require_truth:
             raise ZslamError(f"{path} has no truth/pose channel to evaluate against")
-        self.truth = np.array(sorted((p.stamp_ns, p.x, p.y, p.theta) for p in truth), dtype=float)
+        self.truth = np.array(sorted((p.stamp_ns, p.x, p.y, p.theta) for p in truth), dtype=float).reshape(-1, 4)
         by_stamp = {}
         for e in _decoded(contents, "estimate/pose", PoseEstimate):
             by_stamp[e.stamp_ns] = e  # the last estimate at a stamp
-        lo, hi = self.truth[0, 0], self.truth[-1, 0]
+        lo, hi = (self.truth[0, 0], self.truth[-1, 0]) if self.has_truth else (-np.inf, np.inf)
         ests = [by_stamp[s] for s in sorted(by_stamp) if lo <= s <= hi]
         if not ests:
-            raise ZslamError(f"{path} has no estimate/pose inside the truth's time span")
+            span = " inside the truth's time span" if self.has_truth else ""
+            raise ZslamError(f"{path} has no estimate/pose{span}")
         self.est_t = np.array([e.stamp_ns for e in ests], dtype=float)
         self.est = np.array([(e.x, e.y, e.theta) for e in ests])
         self.est_cov = np.array([e.covariance for e in ests]).reshape(-1, 3, 3)
-        self.est_truth = _truth_at(self.est_t, self.truth)
+        self.est_truth = _truth_at(self.est_t, self.truth) if self.has_truth else np.full_like(self.est, np.nan)
         scenario = _scenario_of(contents)
         odom = sorted(_decoded(contents, "odom", Odometry), key=lambda m: m.stamp_ns)
         pose = np.array(scenario.robot.initial_pose, dtype=float)
@@ -99,7 +108,10 @@ class Evaluation:
             if lo <= m.stamp_ns <= hi:
                 dr.append((m.stamp_ns, *pose))
         self.dr = np.array(dr, dtype=float).reshape(-1, 4)
-        self.dr_truth = _truth_at(self.dr[:, 0], self.truth) if len(self.dr) else np.zeros((0, 3))
+        self.dr_truth = (_truth_at(self.dr[:, 0], self.truth) if len(self.dr) and self.has_truth
+                         else np.zeros((0, 3)))
+        stats = sorted(_decoded(contents, "estimate/stats", FilterStats), key=lambda m: m.stamp_ns)
+        self.nis = np.array([(st.stamp_ns, st.nis / st.dof) for st in stats if st.dof > 0]).reshape(-1, 2)
         layouts = _decoded(contents, "truth/landmarks", LandmarkLayout)
         self.true_landmarks = {lm.id: (lm.x, lm.y) for lm in layouts[-1].landmarks} if layouts else {}
         maps = _decoded(contents, "estimate/map", MapEstimate)
@@ -107,7 +119,7 @@ class Evaluation:
         self.map = {lm.id: (lm.x, lm.y) for lm in self.final_map}
         truth_assoc = {a.stamp_ns: a.landmark_ids for a in _decoded(contents, "truth/associations", TruthAssociations)}
         self.scans = [(st.associations, truth_assoc[st.stamp_ns])
-                      for st in sorted(_decoded(contents, "estimate/stats", FilterStats), key=lambda m: m.stamp_ns)
+                      for st in stats
                       if st.stamp_ns in truth_assoc and len(st.associations) == len(truth_assoc[st.stamp_ns])]
         self.identity = self._majority_identity()
 

@@ -59,7 +59,8 @@ def read_log(path: str | pathlib.Path, progress=None) -> LogContents:
                     saw_footer = True
         except (McapError, EOFError, ValueError, KeyError, OSError) as exc:
             if not out.messages and not out.channels:
-                raise LogError(f"{path} is not a readable MCAP file: {exc or type(exc).__name__}") from None
+                reason = "the file is empty" if path.stat().st_size == 0 else (str(exc) or type(exc).__name__)
+                raise LogError(f"{path} is not a readable MCAP file: {reason}") from None
             out.complete = False
             out.error = str(exc) or type(exc).__name__
         else:

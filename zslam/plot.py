@@ -18,12 +18,13 @@ def run(args) -> int:
 
     from zslam.evaluate import Evaluation
 
-    ev = Evaluation(args.log)
+    ev = Evaluation(args.log, require_truth=False)
     name = pathlib.Path(args.log).stem
     fig = plt.figure(figsize=(args.width / args.dpi, args.height / args.dpi), dpi=args.dpi)
     gs = GridSpec(2, 2, width_ratios=[3, 2], figure=fig)
     ax = fig.add_subplot(gs[:, 0])
-    ax.plot(ev.truth[:, 1], ev.truth[:, 2], color="tab:green", lw=1.2, label="truth")
+    if ev.has_truth:
+        ax.plot(ev.truth[:, 1], ev.truth[:, 2], color="tab:green", lw=1.2, label="truth")
     ax.plot(ev.est[:, 0], ev.est[:, 1], color="tab:blue", lw=1.2, label="estimate")
     if len(ev.dr):
         ax.plot(ev.dr[:, 1], ev.dr[:, 2], color="0.6", lw=0.8, ls="--", label="dead reckoning")
@@ -48,15 +49,23 @@ def run(args) -> int:
     t = (ev.est_t - ev.est_t[0]) / 1e9
     ax_e = fig.add_subplot(gs[0, 1])
     ax_n = fig.add_subplot(gs[1, 1], sharex=ax_e)
-    ax_e.plot(t, ev.position_errors(), color="tab:blue", lw=0.8)
-    ax_n.semilogy(t, np.maximum(ev.nees(), 1e-6), color="tab:purple", lw=0.6, label="NEES")
-    lo, hi = chi2_bounds(3, 1)
-    ax_n.axhspan(lo, hi, color="tab:green", alpha=0.15, label="95% bounds (3 dof)")
+    if ev.has_truth:
+        ax_e.plot(t, ev.position_errors(), color="tab:blue", lw=0.8)
+        ax_e.set_ylabel("position error [m]")
+        ax_n.semilogy(t, np.maximum(ev.nees(), 1e-6), color="tab:purple", lw=0.6, label="NEES")
+        lo, hi = chi2_bounds(3, 1)
+        ax_n.axhspan(lo, hi, color="tab:green", alpha=0.15, label="95% bounds (3 dof)")
+        ax_n.set_ylabel("pose NEES")
+    else:  # no pose truth (a real run): how sure the filter is, and how well its sightings fit
+        ax_e.plot(t, np.sqrt(ev.est_cov[:, 0, 0] + ev.est_cov[:, 1, 1]), color="tab:blue", lw=0.8)
+        ax_e.set_ylabel("position sigma [m] (no truth)")
+        nis_t = (ev.nis[:, 0] - ev.est_t[0]) / 1e9
+        ax_n.semilogy(nis_t, np.maximum(ev.nis[:, 1], 1e-6), color="tab:purple", lw=0.6, label="NIS / dof")
+        ax_n.axhline(1.0, color="tab:green", lw=0.8, label="expected 1")
+        ax_n.set_ylabel("NIS per dof")
     ax_n.set_ylim(bottom=1e-2)
     ax_n.legend(loc="upper right", fontsize=8)
-    ax_e.set_ylabel("position error [m]")
     ax_e.grid(alpha=0.3)
-    ax_n.set_ylabel("pose NEES")
     ax_n.set_xlabel("time [s]")
     ax_n.grid(alpha=0.3)
     fig.tight_layout()
