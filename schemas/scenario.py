@@ -13,6 +13,8 @@ import msgspec
 from schemas.errors import ScenarioError
 from schemas.messages import LandmarkPoint
 
+ASSOCIATIONS = ("known", "nn", "jcbb")  # data association policies of the estimator
+
 
 class Strict(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     pass
@@ -115,7 +117,7 @@ class Scenario(Strict):
             problems.append("sensor.every_ticks must be >= 1")
         if not 0.0 <= self.sensor.detection_prob <= 1.0:
             problems.append("sensor.detection_prob must be in [0, 1]")
-        if self.estimator.association not in ("known", "nn", "jcbb"):
+        if self.estimator.association not in ASSOCIATIONS:
             problems.append("estimator.association must be known, nn or jcbb")
         if self.estimator.gate_prob is not None and not 0.0 < self.estimator.gate_prob < 1.0:
             problems.append("estimator.gate_prob must be in (0, 1)")

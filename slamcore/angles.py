@@ -25,3 +25,11 @@ def wrap_angles(a: np.ndarray) -> np.ndarray:
     w = np.fmod(a + math.pi, _TWO_PI)
     w = np.where(w <= 0.0, w + _TWO_PI, w) - math.pi
     return np.where((a > -math.pi) & (a <= math.pi), a, w)
+
+
+def interpolate_poses(t: np.ndarray, stamps: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Poses (k x 3) at times ``t`` from a trajectory (``stamps``, ``poses`` n x 3): linear in x, y
+    and in the unwrapped heading, wrapped again; clamped to the ends outside the trajectory."""
+    heading = np.unwrap(poses[:, 2])
+    return np.stack([np.interp(t, stamps, poses[:, 0]), np.interp(t, stamps, poses[:, 1]),
+                     wrap_angles(np.interp(t, stamps, heading))], axis=1)

@@ -22,6 +22,7 @@ import numpy as np
 
 from slamcore.angles import wrap_angles
 from slamcore.consistency import chi2_quantile
+from slamcore.models import range_bearing_jacobian
 
 NEW = "new"
 IGNORED = "ignored"
@@ -47,15 +48,13 @@ def predict_all(ekf, r_var: float, b_var: float) -> Predictions:
     mean = ekf.mean
     pose = mean[:3]
     lm = mean[3:].reshape(-1, 2)
-    dx, dy = lm[:, 0] - pose[0], lm[:, 1] - pose[1]
-    q = np.maximum(dx * dx + dy * dy, 1e-12)
-    r = np.sqrt(q)
-    zhat = np.stack([np.hypot(dx, dy), wrap_angles(np.arctan2(dy, dx) - pose[2])], axis=1)
+    d = lm - pose[:2]
+    zhat = np.stack([np.hypot(d[:, 0], d[:, 1]), wrap_angles(np.arctan2(d[:, 1], d[:, 0]) - pose[2])], axis=1)
+    hm = range_bearing_jacobian(d)
     H = np.zeros((n_lm, 2, 5))
-    H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
-    H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
-    H[:, 0, 3], H[:, 0, 4] = dx / r, dy / r
-    H[:, 1, 3], H[:, 1, 4] = -dy / q, dx / q
+    H[:, :, :2] = -hm
+    H[:, 1, 2] = -1.0
+    H[:, :, 3:] = hm
     # per-landmark joint covariance of (robot, landmark): [[Prr, Prl], [Plr, Pll]]
     slots = 3 + 2 * np.arange(n_lm)
     Prr = ekf.pose_cov

@@ -30,6 +30,7 @@ from slamcore.models import (
     motion,
     motion_jacobians,
     process_noise,
+    range_bearing_jacobian,
 )
 
 
@@ -411,17 +412,12 @@ def _linearize(x: np.ndarray, oc: np.ndarray, z: np.ndarray, at: np.ndarray | No
     if at is not None:
         dx = at[oc] - at[0]
         dy = at[oc + 1] - at[1]
-    q = np.maximum(dx * dx + dy * dy, 1e-12)
-    r = np.sqrt(q)
+    hm = range_bearing_jacobian(np.stack([dx, dy], axis=1))  # to the landmark; minus that for the robot
     H = np.zeros((k, 2, len(x)))
     ar = np.arange(k)
-    hr = np.stack([dx / r, dy / r])  # d range / d landmark (x, y); minus that for the robot
-    hb = np.stack([-dy / q, dx / q])  # d bearing / d landmark (x, y); minus that for the robot
-    H[:, 0, 0], H[:, 0, 1] = -hr
-    H[:, 1, 0], H[:, 1, 1] = -hb
+    H[:, :, :2] = -hm
     H[:, 1, 2] = -1.0
-    H[ar, 0, oc], H[ar, 0, oc + 1] = hr
-    H[ar, 1, oc], H[ar, 1, oc + 1] = hb
+    H[ar, :, oc], H[ar, :, oc + 1] = hm[:, :, 0], hm[:, :, 1]
     err = np.empty((k, 2))
     err[:, 0] = z[:, 0] - r_x
     err[:, 1] = wrap_angles(z[:, 1] - wrap_angles(bearing - x[2]))

@@ -13,28 +13,44 @@ import numpy as np
 
 from slamcore.angles import wrap_angle
 
-
-def _sinc(h: float) -> float:
-    """sin(h) / h, accurate near 0."""
-    if abs(h) < 1e-3:
-        h2 = h * h
-        return 1.0 - h2 / 6.0 + h2 * h2 / 120.0
-    return math.sin(h) / h
+_SINC_SERIES_BELOW = 1e-3  # |h| under which sin(h)/h is taken from its series
+_SINC_PRIME_SERIES_BELOW = 1e-2
 
 
-def _sinc_prime(h: float) -> float:
-    """d/dh of sin(h) / h, accurate near 0."""
-    if abs(h) < 1e-2:
-        h2 = h * h
-        return h * (-1.0 / 3.0 + h2 / 30.0 - h2 * h2 / 840.0)
-    return (math.cos(h) - math.sin(h) / h) / h
+def _sinc_series(h2):
+    return 1.0 - h2 / 6.0 + h2 * h2 / 120.0
+
+
+def _sinc_prime_series(h, h2):
+    return h * (-1.0 / 3.0 + h2 / 30.0 - h2 * h2 / 840.0)
+
+
+def sinc(h):
+    """sin(h) / h, accurate near 0; ``h`` a float (fast path) or an array."""
+    if isinstance(h, float):
+        return _sinc_series(h * h) if abs(h) < _SINC_SERIES_BELOW else math.sin(h) / h
+    h = np.asarray(h, dtype=float)
+    small = np.abs(h) < _SINC_SERIES_BELOW
+    return np.where(small, _sinc_series(h * h), np.sin(h) / np.where(small, 1.0, h))
+
+
+def sinc_prime(h):
+    """d/dh of sin(h) / h, accurate near 0; ``h`` a float (fast path) or an array."""
+    if isinstance(h, float):
+        if abs(h) < _SINC_PRIME_SERIES_BELOW:
+            return _sinc_prime_series(h, h * h)
+        return (math.cos(h) - math.sin(h) / h) / h
+    h = np.asarray(h, dtype=float)
+    small = np.abs(h) < _SINC_PRIME_SERIES_BELOW
+    safe = np.where(small, 1.0, h)
+    return np.where(small, _sinc_prime_series(h, h * h), (np.cos(h) - np.sin(h) / safe) / safe)
 
 
 def motion(pose, v: float, omega: float, dt: float) -> np.ndarray:
     """Exact-arc unicycle step: the pose after driving (v, omega) for dt seconds."""
     x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
     h = 0.5 * omega * dt
-    chord = v * dt * _sinc(h)
+    chord = v * dt * sinc(h)
     c = th + h
     return np.array([x + chord * math.cos(c), y + chord * math.sin(c), wrap_angle(th + omega * dt)])
 
@@ -43,8 +59,8 @@ def motion_jacobians(pose, v: float, omega: float, dt: float) -> tuple[np.ndarra
     """Jacobians of :func:`motion`: ``F_x`` (3x3, to the pose) and ``F_u`` (3x2, to (v, omega))."""
     th = float(pose[2])
     h = 0.5 * omega * dt
-    s = _sinc(h)
-    ds = _sinc_prime(h)
+    s = sinc(h)
+    ds = sinc_prime(h)
     c = th + h
     cc, sc = math.cos(c), math.sin(c)
     chord = v * dt * s
@@ -79,14 +95,27 @@ def observe(pose, landmark) -> np.ndarray:
     return np.array([math.hypot(dx, dy), wrap_angle(math.atan2(dy, dx) - float(pose[2]))])
 
 
+def range_bearing_jacobian(d: np.ndarray) -> np.ndarray:
+    """Jacobians (k, 2, 2) of ``[range, bearing]`` to the landmark position, for k offsets ``d``
+    (k, 2) = landmark - robot position. The Jacobian to the robot position is the negative of
+    this; to the heading it is ``[0, -1]``. The one copy of the observation Jacobian: every
+    filter, the association and the smoother build theirs from it."""
+    d = np.asarray(d, dtype=float)
+    q = np.maximum(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1], 1e-12)
+    r = np.sqrt(q)
+    hm = np.empty((len(d), 2, 2))
+    hm[:, 0, 0], hm[:, 0, 1] = d[:, 0] / r, d[:, 1] / r
+    hm[:, 1, 0], hm[:, 1, 1] = -d[:, 1] / q, d[:, 0] / q
+    return hm
+
+
 def observe_jacobians(pose, landmark) -> tuple[np.ndarray, np.ndarray]:
     """The seed's ``(H_x, H_m)``: Jacobians of :func:`observe` to the pose (2x3) and landmark (2x2)."""
-    dx = float(landmark[0]) - float(pose[0])
-    dy = float(landmark[1]) - float(pose[1])
-    q = max(dx * dx + dy * dy, 1e-12)
-    r = math.sqrt(q)
-    hx = np.array([[-dx / r, -dy / r, 0.0], [dy / q, -dx / q, -1.0]])
-    hm = np.array([[dx / r, dy / r], [-dy / q, dx / q]])
+    d = np.array([[float(landmark[0]) - float(pose[0]), float(landmark[1]) - float(pose[1])]])
+    hm = range_bearing_jacobian(d)[0]
+    hx = np.zeros((2, 3))
+    hx[:, :2] = -hm
+    hx[1, 2] = -1.0
     return hx, hm
 
 

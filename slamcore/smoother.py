@@ -27,6 +27,7 @@ from scipy.linalg import cho_solve_banded, cholesky_banded
 
 from slamcore.angles import wrap_angles
 from slamcore.consistency import chi2_quantile
+from slamcore.models import range_bearing_jacobian, sinc, sinc_prime
 
 # Per-step floor of the odometry noise: a unicycle step's control noise is rank 2 (no sideways
 # motion at all, nothing at all while stopped), which an information matrix cannot invert.
@@ -84,7 +85,7 @@ def control_jacobian(v, omega, dt) -> np.ndarray:
     """F_u of :func:`slamcore.models.motion_jacobians` for arrays of controls (N, 3, 2), in the
     frame of the pose the step starts from."""
     h = 0.5 * omega * dt
-    s, ds = _sinc(h), _sinc_prime(h)
+    s, ds = sinc(h), sinc_prime(h)
     ch, sh = np.cos(h), np.sin(h)
     half = v * dt * 0.5 * dt
     fu = np.zeros((len(v), 3, 2))
@@ -104,21 +105,6 @@ def _t(m: np.ndarray) -> np.ndarray:
 def _apply(m: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Each matrix of a stack times its vector: (n, i, j) x (n, j) -> (n, i)."""
     return (m @ v[:, :, None])[:, :, 0]
-
-
-def _sinc(h: np.ndarray) -> np.ndarray:
-    small = np.abs(h) < 1e-3
-    h2 = h * h
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(small, 1.0 - h2 / 6.0 + h2 * h2 / 120.0, np.sin(h) / np.where(small, 1.0, h))
-
-
-def _sinc_prime(h: np.ndarray) -> np.ndarray:
-    small = np.abs(h) < 1e-2
-    h2 = h * h
-    safe = np.where(small, 1.0, h)
-    return np.where(small, h * (-1.0 / 3.0 + h2 / 30.0 - h2 * h2 / 840.0),
-                    (np.cos(h) - np.sin(h) / safe) / safe)
 
 
 def odometry_information(controls: Controls, pose_noise_std=None) -> np.ndarray:
@@ -169,7 +155,7 @@ class Problem:
         c, s = np.cos(prev[:, 2]), np.sin(prev[:, 2])
         step = poses[1:, :2] - prev[:, :2]
         h = 0.5 * self.u.omega * self.u.dt
-        chord = self.u.v * self.u.dt * _sinc(h)
+        chord = self.u.v * self.u.dt * sinc(h)
         e = np.stack([c * step[:, 0] + s * step[:, 1] - chord * np.cos(h),
                       -s * step[:, 0] + c * step[:, 1] - chord * np.sin(h),
                       wrap_angles(poses[1:, 2] - prev[:, 2] - self.u.omega * self.u.dt)], axis=1)
@@ -232,9 +218,7 @@ class Problem:
             chi = np.einsum("ij,ij->i", e * rw, e)
             rw = rw * np.minimum(1.0, np.sqrt(self.huber / np.maximum(chi, 1e-300)))[:, None]
         k = len(node)
-        hm = np.zeros((k, 2, 2))
-        hm[:, 0, 0], hm[:, 0, 1] = d[:, 0] / r, d[:, 1] / r
-        hm[:, 1, 0], hm[:, 1, 1] = -d[:, 1] / q, d[:, 0] / q
+        hm = range_bearing_jacobian(d)
         hx = np.zeros((k, 2, 3))
         hx[:, :, :2] = -hm
         hx[:, 1, 2] = -1.0

@@ -345,10 +345,16 @@ def test_cli_errors_are_one_line_with_nonzero_exit(tmp_path):
                        (["smooth", str(truth_only)], "no odom or scan channel"),
                        (["info", str(tmp_path / "none.mcap")], "no such log"),
                        (["replay", str(bad)], "not a readable MCAP"),
-                       (["schema", "Nope"], "unknown message type")):
+                       (["schema", "Nope"], "unknown message type"),
+                       (["-v", "plot", str(truth_only), "--out", str(tmp_path / "p.png"), "--width", "0"],
+                        "--width must be a positive number"),
+                       (["diff", str(tmp_path / "none.mcap"), str(truth_only)], "no such log")):
         res = subprocess.run([*ZSLAM, *argv], cwd=ROOT, capture_output=True, text=True, timeout=60)
-        assert res.returncode != 0
-        assert res.stderr.strip().count("\n") == 0 and text in res.stderr, res.stderr
+        assert res.returncode == 2, (argv, res.stderr)  # trouble, as cmp has it: not "different" (1)
+        last = res.stderr.strip().splitlines()[-1]
+        assert last.startswith("zslam: error: ") and text in last, res.stderr
+        if "-v" not in argv:
+            assert res.stderr.strip().count("\n") == 0, res.stderr
 
 
 def test_jcbb_with_clutter_replays_byte_identical(ns, tmp_path):

@@ -10,6 +10,7 @@ import traceback
 
 from nodes.runtime import DEFAULT_ENDPOINT, add_zenoh_arguments, setup_logging
 from schemas.errors import ZslamError
+from schemas.scenario import ASSOCIATIONS
 
 EPILOG = f"""Nodes connect to {DEFAULT_ENDPOINT} unless --connect says otherwise.
 Examples:
@@ -48,7 +49,7 @@ def _parser() -> argparse.ArgumentParser:
     la.add_argument("--rrd", help="with --view: save the live recording here instead of spawning the viewer")
     la.add_argument("--no-foxglove", action="store_true",
                     help="do not add the trajectory/map channels in Foxglove's schemas to the log")
-    la.add_argument("--association", choices=["known", "nn", "jcbb"],
+    la.add_argument("--association", choices=ASSOCIATIONS,
                     help="estimator's data association (default: the scenario's)")
     add_zenoh_arguments(la)
     la.set_defaults(run=_launch)
@@ -68,7 +69,7 @@ def _parser() -> argparse.ArgumentParser:
     nd.add_argument("--command-line", default="", help="recorder: command line to store in the metadata")
     nd.add_argument("--foxglove", action="store_true", help="recorder: add channels in Foxglove's schemas")
     nd.add_argument("--rrd", help="viewer: save to this .rrd instead of spawning the Rerun viewer")
-    nd.add_argument("--association", choices=["known", "nn", "jcbb"], help="estimator: association policy")
+    nd.add_argument("--association", choices=ASSOCIATIONS, help="estimator: association policy")
     nd.add_argument("--flow", action="append", default=[], metavar="NODE=KEY[,KEY]",
                     help="sim, sensor: flow control, stay a window ahead of NODE's acknowledged count of "
                          "these keys (repeatable; launch sets it)")
@@ -106,7 +107,7 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--rate", type=float, default=0.0, help="pace by stamps at this rate; 0 = as fast as possible")
     rp.add_argument("--in-process", action="store_true", help="run the estimator code in this process, no Zenoh")
     rp.add_argument("--scenario", help="scenario file or name whose [estimator] section to use")
-    rp.add_argument("--association", choices=["known", "nn", "jcbb"], help="override the association policy")
+    rp.add_argument("--association", choices=ASSOCIATIONS, help="override the association policy")
     rp.add_argument("--jitter-window", type=int, default=0, help=argparse.SUPPRESS)  # test hook
     rp.add_argument("--estimator-slow-ms", type=float, default=0.0, help=argparse.SUPPRESS)  # test hook
     add_zenoh_arguments(rp)
@@ -121,7 +122,7 @@ def _parser() -> argparse.ArgumentParser:
     sm.add_argument("log")
     sm.add_argument("--out", help="MCAP to write (default: logs/<LOG stem>.smoothed.mcap)")
     sm.add_argument("--scenario", help="scenario file or name whose [estimator] section to use")
-    sm.add_argument("--association", choices=["known", "nn", "jcbb"], help="override the association policy")
+    sm.add_argument("--association", choices=ASSOCIATIONS, help="override the association policy")
     sm.set_defaults(run=_smooth)
 
     df = sub.add_parser("diff", help="compare the estimates of two logs byte for byte (exit 0 identical, 1 not)")

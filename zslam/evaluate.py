@@ -26,10 +26,9 @@ from schemas import (
     decode,
 )
 from schemas.errors import ZslamError
-from schemas.scenario import Scenario, parse_scenario
-from slamcore.angles import wrap_angles
+from slamcore.angles import interpolate_poses, wrap_angles
 from slamcore.models import motion
-from zslam.logread import read_log
+from zslam.logread import read_log, scenario_of
 
 log = logging.getLogger("zslam.evaluate")
 
@@ -60,16 +59,8 @@ def _rmse(err: np.ndarray) -> float:
 
 
 def _truth_at(t: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    th = np.unwrap(truth[:, 3])
-    return np.stack([np.interp(t, truth[:, 0], truth[:, 1]), np.interp(t, truth[:, 0], truth[:, 2]),
-                     wrap_angles(np.interp(t, truth[:, 0], th))], axis=1)
-
-
-def _scenario_of(contents) -> Scenario:
-    text = contents.metadata.get("zslam", {}).get("scenario_toml")
-    if text is None:
-        text = next((d.decode() for n, d in contents.attachments.items() if n.endswith(".toml")), "")
-    return parse_scenario(text, "scenario stored in the log") if text else Scenario()
+    """The truth (rows stamp, x, y, theta) at times ``t``."""
+    return interpolate_poses(t, truth[:, 0], truth[:, 1:])
 
 
 class Evaluation:
@@ -99,7 +90,7 @@ class Evaluation:
         self.est = np.array([(e.x, e.y, e.theta) for e in ests])
         self.est_cov = np.array([e.covariance for e in ests]).reshape(-1, 3, 3)
         self.est_truth = _truth_at(self.est_t, self.truth) if self.has_truth else np.full_like(self.est, np.nan)
-        scenario = _scenario_of(contents)
+        scenario, _ = scenario_of(contents)
         odom = sorted(_decoded(contents, "odom", Odometry), key=lambda m: m.stamp_ns)
         pose = np.array(scenario.robot.initial_pose, dtype=float)
         dr = []

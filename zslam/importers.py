@@ -33,7 +33,7 @@ from schemas import (
     encode,
 )
 from schemas.errors import DatasetError
-from slamcore.angles import wrap_angle, wrap_angles
+from slamcore.angles import interpolate_poses, wrap_angle, wrap_angles
 from slamcore.models import motion
 
 
@@ -77,13 +77,6 @@ def _ns(text: str, path, lineno) -> int:
         return int(Decimal(text) * 1_000_000_000)
     except InvalidOperation:
         raise DatasetError(f"{path.name}:{lineno}: bad time {text!r}") from None
-
-
-def _interp_pose(t_ns: np.ndarray, gt_t: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """Ground-truth poses at times t (linear in x, y and in unwrapped heading)."""
-    th = np.unwrap(gt[:, 2])
-    return np.stack([np.interp(t_ns, gt_t, gt[:, 0]), np.interp(t_ns, gt_t, gt[:, 1]),
-                     wrap_angles(np.interp(t_ns, gt_t, th))], axis=1)
 
 
 def _trimmed_std(x, k: float = 5.0) -> float:
@@ -179,7 +172,7 @@ def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam
                command_lag_s=lag_ns / 1e9, camera_latency_s=latency_ns / 1e9)
     res.counts.update({f"calibrated {k}": round(v, 5) for k, v in cal.items()})
 
-    start = _interp_pose(np.array([od_t[0]]), gt_t, gt)[0]
+    start = interpolate_poses(np.array([od_t[0]]), gt_t, gt)[0]
     res.messages.append((keys.truth_landmarks, LandmarkLayout(
         stamp_ns=int(gt_t[0]), seq=0,
         landmarks=[LandmarkPoint(id=s, x=x, y=y) for s, (x, y) in sorted(landmarks.items())])))
@@ -219,8 +212,8 @@ def _window_motion(gt_t, gt, intervals, window_s: float = 1.0):
     u = np.array([iv[2] for iv in intervals])
     dt = (b - a) / 1e9
     starts, ends = _windows(intervals, window_s)
-    p0 = _interp_pose(a[starts], gt_t, gt)
-    p1 = _interp_pose(b[ends - 1], gt_t, gt)
+    p0 = interpolate_poses(a[starts], gt_t, gt)
+    p1 = interpolate_poses(b[ends - 1], gt_t, gt)
     return (np.add.reduceat(u[:, 0] * dt, starts), np.add.reduceat(u[:, 1] * dt, starts),
             np.hypot(p1[:, 0] - p0[:, 0], p1[:, 1] - p0[:, 1]), wrap_angles(p1[:, 2] - p0[:, 2]))
 
@@ -282,7 +275,7 @@ def _camera_latency(gt_t, gt, scans, landmarks, max_s: float = 0.2, step_s: floa
 def _sightings_against_truth(gt_t, gt, scans, landmarks):
     """Measured (range, bearing) of every sighting and the true ones from Vicon and the map."""
     ts = np.array(sorted(scans))
-    poses = _interp_pose(ts, gt_t, gt)
+    poses = interpolate_poses(ts, gt_t, gt)
     rows = []
     for t, p in zip(ts, poses):
         for r, b, s in scans[t]:
@@ -362,7 +355,7 @@ def _odometry_sigmas(gt_t, gt, intervals, window_s: float) -> tuple[float, float
         t0, t1 = a[s0], b[e0 - 1]
         if t1 > gt_t[-1] or t0 < gt_t[0]:
             continue  # no ground truth to compare with
-        p0, p1 = _interp_pose(np.array([t0, t1]), gt_t, gt)
+        p0, p1 = interpolate_poses(np.array([t0, t1]), gt_t, gt)
         pose = p0.copy()
         for k in range(s0, e0):
             pose = motion(pose, u[k, 0], u[k, 1], dt[k])

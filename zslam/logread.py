@@ -9,6 +9,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from schemas.errors import LogError
+from schemas.scenario import Scenario, parse_scenario
 
 
 @dataclass
@@ -68,3 +69,14 @@ def read_log(path: str | pathlib.Path, progress=None) -> LogContents:
                 out.complete = False
                 out.error = "no footer"
     return out
+
+
+def scenario_of(contents: LogContents) -> tuple[Scenario, str]:
+    """The scenario a log was made with (its metadata, else its attached .toml) and its text;
+    the defaults and "" when it carries none."""
+    text = contents.metadata.get("zslam", {}).get("scenario_toml")
+    if text is None:
+        text = next((d.decode() for n, d in contents.attachments.items() if n.endswith(".toml")), None)
+    if not text:
+        return Scenario(), ""
+    return parse_scenario(text, "scenario stored in the log"), text

@@ -5,6 +5,7 @@ import pathlib
 
 import numpy as np
 
+from schemas.errors import ZslamError
 from slamcore.consistency import chi2_bounds
 from slamcore.consistency import covariance_ellipse as ellipse
 
@@ -18,6 +19,9 @@ def run(args) -> int:
 
     from zslam.evaluate import Evaluation
 
+    for name in ("width", "height", "dpi"):
+        if getattr(args, name) <= 0:
+            raise ZslamError(f"--{name} must be a positive number of pixels, got {getattr(args, name)}")
     ev = Evaluation(args.log, require_truth=False)
     name = pathlib.Path(args.log).stem
     fig = plt.figure(figsize=(args.width / args.dpi, args.height / args.dpi), dpi=args.dpi)

@@ -24,9 +24,9 @@ from nodes.reorder import RANKS, CompletionTracker, seq_ranges
 from nodes.runtime import FlowControl, Inbox, Publishers, free_tcp_endpoint, log, open_session, zenoh_config
 from schemas import EndOfStream, Header, Keys, SchemaError, decode, encode
 from schemas.errors import ZslamError
-from schemas.scenario import Scenario, ScenarioError, parse_scenario
+from schemas.scenario import Scenario
 from zslam import common
-from zslam.logread import read_log
+from zslam.logread import read_log, scenario_of
 
 
 class ReplayInputs:
@@ -130,16 +130,10 @@ def _scenario(contents, override: str | None) -> tuple[Scenario, str]:
     if override:
         _, scenario, text = common.load(override)
         return scenario, text
-    text = contents.metadata.get("zslam", {}).get("scenario_toml")
-    if text is None:
-        text = next((d.decode() for n, d in contents.attachments.items() if n.endswith(".toml")), None)
-    if text is None:
+    scenario, text = scenario_of(contents)
+    if not text:
         log.info("log carries no scenario: using the default estimator configuration")
-        return Scenario(), ""
-    try:
-        return parse_scenario(text, "scenario stored in the log"), text
-    except ScenarioError as exc:
-        raise ZslamError(str(exc)) from None
+    return scenario, text
 
 
 def output_metadata(inputs: ReplayInputs, command_line: str, mode: str) -> dict[str, str]:
