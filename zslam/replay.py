@@ -111,6 +111,14 @@ class ReplayInputs:
                                   last_seq=self.last_seq[s], last_stamp_ns=self.last_stamp[s]))
                 for i, s in enumerate(("odom", "scan"))]
 
+    def record_input(self, rec: McapRecorder, key: str | None, data: bytes | None) -> None:
+        """Write one input that :func:`feed` yielded, or, at its end (key None), the end markers."""
+        if key is None:
+            for k, msg in self.eos_messages():
+                rec.write(k, encode(msg))
+        else:
+            rec.write(key, data)
+
     def warn_holes(self) -> None:
         for stream, holes in self.holes.items():
             if holes:
@@ -176,11 +184,7 @@ def replay_in_process(inputs: ReplayInputs, out_path, command_line: str = "", ji
     order = inputs.delivery_order(jitter_window)
     try:
         for key, data, released in feed(logic, inputs, order, progress):
-            if key is None:
-                for k, msg in inputs.eos_messages():
-                    rec.write(k, encode(msg))
-            else:
-                rec.write(key, data)
+            inputs.record_input(rec, key, data)
             for k, d in released:
                 rec.write(k, d)
     finally:

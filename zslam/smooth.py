@@ -131,11 +131,7 @@ def smooth_log(inputs: ReplayInputs, out_path, command_line: str = "", associati
         stats_key = inputs.keys.estimate_stats
         stats = iter(_smoothed_stats(problem, res))
         for key, data, released in steps:
-            if key is None:
-                for k, msg in inputs.eos_messages():
-                    rec.write(k, encode(msg))
-            else:
-                rec.write(key, data)
+            inputs.record_input(rec, key, data)
             for k, _ in released:
                 if k == pose_key:
                     rec.write(k, next(smoothed))
