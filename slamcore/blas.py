@@ -5,6 +5,9 @@ leading n x n block of a capacity-sized covariance buffer in place. scipy export
 routines for Cython (``scipy.linalg.cython_blas``); this module calls ``dsyrk`` and ``dsyr2k``
 through those function pointers with an explicit leading dimension. Only the lower triangle (in
 row-major terms) of the target is read and written.
+
+``__pyx_capi__`` is not a public SciPy API: if a SciPy release stops exporting it, the same
+updates run in NumPy on the block view (still in place, slower; ``NATIVE`` tells which).
 """
 
 import ctypes
@@ -25,9 +28,13 @@ _PyCapsule_GetName.argtypes = [ctypes.py_object]
 
 
 def _function(name: str, *argtypes):
-    capsule = _cython_blas.__pyx_capi__[name]
-    address = _PyCapsule_GetPointer(capsule, _PyCapsule_GetName(capsule))
-    return ctypes.CFUNCTYPE(None, *argtypes)(address)
+    """The BLAS routine ``name`` from SciPy's Cython exports, or None if they are not there."""
+    try:
+        capsule = _cython_blas.__pyx_capi__[name]
+        address = _PyCapsule_GetPointer(capsule, _PyCapsule_GetName(capsule))
+    except (AttributeError, KeyError, TypeError, ValueError):
+        return None
+    return ctypes.CFUNCTYPE(None, *argtypes)(address) if address else None
 
 
 _dsyrk = _function(
@@ -38,6 +45,7 @@ _dsyr2k = _function(
     "dsyr2k", _c_char_p, _c_char_p, _c_int_p, _c_int_p, _c_double_p, _c_double_p, _c_int_p,
     _c_double_p, _c_int_p, _c_double_p, _c_double_p, _c_int_p,
 )
+NATIVE = _dsyrk is not None and _dsyr2k is not None  # False: the NumPy fallback is in use
 
 
 def _ptr(a: np.ndarray):
@@ -60,6 +68,9 @@ def syrk_lower(buf: np.ndarray, n: int, a: np.ndarray, alpha: float) -> None:
     k = a.shape[1]
     if n == 0 or k == 0:
         return
+    if _dsyrk is None:
+        buf[:n, :n] += alpha * (a @ a.T)
+        return
     # Row-major lower triangle == column-major upper triangle; a (n x k, row-major) is the
     # column-major k x n matrix A with a @ a.T = A^T A, i.e. trans = 'T'.
     ld = ctypes.c_int(buf.shape[1])
@@ -75,6 +86,10 @@ def syr2k_lower(buf: np.ndarray, n: int, a: np.ndarray, b: np.ndarray, alpha: fl
     if b.shape[1] != k:
         raise ValueError("factors must have the same number of columns")
     if n == 0 or k == 0:
+        return
+    if _dsyr2k is None:
+        ab = a @ b.T
+        buf[:n, :n] += alpha * (ab + ab.T)
         return
     ld = ctypes.c_int(buf.shape[1])
     kk = ctypes.c_int(k)
