@@ -2,20 +2,26 @@
 
 import json
 
-from zslam.logread import read_log
+from zslam.logread import LogReader
 
 COMPARED = ("estimate/pose", "estimate/map", "estimate/stats")
 
 
-def _by_suffix(contents) -> dict[str, list[tuple[int, int, bytes]]]:
+def _by_suffix(path) -> dict[str, list[tuple[int, int, bytes]]]:
+    """The compared channels of a log (nothing else is kept), each in seq order."""
     out: dict[str, list] = {s: [] for s in COMPARED}
-    for topic, stamp, seq, data in contents.messages:
-        for s in COMPARED:
-            if topic.endswith("/" + s):
-                out[s].append((seq, stamp, data))
+    for topic, stamp, seq, data in LogReader(path).messages(_EstimateTopics()):
+        out[topic.rsplit("/", 2)[-2] + "/" + topic.rsplit("/", 1)[-1]].append((seq, stamp, data))
     for s in out:
         out[s].sort(key=lambda m: m[0])
     return out
+
+
+class _EstimateTopics:
+    """Any namespace's estimate/pose, estimate/map and estimate/stats (a topic filter)."""
+
+    def __contains__(self, topic: str) -> bool:
+        return topic.endswith(tuple("/" + s for s in COMPARED))
 
 
 def _first_field_difference(a, b, path="$"):
@@ -42,7 +48,7 @@ def _first_field_difference(a, b, path="$"):
 
 def compare(path_a, path_b) -> str | None:
     """None if the estimate channels are identical, else a one-line description of the first difference."""
-    a, b = _by_suffix(read_log(path_a)), _by_suffix(read_log(path_b))
+    a, b = _by_suffix(path_a), _by_suffix(path_b)
     if not any(a.values()) and not any(b.values()):
         return "neither log has estimate channels"
     for s in COMPARED:

@@ -2,29 +2,35 @@
 
 import json
 
-from zslam.logread import read_log
+from zslam.logread import LogReader
 
 
 def summarize(path) -> dict:
-    c = read_log(path)
+    """Counts and time spans per channel, metadata and attachments, in one streaming pass."""
+    reader = LogReader(path)
     channels = {}
-    for topic, stamp, _seq, _ in c.messages:
-        ch = channels.setdefault(topic, {"schema": c.channels.get(topic, ""), "count": 0,
-                                         "first_ns": stamp, "last_ns": stamp})
+    total, start, end = 0, None, None
+    for topic, stamp, _seq, _ in reader.messages():
+        ch = channels.get(topic)
+        if ch is None:
+            ch = channels[topic] = {"schema": "", "count": 0, "first_ns": stamp, "last_ns": stamp}
         ch["count"] += 1
         ch["first_ns"] = min(ch["first_ns"], stamp)
         ch["last_ns"] = max(ch["last_ns"], stamp)
+        total += 1
+        start = stamp if start is None else min(start, stamp)
+        end = stamp if end is None else max(end, stamp)
+    c = reader.contents
     for topic, schema in c.channels.items():
-        channels.setdefault(topic, {"schema": schema, "count": 0, "first_ns": None, "last_ns": None})
-    stamps = [s for _, s, _, _ in c.messages]
+        channels.setdefault(topic, {"schema": schema, "count": 0, "first_ns": None, "last_ns": None})["schema"] = schema
     meta = {k: {kk: vv for kk, vv in v.items() if kk != "scenario_toml"} for k, v in c.metadata.items()}
     return {
         "path": str(path),
         "complete": c.complete,
         "cut_short": None if c.complete else c.error,
-        "messages": len(c.messages),
-        "start_ns": min(stamps) if stamps else None,
-        "end_ns": max(stamps) if stamps else None,
+        "messages": total,
+        "start_ns": start,
+        "end_ns": end,
         "channels": dict(sorted(channels.items())),
         "metadata": meta,
         "attachments": sorted(c.attachments),

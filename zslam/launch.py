@@ -25,7 +25,6 @@ from nodes.reorder import CompletionTracker, seq_ranges
 from nodes.runtime import DEFAULT_ENDPOINT, open_session, zenoh_config
 from schemas import (
     EndOfStream,
-    Header,
     Keys,
     LandmarkLayout,
     MapEstimate,
@@ -36,7 +35,7 @@ from schemas import (
 )
 from schemas.errors import ZslamError
 from zslam import common
-from zslam.logread import read_log
+from zslam.logread import LogReader
 
 INTERRUPT_GRACE_S = 20.0  # after Ctrl-C, how long the nodes may take to finish from the end markers
 NODE_ORDER = ("sim", "sensor", "estimator", "viewer", "recorder")  # shutdown order
@@ -259,84 +258,87 @@ async def _monitor(nodes, watcher, stop, progress, scenario, rate) -> str | None
         await asyncio.sleep(0.05)
 
 
-def verify_log(contents, keys: Keys, expected_eos=EXPECTED_EOS) -> list[str]:
-    """What makes a launch's log incomplete, one phrase each (empty: complete): an expected end
-    marker missing, a gap in a stream below its end marker's last seq, or the estimator's own
-    account of its inputs (a seq never received, a stalled stream)."""
-    tracker = CompletionTracker()
-    pairs = set()
-    diag = None
-    eos_prefix = keys.ns + "/eos/"
-    for topic, _, _seq, data in contents.messages:
-        if topic.startswith(eos_prefix):
+class LogCheck:
+    """What makes a launch's log incomplete, gathered message by message: an expected end marker
+    missing, a gap in a stream below its end marker's last seq, or the estimator's own account of
+    its inputs (a seq never received, a stalled stream)."""
+
+    def __init__(self, keys: Keys, expected_eos=EXPECTED_EOS):
+        self.keys = keys
+        self.expected_eos = expected_eos
+        self.tracker = CompletionTracker()
+        self.pairs: set[str] = set()
+        self.diag = None
+        self._eos_prefix = keys.ns + "/eos/"
+
+    def add(self, topic: str, seq: int, data: bytes) -> None:
+        """One message (``seq``: the MCAP sequence, which the recorder sets to the message's seq)."""
+        if topic.startswith(self._eos_prefix):
             with contextlib.suppress(SchemaError):
                 eos = decode(EndOfStream, data)
-                pairs.add(f"{topic[len(eos_prefix):]}:{eos.stream}")
-                tracker.ended(f"{keys.ns}/{eos.stream}", eos.last_seq)
-        elif topic == keys.diag("estimator"):
+                self.pairs.add(f"{topic[len(self._eos_prefix):]}:{eos.stream}")
+                self.tracker.ended(f"{self.keys.ns}/{eos.stream}", eos.last_seq)
+        elif topic == self.keys.diag("estimator"):
             with contextlib.suppress(ValueError):
                 d = json.loads(data)
-                if d.get("final") or diag is None or not diag.get("final"):
-                    diag = d
+                if d.get("final") or self.diag is None or not self.diag.get("final"):
+                    self.diag = d
         else:
-            with contextlib.suppress(SchemaError):
-                tracker.seen(topic, decode(Header, data).seq)
-    problems = []
-    missing_eos = sorted(set(expected_eos) - pairs)
-    if missing_eos:
-        problems.append(f"no end-of-stream marker for {', '.join(missing_eos)}")
-    for key in sorted(tracker.last_seq):
-        gaps = tracker.missing(key)
-        if gaps:
-            problems.append(f"{keys.suffix(key)}: seq(s) missing from the log: {seq_ranges(gaps)}")
-    if diag is None or not diag.get("final"):
-        problems.append("no final diagnostics from the estimator: its input accounting is unknown")
-    else:
-        problems += diag.get("problems", [])
-    return problems
+            self.tracker.seen(topic, seq)
+
+    def problems(self) -> list[str]:
+        problems = []
+        missing_eos = sorted(set(self.expected_eos) - self.pairs)
+        if missing_eos:
+            problems.append(f"no end-of-stream marker for {', '.join(missing_eos)}")
+        for key in sorted(self.tracker.last_seq):
+            gaps = self.tracker.missing(key)
+            if gaps:
+                problems.append(f"{self.keys.suffix(key)}: seq(s) missing from the log: {seq_ranges(gaps)}")
+        if self.diag is None or not self.diag.get("final"):
+            problems.append("no final diagnostics from the estimator: its input accounting is unknown")
+        else:
+            problems += self.diag.get("problems", [])
+        return problems
 
 
 def _summary(out: pathlib.Path, wall: float, keys: Keys) -> list[str]:
-    """The closing summary, read back from the log that was written; returns what is incomplete."""
+    """The closing summary, read back from the log in one streaming pass; returns what is
+    incomplete."""
     if not out.exists():
         print(f"no log written ({out})")
         return [f"no log written ({out})"]
-    contents = read_log(out)
+    reader = LogReader(out)
+    check = LogCheck(keys)
     counts: dict[str, int] = {}
-    for topic, *_ in contents.messages:
+    truth: dict[int, bytes] = {}
+    last: dict[str, bytes] = {}  # the last estimate/pose, estimate/map and truth/landmarks
+    for topic, stamp, seq, data in reader.messages():
         counts[topic] = counts.get(topic, 0) + 1
-    truth = {}
-    est = None
-    layout = None
-    last_map = None
-    for topic, _stamp, _, data in contents.messages:
-        try:
-            if topic == keys.truth_pose:
-                p = decode(Pose2D, data)
-                truth[p.stamp_ns] = p
-            elif topic == keys.estimate_pose:
-                est = decode(PoseEstimate, data)
-            elif topic == keys.truth_landmarks:
-                layout = decode(LandmarkLayout, data)
-            elif topic == keys.estimate_map:
-                last_map = decode(MapEstimate, data)
-        except SchemaError:
-            continue
+        check.add(topic, seq, data)
+        if topic == keys.truth_pose:
+            truth[stamp] = data
+        elif topic in (keys.estimate_pose, keys.estimate_map, keys.truth_landmarks):
+            last[topic] = data
+    contents = reader.contents
     sim_s = max(truth, default=0) / 1e9
     print(f"log: {out}{'' if contents.complete else ' (cut short: ' + contents.error + ')'}")
     print(f"sim time {sim_s:.1f} s in {wall:.1f} s wall ({sim_s / wall if wall else 0:.1f}x real time)")
     print("messages per key:")
     for topic in sorted(counts):
         print(f"  {topic:<32} {counts[topic]}")
-    if est is not None and est.stamp_ns in truth:
-        t = truth[est.stamp_ns]
-        err = math.hypot(est.x - t.x, est.y - t.y)
-        dth = math.remainder(est.theta - t.theta, 2 * math.pi)
-        print(f"final pose error: {err:.3f} m, {math.degrees(dth):+.2f} deg")
-    if last_map is not None:
-        true_n = len(layout.landmarks) if layout else "?"
-        print(f"landmarks mapped: {len(last_map.landmarks)} (true: {true_n})")
-    problems = verify_log(contents, keys)
+    with contextlib.suppress(SchemaError):
+        est = decode(PoseEstimate, last[keys.estimate_pose]) if keys.estimate_pose in last else None
+        if est is not None and est.stamp_ns in truth:
+            t = decode(Pose2D, truth[est.stamp_ns])
+            err = math.hypot(est.x - t.x, est.y - t.y)
+            dth = math.remainder(est.theta - t.theta, 2 * math.pi)
+            print(f"final pose error: {err:.3f} m, {math.degrees(dth):+.2f} deg")
+        if keys.estimate_map in last:
+            layout = decode(LandmarkLayout, last[keys.truth_landmarks]) if keys.truth_landmarks in last else None
+            true_n = len(layout.landmarks) if layout else "?"
+            print(f"landmarks mapped: {len(decode(MapEstimate, last[keys.estimate_map]).landmarks)} (true: {true_n})")
+    problems = check.problems()
     if not contents.complete:
         problems.insert(0, f"cut short: {contents.error}")
     print("complete: every stream gap-free, every input accounted for" if not problems

@@ -14,7 +14,8 @@ from schemas.scenario import Scenario, parse_scenario
 
 @dataclass
 class LogContents:
-    """Everything read from a log: messages in file order, channels, metadata, attachments."""
+    """What was read from a log: messages in file order (those asked for), channels, metadata,
+    attachments, and whether the file was complete."""
 
     messages: list[tuple[str, int, int, bytes]] = field(default_factory=list)  # (topic, log_time, seq, data)
     channels: dict[str, str] = field(default_factory=dict)  # topic -> schema name
@@ -22,53 +23,78 @@ class LogContents:
     attachments: dict[str, bytes] = field(default_factory=dict)
     complete: bool = True
     error: str = ""
+    _by_topic: dict | None = field(default=None, repr=False, compare=False)
 
     def topic(self, topic: str) -> list[tuple[int, int, bytes]]:
-        return [(t, s, d) for k, t, s, d in self.messages if k == topic]
+        """The (log_time, seq, data) of one topic's messages, in file order (indexed once)."""
+        if self._by_topic is None:
+            self._by_topic = {}
+            for k, t, s, d in self.messages:
+                self._by_topic.setdefault(k, []).append((t, s, d))
+        return self._by_topic.get(topic, [])
 
 
-def read_log(path: str | pathlib.Path, progress=None) -> LogContents:
-    """Read a log forward record by record; a file cut short yields what was flushed before the cut."""
-    path = pathlib.Path(path)
-    if not path.exists():
-        raise LogError(f"no such log: {path}")
-    out = LogContents()
-    schemas: dict[int, str] = {}
-    topics: dict[int, str] = {}
-    try:
-        f = open(path, "rb")
-    except OSError as exc:
-        raise LogError(f"cannot open {path}: {exc.strerror}") from None
-    with f:
-        saw_footer = False
+class LogReader:
+    """One forward pass over a log, without holding it: :meth:`messages` yields (topic,
+    log_time, seq, data) as the records come, and fills ``contents`` (channels, metadata,
+    attachments; ``complete`` and ``error`` once the pass is over) but not its message list.
+    A file cut short yields what was flushed before the cut."""
+
+    def __init__(self, path: str | pathlib.Path):
+        self.path = pathlib.Path(path)
+        if not self.path.exists():
+            raise LogError(f"no such log: {self.path}")
+        self.contents = LogContents()
+
+    def messages(self, topics=None, progress=None):
+        """The messages, all of them or those whose topic is in ``topics``."""
+        out, path = self.contents, self.path
+        schemas: dict[int, str] = {}
+        names: dict[int, str] = {}
         try:
-            for record in StreamReader(f, validate_crcs=True).records:
-                if isinstance(record, Message):
-                    out.messages.append((topics[record.channel_id], record.log_time, record.sequence, record.data))
-                    if progress and len(out.messages) % 10000 == 0:
-                        progress(len(out.messages))
-                elif isinstance(record, Channel):
-                    topics[record.id] = record.topic
-                    out.channels[record.topic] = schemas.get(record.schema_id, "")
-                elif isinstance(record, Schema):
-                    schemas[record.id] = record.name
-                elif isinstance(record, Metadata):
-                    out.metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, Attachment):
-                    out.attachments[record.name] = record.data
-                elif type(record).__name__ == "Footer":
-                    saw_footer = True
-        except (McapError, EOFError, ValueError, KeyError, OSError) as exc:
-            if not out.messages and not out.channels:
-                reason = "the file is empty" if path.stat().st_size == 0 else (str(exc) or type(exc).__name__)
-                raise LogError(f"{path} is not a readable MCAP file: {reason}") from None
-            out.complete = False
-            out.error = str(exc) or type(exc).__name__
-        else:
-            if not saw_footer:
+            f = open(path, "rb")
+        except OSError as exc:
+            raise LogError(f"cannot open {path}: {exc.strerror}") from None
+        count = 0
+        with f:
+            saw_footer = False
+            try:
+                for record in StreamReader(f, validate_crcs=True).records:
+                    if isinstance(record, Message):
+                        count += 1
+                        topic = names[record.channel_id]
+                        if topics is None or topic in topics:
+                            yield topic, record.log_time, record.sequence, record.data
+                        if progress and count % 10000 == 0:
+                            progress(count)
+                    elif isinstance(record, Channel):
+                        names[record.id] = record.topic
+                        out.channels[record.topic] = schemas.get(record.schema_id, "")
+                    elif isinstance(record, Schema):
+                        schemas[record.id] = record.name
+                    elif isinstance(record, Metadata):
+                        out.metadata[record.name] = dict(record.metadata)
+                    elif isinstance(record, Attachment):
+                        out.attachments[record.name] = record.data
+                    elif type(record).__name__ == "Footer":
+                        saw_footer = True
+            except (McapError, EOFError, ValueError, KeyError, OSError) as exc:
+                if not count and not out.channels:
+                    reason = "the file is empty" if path.stat().st_size == 0 else (str(exc) or type(exc).__name__)
+                    raise LogError(f"{path} is not a readable MCAP file: {reason}") from None
                 out.complete = False
-                out.error = "no footer"
-    return out
+                out.error = str(exc) or type(exc).__name__
+            else:
+                if not saw_footer:
+                    out.complete = False
+                    out.error = "no footer"
+
+
+def read_log(path: str | pathlib.Path, progress=None, topics=None) -> LogContents:
+    """Read a log forward record by record, keeping the messages (of ``topics``, if given)."""
+    reader = LogReader(path)
+    reader.contents.messages = list(reader.messages(topics, progress))
+    return reader.contents
 
 
 def scenario_of(contents: LogContents) -> tuple[Scenario, str]:
