@@ -14,7 +14,7 @@ import msgspec
 import numpy as np
 
 from nodes.reorder import INPUT_STREAMS, ReorderBuffer, StreamSequencer, seq_ranges
-from nodes.runtime import TIMEOUT, Acker, DropCounter, decode_or_drop
+from nodes.support import DropCounter, decode_or_drop
 from schemas import (
     EndOfStream,
     FilterStats,
@@ -394,6 +394,8 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     (a test option) sleeps that long per input, to prove a slow estimator changes nothing.
     """
     import zenoh
+
+    from nodes.runtime import TIMEOUT, Acker
 
     keys = ctx.keys
     eos_key = keys.eos("estimator")

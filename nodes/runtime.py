@@ -13,32 +13,18 @@ import logging
 import re
 import signal
 import socket
-import sys
 import threading
 
 import msgspec
 import zenoh
 
-from schemas import Ack, SchemaError, decode, encode
+from nodes.support import DEFAULT_ENDPOINT
+from schemas import Ack, encode
 from schemas.errors import ZslamError
 
 log = logging.getLogger("zslam")
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LINGER_S = 0.5
-
-
-def setup_logging(name: str, verbose: bool = False) -> None:
-    """Log to stderr with the process's name; ``verbose`` turns on debug for zslam's own loggers
-    only (Zenoh, matplotlib and the rest stay at warnings)."""
-    logging.basicConfig(
-        level=logging.WARNING,
-        format=f"%(asctime)s {name} %(levelname)s %(message)s",
-        datefmt="%H:%M:%S",
-        stream=sys.stderr,
-        force=True,
-    )
-    logging.getLogger("zslam").setLevel(logging.DEBUG if verbose else logging.INFO)
 
 
 def free_tcp_endpoint() -> str:
@@ -417,17 +403,6 @@ class FlowControl:
                 s.undeclare()
 
 
-def parse_flow(specs) -> dict[str, list[str]]:
-    """``["estimator=odom,scan", "recorder=odom"]`` -> ``{"estimator": ["odom", "scan"], ...}``."""
-    out: dict[str, list[str]] = {}
-    for spec in specs:
-        node, sep, keys = spec.partition("=")
-        if not sep or not node or not keys:
-            raise ZslamError(f"--flow wants NODE=KEY[,KEY...], got {spec!r}")
-        out.setdefault(node, []).extend(k for k in keys.split(",") if k)
-    return out
-
-
 class NodeContext:
     """What a node's body gets: its session, keys, inbox, stop event and liveliness switch."""
 
@@ -502,18 +477,6 @@ class NodeContext:
         self.session.close()
 
 
-def add_zenoh_arguments(parser) -> None:
-    parser.add_argument("--ns", default="zslam", help="key namespace (default: zslam)")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                        help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT}, where "
-                             f"`zslam launch` listens)")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to listen on (peer mode)")
-    parser.add_argument("--zenoh-config", metavar="FILE", help="a full Zenoh JSON5 config to start from")
-    parser.add_argument("--express", action="store_true",
-                        help="send every message at once, unbatched (lower latency at low rates)")
-
-
 async def run_node(name: str, args, body) -> int:
     """Open the session, install SIGINT/SIGTERM, run ``body(ctx)`` and close everything."""
     from schemas import Keys
@@ -538,34 +501,3 @@ async def run_node(name: str, args, body) -> int:
         if ctx.published:
             await asyncio.sleep(LINGER_S)
         ctx.close()
-
-
-class DropCounter:
-    """Counts dropped inputs by cause and logs each cause once (with key and reason)."""
-
-    def __init__(self, logger: logging.Logger = log):
-        self.counts: dict[str, int] = {}
-        self.logger = logger
-
-    def drop(self, key: str, cause: str, reason: str = "") -> None:
-        label = f"{key}: {cause}"
-        n = self.counts.get(label, 0)
-        if n == 0:
-            self.logger.warning("dropped input on %s (%s)%s; further drops of this cause are counted",
-                                key, cause, f": {reason}" if reason else "")
-        self.counts[label] = n + 1
-
-    @property
-    def total(self) -> int:
-        return sum(self.counts.values())
-
-
-def decode_or_drop(kind, key: str, data: bytes, drops: DropCounter):
-    """Decode a message or count and log the drop; returns None when dropped."""
-    try:
-        return decode(kind, data)
-    except SchemaError as exc:
-        reason = str(exc)
-        cause = "malformed JSON" if "malformed" in reason or "truncated" in reason else "invalid message"
-        drops.drop(key, cause, reason)
-        return None

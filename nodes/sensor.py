@@ -3,7 +3,8 @@
 import logging
 
 from nodes import world
-from nodes.runtime import Acker, DropCounter, FlowControl, decode_or_drop
+from nodes.runtime import Acker, FlowControl
+from nodes.support import DropCounter, decode_or_drop
 from schemas import EndOfStream, Keys, Pose2D, RangeBearing, RangeBearingScan, TruthAssociations
 from schemas.scenario import Scenario
 from slamcore.simulation import simulate_scan

@@ -39,3 +39,18 @@ def test_the_checks_see_a_violation(tmp_path):
     bad = tmp_path / "bad.py"
     bad.write_text("def f():\n    from zslam.cli import main\n    import time\n")
     assert imports(bad) == {"zslam", "time"}
+
+
+def test_offline_commands_do_not_load_zenoh():
+    """info, diff, eval, import, smooth, replay --in-process, plot and the CLI itself start
+    without Zenoh (it is only for the live pipeline)."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "import zslam.cli, zslam.info, zslam.diff, zslam.evaluate, zslam.importers, zslam.smooth, "
+            "zslam.replay, zslam.plot, nodes.estimator\n"
+            "print('zenoh' in sys.modules)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "False"

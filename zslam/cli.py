@@ -8,7 +8,7 @@ import json
 import sys
 import traceback
 
-from nodes.runtime import DEFAULT_ENDPOINT, add_zenoh_arguments, setup_logging
+from nodes.support import DEFAULT_ENDPOINT, add_zenoh_arguments, setup_logging
 from schemas.errors import ZslamError
 from schemas.scenario import ASSOCIATIONS
 
@@ -183,7 +183,8 @@ def _launch(args) -> int:
 
 
 def _node(args) -> int:
-    from nodes.runtime import parse_flow, run_node
+    from nodes.runtime import run_node
+    from nodes.support import parse_flow
     from zslam import common
 
     path, scenario, text = common.load(args.scenario)

@@ -6,7 +6,8 @@ import asyncio
 import json
 import signal
 
-from nodes.runtime import DEFAULT_ENDPOINT, Inbox, open_session, zenoh_config
+from nodes.runtime import Inbox, open_session, zenoh_config
+from nodes.support import DEFAULT_ENDPOINT
 from schemas import Keys, SchemaError, decode
 from schemas.errors import ZslamError
 

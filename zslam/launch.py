@@ -22,7 +22,8 @@ import time
 import zenoh
 
 from nodes.reorder import CompletionTracker, seq_ranges
-from nodes.runtime import DEFAULT_ENDPOINT, open_session, zenoh_config
+from nodes.runtime import open_session, zenoh_config
+from nodes.support import DEFAULT_ENDPOINT
 from schemas import (
     EndOfStream,
     Keys,

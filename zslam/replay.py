@@ -21,7 +21,7 @@ import numpy as np
 from nodes.estimator import EstimatorLogic
 from nodes.mcapwriter import McapRecorder
 from nodes.reorder import RANKS, CompletionTracker, seq_ranges
-from nodes.runtime import FlowControl, Inbox, Publishers, free_tcp_endpoint, log, open_session, zenoh_config
+from nodes.support import log
 from schemas import EndOfStream, Header, Keys, SchemaError, decode, encode
 from schemas.errors import ZslamError
 from schemas.scenario import Scenario
@@ -205,6 +205,8 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
     estimator's end markers and every seq they announce are in. The only clock is a dead-estimator
     check: its process exits, its liveliness goes, or nothing at all (not even its once-a-second
     diagnostics) comes from it for ``silence_limit`` seconds."""
+    from nodes.runtime import FlowControl, Inbox, Publishers, free_tcp_endpoint, open_session, zenoh_config
+
     keys = inputs.keys
     if connect:
         conf = zenoh_config("client", connect, (), zenoh_config_file)
@@ -291,7 +293,7 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
             "problems": record.problems()}
 
 
-async def _until_done(rec_task, record: "_Record", proc, fc: FlowControl, silence_limit: float) -> None:
+async def _until_done(rec_task, record: "_Record", proc, fc, silence_limit: float) -> None:
     """Wait for the record to complete; fail loudly if the estimator is dead or silent."""
     while not rec_task.done():
         await asyncio.wait([rec_task], timeout=0.5)
@@ -343,7 +345,7 @@ class _Record:
     def done(self) -> bool:
         return self.tracker.complete(self.streams) and self.last_diag is not None and self.last_diag.get("final")
 
-    async def run(self, inbox: Inbox) -> None:
+    async def run(self, inbox) -> None:
         eos_key, diag_key = self.keys.eos("estimator"), self.keys.diag("estimator")
         while not self.done():
             item = await inbox.next()

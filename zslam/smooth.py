@@ -20,7 +20,7 @@ import msgspec
 import numpy as np
 
 from nodes.mcapwriter import McapRecorder
-from nodes.runtime import log
+from nodes.support import log
 from schemas import (
     FilterStats,
     LandmarkEstimate,
