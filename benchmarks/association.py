@@ -6,18 +6,14 @@ Usage: python benchmarks/association.py --json
 
 import argparse
 import json
-import pathlib
 import statistics
-import sys
 import time
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-
-from slamcore import EkfSlam, FilterConfig, observe  # noqa: E402
-from slamcore.association import jcbb, nearest_neighbour, predict_all  # noqa: E402
+from slamcore import EkfSlam, FilterConfig, observe
+from slamcore.association import jcbb, nearest_neighbour, predict_all
 
 R_VAR, B_VAR = 0.1**2, 0.02**2
 

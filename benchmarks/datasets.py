@@ -8,26 +8,24 @@ Usage: python benchmarks/datasets.py --json [--datasets ../shared/datasets]
 import argparse
 import json
 import pathlib
-import sys
 import tempfile
 import time
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from nodes.estimator import filter_config
+from schemas import FilterStats, Keys, MapEstimate, PoseEstimate, decode
+from schemas.errors import ZslamError
+from schemas.scenario import parse_scenario
+from slamcore import EkfSlam, Observation
+from zslam.evaluate import Evaluation, align_se2
+from zslam.importers import import_mrclam, import_victoria_park, write_import
+from zslam.logread import read_log
+from zslam.replay import ReplayInputs, replay_in_process
+from zslam.smooth import smooth_log
 
-from nodes.estimator import filter_config  # noqa: E402
-from schemas import FilterStats, Keys, MapEstimate, PoseEstimate, decode  # noqa: E402
-from schemas.errors import ZslamError  # noqa: E402
-from schemas.scenario import parse_scenario  # noqa: E402
-from slamcore import EkfSlam, Observation  # noqa: E402
-from zslam.evaluate import Evaluation, align_se2  # noqa: E402
-from zslam.importers import import_mrclam, import_victoria_park, write_import  # noqa: E402
-from zslam.logread import read_log  # noqa: E402
-from zslam.replay import ReplayInputs, replay_in_process  # noqa: E402
-from zslam.smooth import smooth_log  # noqa: E402
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def run(res, tmp: pathlib.Path, name: str) -> tuple[dict, pathlib.Path]:

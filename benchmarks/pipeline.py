@@ -25,15 +25,14 @@ import time
 
 import numpy as np
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from nodes.inprocess import generate_inputs
+from nodes.runtime import Inbox, Publishers, free_tcp_endpoint, open_session, zenoh_config
+from schemas import Keys, PoseEstimate, decode
+from schemas.scenario import RandomLandmarks
+from zslam.common import load
+from zslam.info import summarize
 
-from nodes.runtime import Inbox, Publishers, free_tcp_endpoint, open_session, zenoh_config  # noqa: E402
-from schemas import Keys, PoseEstimate, decode  # noqa: E402
-from schemas.scenario import RandomLandmarks  # noqa: E402
-from tests.helpers import generate_inputs  # noqa: E402
-from zslam.common import load  # noqa: E402
-from zslam.info import summarize  # noqa: E402
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 WAKE_PROBE = """
 import sys, time

@@ -8,17 +8,15 @@ Usage: python benchmarks/smoother.py --json [--lengths 10000 20000 40000 80000]
 import argparse
 import json
 import pathlib
-import sys
 import time
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from slamcore.simulation import sightings_of, simulated_run
+from slamcore.smoother import smooth
 
-from slamcore.smoother import smooth  # noqa: E402
-from tests.helpers import sightings_of, simulated_run  # noqa: E402
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 V_STD, W_STD, R_STD, B_STD, DT = 0.05, 0.03, 0.05, 0.01, 0.05
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from slamcore.angles import wrap_angle
 from slamcore.models import motion, observe
+from slamcore.smoother import Controls, Sightings
 
 
 def random_landmarks(rng: np.random.Generator, count: int, area, min_separation: float = 0.0,
@@ -114,3 +115,33 @@ def simulate_scan(model: SensorModel, pose, landmarks: np.ndarray, ids, rng: np.
         b = float(rng.uniform(-half, half))
         out.append((r, b, None, None))
     return out
+
+
+LOOP_COMMANDS = [Command(6.0, 1.0, 0.0), Command(2.0, 1.0, math.pi / 4)]
+LANDMARK_GRID = np.array([(x, y) for x in (-2.0, 2.0, 6.0, 10.0) for y in (-3.0, 3.0, 9.0)])
+
+
+def simulated_run(rng: np.random.Generator, steps: int, dt: float, v_std: float, w_std: float, r_std: float,
+                  b_std: float, scan_every: int = 1):
+    """A seeded run of LOOP_COMMANDS past LANDMARK_GRID (range 5 m, half-circle view), a scan after
+    every ``scan_every`` controls: (Controls, sightings as (node, id, range, bearing) rows, true
+    poses, landmarks)."""
+    robot = RobotSim((0.0, 0.0, 0.0), LOOP_COMMANDS, True, v_std, w_std, rng)
+    sensor = SensorModel(max_range=5.0, fov=math.pi, range_std=r_std, bearing_std=b_std)
+    u, rows, truth = [], [], [robot.pose.copy()]
+    for k in range(steps):
+        u.append(robot.step(k * dt, dt))
+        truth.append(robot.pose.copy())
+        if (k + 1) % scan_every == 0:
+            for r, b, lid, _ in simulate_scan(sensor, robot.pose, LANDMARK_GRID, range(len(LANDMARK_GRID)), rng):
+                rows.append((k + 1, lid, r, b))
+    u = np.array(u)
+    controls = Controls(u[:, 0], u[:, 1], np.full(steps, dt), np.full(steps, v_std), np.full(steps, w_std))
+    return controls, rows, np.array(truth), LANDMARK_GRID
+
+
+def sightings_of(rows, r_std: float, b_std: float) -> Sightings:
+    """(node, id, range, bearing) rows as smoother Sightings with these sigmas."""
+    s = np.array(rows, dtype=float).reshape(-1, 4)
+    return Sightings(s[:, 0].astype(int), s[:, 1].astype(int), s[:, 2], s[:, 3],
+                     np.full(len(s), r_std), np.full(len(s), b_std))

@@ -4,12 +4,13 @@ import math
 
 import numpy as np
 
+from nodes.inprocess import generate_inputs, run_estimator
 from nodes.mcapwriter import McapRecorder
 from schemas import Keys
 from slamcore import EkfSlam, FilterConfig, observe
 from slamcore.association import IGNORED, NEW, jcbb, nearest_neighbour, predict_all
 from slamcore.mapping import ManagedMap, MapPolicy
-from tests.helpers import generate_inputs, run_estimator, small_scenario
+from tests.helpers import small_scenario
 from zslam.evaluate import Evaluation
 
 R_VAR, B_VAR = 0.1**2, 0.02**2

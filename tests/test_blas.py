@@ -44,8 +44,9 @@ def test_bad_shapes_are_refused(path):
 def test_the_filter_gives_the_same_estimates_on_either_path(monkeypatch):
     import json
 
+    from nodes.inprocess import generate_inputs, run_estimator
     from schemas import Keys
-    from tests.helpers import generate_inputs, run_estimator, small_scenario
+    from tests.helpers import small_scenario
 
     keys = Keys("t")
     scenario = small_scenario()

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from nodes.estimator import EstimatorLogic
+from nodes.inprocess import generate_inputs, run_estimator
 from schemas import (
     FilterStats,
     Keys,
@@ -19,7 +20,7 @@ from schemas import (
     encode,
 )
 from slamcore import EkfSlam
-from tests.helpers import generate_inputs, run_estimator, small_scenario
+from tests.helpers import small_scenario
 
 KEYS = Keys("t")
 

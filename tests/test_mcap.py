@@ -9,9 +9,10 @@ import textwrap
 
 from mcap.reader import make_reader
 
+from nodes.inprocess import generate_inputs, run_estimator
 from nodes.mcapwriter import McapRecorder
 from schemas import Keys
-from tests.helpers import generate_inputs, run_estimator, small_scenario
+from tests.helpers import small_scenario
 from zslam.diff import compare
 from zslam.info import summarize
 from zslam.logread import read_log

@@ -7,11 +7,12 @@ import math
 import numpy as np
 import pytest
 
+from nodes.inprocess import generate_inputs, run_estimator
 from nodes.mcapwriter import McapRecorder
 from schemas import Keys, MapEstimate, PoseEstimate, decode
 from slamcore import EkfSlam, FilterConfig, Observation, motion, motion_jacobians, observe
 from slamcore.angles import wrap_angle
-from slamcore.simulation import command_at
+from slamcore.simulation import LOOP_COMMANDS, command_at, sightings_of, simulated_run
 from slamcore.smoother import (
     Controls,
     Problem,
@@ -22,14 +23,7 @@ from slamcore.smoother import (
     smooth,
     solve_normal_equations,
 )
-from tests.helpers import (
-    LOOP_COMMANDS,
-    SMALL_SCENARIO,
-    generate_inputs,
-    run_estimator,
-    sightings_of,
-    simulated_run,
-)
+from tests.helpers import SMALL_SCENARIO
 from zslam.evaluate import Evaluation
 from zslam.logread import read_log
 from zslam.replay import ReplayInputs

@@ -16,11 +16,12 @@ import numpy as np
 import pytest
 import zenoh
 
+from nodes.inprocess import generate_inputs, run_estimator
 from nodes.mcapwriter import McapRecorder
 from nodes.runtime import free_tcp_endpoint, zenoh_config
 from schemas import InputSeq, Keys, Pose2D, PoseEstimate, StateSnapshot, decode, encode
 from tests.conftest import descendants, kill_tree, snapshot, still_running
-from tests.helpers import generate_inputs, run_estimator, small_scenario
+from tests.helpers import small_scenario
 from zslam.diff import compare
 from zslam.info import summarize
 from zslam.logread import read_log

@@ -12,9 +12,10 @@ import jsonschema
 import pytest
 
 from nodes.foxglove import FoxgloveChannels
+from nodes.inprocess import generate_inputs, run_estimator
 from nodes.mcapwriter import McapRecorder
 from schemas import Keys
-from tests.helpers import generate_inputs, run_estimator, small_scenario
+from tests.helpers import small_scenario
 from zslam.logread import read_log
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
