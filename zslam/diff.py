@@ -68,6 +68,13 @@ def compare(path_a, path_b) -> str | None:
     return None
 
 
+def add_arguments(parser) -> None:
+    parser.description = ("Compares the estimate/pose, estimate/map and estimate/stats channels of A and B message "
+                          "by message, byte for byte. Exit 0 identical, 1 different, 2 trouble (as cmp).")
+    parser.add_argument("a")
+    parser.add_argument("b")
+
+
 def run(args) -> int:
     d = compare(args.a, args.b)
     if d is None:

@@ -1,15 +1,12 @@
-"""``zslam echo KEY`` and ``zslam get [KEY]``: messages from the live bus, and answers of its
-queryables (``estimate/state``), one JSON line each. KEY is relative to --ns unless it already
-starts with it."""
+"""``zslam echo KEY``: messages from the live bus, one JSON line each. KEY is relative to --ns
+unless it already starts with it."""
 
 import asyncio
 import json
 import signal
 
-from nodes.runtime import Inbox, open_session, zenoh_config
-from nodes.support import DEFAULT_ENDPOINT
+from nodes.support import DEFAULT_ENDPOINT, add_zenoh_arguments
 from schemas import Keys, SchemaError, decode
-from schemas.errors import ZslamError
 
 
 def in_namespace(key: str, ns: str) -> str:
@@ -17,33 +14,9 @@ def in_namespace(key: str, ns: str) -> str:
     return key if key == ns or key.startswith(ns + "/") else f"{ns}/{key.lstrip('/')}"
 
 
-async def get(args) -> int:
-    """Query KEY (default estimate/state) once and print every reply as a JSON line."""
-    conf = zenoh_config("client", args.connect or [DEFAULT_ENDPOINT], (), args.zenoh_config)
-    session = await asyncio.to_thread(open_session, conf)
-    key = in_namespace(args.key, args.ns)
-    try:
-        replies = await asyncio.to_thread(lambda: list(session.get(key, timeout=args.timeout)))
-    finally:
-        session.close()
-    answered = 0
-    for reply in replies:
-        if reply.ok is None:
-            print(json.dumps({"key": key, "error": reply.err.payload.to_bytes().decode("utf-8", "replace")}))
-            continue
-        data = reply.ok.payload.to_bytes()
-        try:
-            print(json.dumps({"key": str(reply.ok.key_expr), "message": json.loads(data)}, separators=(",", ":")))
-        except ValueError:
-            print(json.dumps({"key": str(reply.ok.key_expr), "payload": data.decode("utf-8", "replace")}))
-        answered += 1
-    if not answered:
-        raise ZslamError(f"no answer from {key} within {args.timeout:g} s: is an estimator running in namespace "
-                         f"{args.ns!r}?")
-    return 0
-
-
 async def echo(args) -> int:
+    from nodes.runtime import Inbox, open_session, zenoh_config
+
     connect = args.connect or [DEFAULT_ENDPOINT]
     conf = zenoh_config("client", connect, (), args.zenoh_config)
     session = await asyncio.to_thread(open_session, conf)
@@ -79,3 +52,14 @@ async def echo(args) -> int:
         sub.undeclare()
         session.close()
     return 0
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("key", help="key expression under --ns, e.g. estimate/pose or '**' (a key already starting "
+                                    "with the namespace is taken as is)")
+    parser.add_argument("--count", type=int, help="stop after this many messages")
+    add_zenoh_arguments(parser)
+
+
+def run(args) -> int:
+    return asyncio.run(echo(args))

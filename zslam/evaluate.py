@@ -9,7 +9,6 @@ estimator's initial pose); landmark error of the final map against ``truth/landm
 import json
 import logging
 import math
-import pathlib
 
 import numpy as np
 from scipy.stats import chi2
@@ -203,21 +202,18 @@ class Evaluation:
         return out
 
 
-def run_eval(args) -> int:
+def add_arguments(parser) -> None:
+    parser.description = ("ATE raw and SE(2)-aligned against truth/pose, dead reckoning, landmark error against "
+                          "truth/landmarks, NEES; a table, or --json.")
+    parser.add_argument("log")
+    parser.add_argument("--json", action="store_true", help="one JSON object")
+
+
+def run(args) -> int:
     rep = Evaluation(args.log).report()
     if args.json:
         print(json.dumps(rep))
         return 0
     for k, v in rep.items():
         print(f"{k:<36} {v:.4f}" if isinstance(v, float) else f"{k:<36} {v}")
-    return 0
-
-
-def run_export_tum(args) -> int:
-    ev = Evaluation(args.log)
-    out = pathlib.Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    for which in ("estimate", "truth", "dead_reckoning"):
-        (out / f"{which}.tum").write_text("\n".join(ev.tum_lines(which)) + "\n")
-    print(f"wrote estimate.tum, truth.tum (at the estimate stamps), dead_reckoning.tum to {out}")
     return 0

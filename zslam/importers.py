@@ -16,6 +16,7 @@
 
 import math
 import pathlib
+import sys
 from dataclasses import dataclass, field
 from decimal import Decimal, InvalidOperation
 
@@ -32,7 +33,7 @@ from schemas import (
     RangeBearingScan,
     encode,
 )
-from schemas.errors import DatasetError
+from schemas.errors import DatasetError, ZslamError
 from slamcore.angles import interpolate_poses, wrap_angle, wrap_angles
 from slamcore.models import motion
 
@@ -505,3 +506,38 @@ def write_import(res: ImportResult, out, keys: Keys, source: str, command_line: 
                 rec.flush()
     finally:
         rec.finish()
+
+
+def add_arguments(parser) -> None:
+    parser.description = ("Datasets: 'mrclam DIR --robot K' (UTIAS MRCLAM), 'victoria-park FILE' (GTSAM text "
+                          "format). Malformed input is refused with file, line and reason.")
+    parser.add_argument("dataset", choices=["mrclam", "victoria-park"])
+    parser.add_argument("path", help="MRCLAM dataset directory, or the Victoria Park text file")
+    parser.add_argument("--robot", type=int, default=1, help="mrclam: robot number 1..5")
+    parser.add_argument("--step", type=float, default=0.1, help="victoria-park: seconds of logical time per pose")
+    parser.add_argument("--odometry-noise-scale", type=float, default=3.0,
+                        help="victoria-park: factor on the file's odometry sigmas (default 3)")
+    parser.add_argument("--out", required=True, help="MCAP file to write")
+    parser.add_argument("--ns", default="zslam", help="key namespace of the log (default: zslam)")
+
+
+def run(args) -> int:
+    from zslam import common
+
+    keys = Keys(args.ns)
+    progress = common.Progress(f"reading {pathlib.Path(args.path).name}", 0, " lines")
+    tick = lambda n: progress.update(n)
+    try:
+        if args.dataset == "mrclam":
+            if not 1 <= args.robot <= 5:
+                raise ZslamError("--robot must be 1..5")
+            res = import_mrclam(args.path, args.robot, tick, keys)
+        else:
+            res = import_victoria_park(args.path, args.step, tick, keys, args.odometry_noise_scale)
+    finally:
+        progress.close()
+    write_import(res, args.out, keys, f"{args.dataset}:{args.path}", " ".join(["zslam", *sys.argv[1:]]))
+    for k, v in res.counts.items():
+        print(f"  {k}: {v}")
+    print(f"wrote {args.out}")
+    return 0

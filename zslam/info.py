@@ -37,7 +37,12 @@ def summarize(path) -> dict:
     }
 
 
-def info(args) -> int:
+def add_arguments(parser) -> None:
+    parser.add_argument("log")
+    parser.add_argument("--json", action="store_true", help="machine-readable output")
+
+
+def run(args) -> int:
     s = summarize(args.log)
     if args.json:
         print(json.dumps(s, indent=2))

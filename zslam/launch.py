@@ -23,7 +23,7 @@ import zenoh
 
 from nodes.reorder import CompletionTracker, seq_ranges
 from nodes.runtime import open_session, zenoh_config
-from nodes.support import DEFAULT_ENDPOINT
+from nodes.support import DEFAULT_ENDPOINT, add_zenoh_arguments
 from schemas import (
     EndOfStream,
     Keys,
@@ -35,6 +35,7 @@ from schemas import (
     decode,
 )
 from schemas.errors import ZslamError
+from schemas.scenario import ASSOCIATIONS
 from zslam import common
 from zslam.logread import LogReader
 
@@ -345,3 +346,24 @@ def _summary(out: pathlib.Path, wall: float, keys: Keys) -> list[str]:
     print("complete: every stream gap-free, every input accounted for" if not problems
           else f"INCOMPLETE: {'; '.join(problems)}")
     return problems
+
+
+def add_arguments(parser) -> None:
+    parser.description = ("Start router, recorder, estimator, sensor and sim as separate processes; stop them in "
+                          "order; print a summary read back from the log. Exits non-zero naming a node that failed, "
+                          "or what the log lacks.")
+    parser.add_argument("scenario", nargs="?", default=None, help="scenario file or name (default: default)")
+    parser.add_argument("--duration", type=float, help="sim seconds to run (default: the scenario's)")
+    parser.add_argument("--rate", type=float, default=1.0, help="sim time per real time; 0 = as fast as possible")
+    parser.add_argument("--out", help="MCAP file to write (default: logs/<UTC timestamp>.mcap)")
+    parser.add_argument("--view", action="store_true", help="also stream the run live to Rerun (viz extra)")
+    parser.add_argument("--rrd", help="with --view: save the live recording here instead of spawning the viewer")
+    parser.add_argument("--no-foxglove", action="store_true",
+                        help="do not add the trajectory/map channels in Foxglove's schemas to the log")
+    parser.add_argument("--association", choices=ASSOCIATIONS,
+                        help="estimator's data association (default: the scenario's)")
+    add_zenoh_arguments(parser)
+
+
+def run(args) -> int:
+    return asyncio.run(launch(args))

@@ -10,7 +10,23 @@ from slamcore.consistency import chi2_bounds
 from slamcore.consistency import covariance_ellipse as ellipse
 
 
+def add_arguments(parser) -> None:
+    parser.add_argument("log")
+    parser.add_argument("--out", required=True, help="PNG file to write")
+    parser.add_argument("--width", type=int, default=1600, help="pixels (default 1600)")
+    parser.add_argument("--height", type=int, default=900, help="pixels (default 900)")
+    parser.add_argument("--dpi", type=int, default=100)
+
+
 def run(args) -> int:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise ZslamError("zslam plot needs matplotlib: pip install 'zslam[viz]'") from None
+    return _plot(args)
+
+
+def _plot(args) -> int:
     import matplotlib
 
     matplotlib.use("Agg")

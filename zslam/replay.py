@@ -6,6 +6,7 @@ with --in-process. Either way the new log holds the replayed inputs and the new 
 ``zslam diff`` can compare them with the original byte for byte.
 """
 
+import argparse
 import asyncio
 import contextlib
 import json
@@ -21,10 +22,10 @@ import numpy as np
 from nodes.estimator import EstimatorLogic
 from nodes.mcapwriter import McapRecorder
 from nodes.reorder import RANKS, CompletionTracker, seq_ranges
-from nodes.support import log
+from nodes.support import add_zenoh_arguments, log
 from schemas import EndOfStream, Header, Keys, SchemaError, decode, encode
 from schemas.errors import ZslamError
-from schemas.scenario import Scenario
+from schemas.scenario import ASSOCIATIONS, Scenario
 from zslam import common
 from zslam.logread import read_log, scenario_of
 
@@ -382,6 +383,22 @@ class _Record:
 def default_out(log_path) -> pathlib.Path:
     p = pathlib.Path(log_path)
     return pathlib.Path("logs") / f"{p.stem}.replay.mcap"
+
+
+def add_arguments(parser) -> None:
+    parser.description = ("Takes only the odom and scan channels of LOG; the estimator config comes from the "
+                          "scenario stored in the log, or --scenario, or the defaults. Exits non-zero, naming "
+                          "what was lost, unless every input was accounted for and every output is in.")
+    parser.add_argument("log")
+    parser.add_argument("--out", help="MCAP to write (default: logs/<LOG stem>.replay.mcap)")
+    parser.add_argument("--rate", type=float, default=0.0, help="pace by stamps at this rate; 0 = as fast as possible")
+    parser.add_argument("--in-process", action="store_true", help="run the estimator code in this process, no Zenoh")
+    parser.add_argument("--scenario", help="scenario file or name whose [estimator] section to use")
+    parser.add_argument("--association", choices=ASSOCIATIONS, help="override the association policy")
+    parser.add_argument("--jitter-window", type=int, default=0, help=argparse.SUPPRESS)  # test hook
+    parser.add_argument("--estimator-slow-ms", type=float, default=0.0, help=argparse.SUPPRESS)  # test hook
+    add_zenoh_arguments(parser)
+    parser.set_defaults(ns=None)
 
 
 def run(args) -> int:

@@ -33,6 +33,7 @@ from schemas import (
     encode,
 )
 from schemas.errors import ZslamError
+from schemas.scenario import ASSOCIATIONS
 from slamcore.smoother import Controls, Sightings, SmoothedRun, smooth
 from zslam import common
 from zslam.replay import ReplayInputs, estimator_logic, feed, output_metadata
@@ -179,6 +180,18 @@ def _smoothed_stats(problem: SmoothingProblem, res: SmoothedRun):
 
 def default_out(log_path) -> pathlib.Path:
     return pathlib.Path("logs") / f"{pathlib.Path(log_path).stem}.smoothed.mcap"
+
+
+def add_arguments(parser) -> None:
+    parser.description = ("Runs the log's inputs through the estimator, then solves for every pose and landmark at "
+                          "once (Levenberg-Marquardt over odometry and sightings, outliers gated out), seeded by the "
+                          "filter. Writes the inputs, ground truth and one smoothed estimate/pose per filter "
+                          "estimate (with marginal covariance) and the smoothed estimate/map; score it with "
+                          "zslam eval.")
+    parser.add_argument("log")
+    parser.add_argument("--out", help="MCAP to write (default: logs/<LOG stem>.smoothed.mcap)")
+    parser.add_argument("--scenario", help="scenario file or name whose [estimator] section to use")
+    parser.add_argument("--association", choices=ASSOCIATIONS, help="override the association policy")
 
 
 def run(args) -> int:

@@ -30,7 +30,23 @@ def write_rerun(path, rrd: pathlib.Path | None) -> dict[str, int]:
     return logger.logged
 
 
+def add_arguments(parser) -> None:
+    parser.description = ("Map with true/estimated trajectories, landmarks and 2-sigma ellipses, the observations "
+                          "of each step as rays, and NIS, NEES, position error and landmark count over sim time. "
+                          "Needs the viz extra (rerun-sdk).")
+    parser.add_argument("log")
+    parser.add_argument("--rrd", help="write this .rrd instead of opening the viewer")
+
+
 def run(args) -> int:
+    try:
+        import rerun  # noqa: F401
+    except ImportError:
+        raise ZslamError("zslam view needs rerun-sdk: pip install 'zslam[viz]'") from None
+    return _view(args)
+
+
+def _view(args) -> int:
     if has_display() and not args.rrd:
         write_rerun(args.log, None)
         print("opened the Rerun viewer")

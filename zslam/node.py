@@ -1,0 +1,80 @@
+"""``zslam node NAME``: one pipeline process (what launch starts), on its own; it connects to the
+router at the default endpoint unless told otherwise."""
+
+import argparse
+import asyncio
+
+from nodes.support import add_zenoh_arguments
+from schemas.errors import ZslamError
+from schemas.scenario import ASSOCIATIONS
+from zslam import common
+
+NODES = ("sim", "sensor", "estimator", "recorder", "viewer")
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("name", choices=NODES)
+    parser.add_argument("--scenario", help="scenario file or name (default: default)")
+    parser.add_argument("--rate", type=float, default=1.0, help="sim: sim time per real time (0: flat out)")
+    parser.add_argument("--duration", type=float, help="sim: override the scenario duration")
+    parser.add_argument("--wait-for", action="append", default=[], metavar="NODE",
+                        help="sim: start once this node is ready (its liveliness token exists; repeatable)")
+    parser.add_argument("--out", help="recorder: MCAP file to write")
+    parser.add_argument("--expect-eos", action="append", default=[], metavar="NODE:STREAM",
+                        help="recorder: finish once these end-of-stream markers arrived")
+    parser.add_argument("--expect-final-diag", action="append", default=[], metavar="NODE",
+                        help="recorder: also wait for this node's final diagnostics")
+    parser.add_argument("--command-line", default="", help="recorder: command line to store in the metadata")
+    parser.add_argument("--foxglove", action="store_true", help="recorder: add channels in Foxglove's schemas")
+    parser.add_argument("--rrd", help="viewer: save to this .rrd instead of spawning the Rerun viewer")
+    parser.add_argument("--association", choices=ASSOCIATIONS, help="estimator: association policy")
+    parser.add_argument("--flow", action="append", default=[], metavar="NODE=KEY[,KEY]",
+                        help="sim, sensor: flow control, stay a window ahead of NODE's acknowledged count of "
+                             "these keys (repeatable; launch sets it)")
+    parser.add_argument("--slow-ms", type=float, default=0.0, help=argparse.SUPPRESS)  # test hook: estimator
+    add_zenoh_arguments(parser)
+
+
+def run(args) -> int:
+    from nodes.runtime import run_node
+    from nodes.support import parse_flow
+
+    path, scenario, text = common.load(args.scenario)
+    if args.name == "sim":
+        from nodes import sim
+
+        if args.duration is not None:
+            scenario.duration = args.duration
+        flow = parse_flow(args.flow)
+        body = lambda ctx: sim.run(ctx, scenario, args.rate, args.wait_for, flow)
+    elif args.name == "sensor":
+        from nodes import sensor
+
+        flow = parse_flow(args.flow)
+        body = lambda ctx: sensor.run(ctx, scenario, flow)
+    elif args.name == "estimator":
+        from threadpoolctl import threadpool_limits
+
+        from nodes import estimator
+
+        threadpool_limits(1)  # one BLAS thread: the pipeline's processes share the cores
+        cfg = scenario.estimator
+        if args.association:
+            cfg.association = args.association
+        body = lambda ctx: estimator.run(ctx, cfg, scenario.robot.initial_pose, slow_ms=args.slow_ms)
+    elif args.name == "viewer":
+        try:
+            from nodes import viewer
+        except ImportError:
+            raise ZslamError("the viewer needs rerun-sdk: pip install 'zslam[viz]'") from None
+        body = lambda ctx: viewer.run(ctx, args.rrd)
+    else:
+        from nodes import recorder
+
+        if not args.out:
+            raise ZslamError("recorder needs --out FILE.mcap")
+        meta = common.run_metadata(scenario, text, args.command_line, args.ns)
+        attachments = [(path.name, "application/toml", text.encode())]
+        body = lambda ctx: recorder.run(ctx, args.out, meta, attachments, args.expect_eos,
+                                        foxglove=args.foxglove, expect_final_diag=args.expect_final_diag)
+    return asyncio.run(run_node(args.name, args, body))
