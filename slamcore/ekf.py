@@ -103,6 +103,78 @@ class UpdateResult:
     new_landmarks: list[int] = field(default_factory=list)
 
 
+class _Covariance:
+    """The state covariance in a capacity-sized buffer, of which only the lower triangle of the
+    leading n x n block is valid (the upper one is stale): the in-place rank-k updates touch only
+    that triangle, and every read here mirrors it. The one place that knows this layout."""
+
+    def __init__(self, size: int):
+        self.buf = np.zeros((size, size))
+
+    @property
+    def capacity(self) -> int:
+        return self.buf.shape[0]
+
+    def full(self, n: int) -> np.ndarray:
+        """The symmetric n x n matrix (a new array)."""
+        low = np.tril(self.buf[:n, :n])
+        return low + np.tril(low, -1).T
+
+    def block(self, s: int, size: int) -> np.ndarray:
+        """The symmetric diagonal block ``[s:s+size, s:s+size]`` (a new array)."""
+        blk = self.buf[s : s + size, s : s + size].copy()
+        for i in range(1, size):
+            blk[:i, i] = blk[i, :i]
+        return blk
+
+    def columns(self, n: int, cols: np.ndarray) -> np.ndarray:
+        """Full columns ``cols`` (n x len(cols)): rows at or below a column come from that column,
+        rows above it from the transposed row."""
+        P = self.buf[:n, :n]
+        below = np.arange(n)[:, None] >= cols
+        return np.where(below, P[:, cols], P[cols].T)
+
+    def landmark_entries(self, n: int) -> np.ndarray:
+        """(N, 3) [cxx, cxy, cyy] of the 2x2 blocks from index 3 on."""
+        s = np.arange(3, n, 2)
+        P = self.buf
+        return np.stack([P[s, s], P[s + 1, s], P[s + 1, s + 1]], axis=1)
+
+    def pose_cross(self, n: int) -> np.ndarray:
+        """The landmark-pose cross covariance (n-3 x 3), a view."""
+        return self.buf[3:n, :3]
+
+    def set_pose(self, n: int, pose_cov: np.ndarray, cross: np.ndarray) -> None:
+        """New pose block and landmark-pose cross covariance (rows 3..n, all below the diagonal)."""
+        self.buf[:3, :3] = pose_cov
+        self.buf[3:n, :3] = cross
+
+    def append(self, n: int, rows: np.ndarray, block: np.ndarray) -> None:
+        """Two new rows at index n: their covariance with the first n (2 x n) and their own block."""
+        self.buf[n : n + 2, :n] = rows
+        self.buf[n : n + 2, n : n + 2] = block
+
+    def remove(self, s: int, n: int) -> None:
+        """Drop rows and columns s, s+1 of the n x n block (later ones move down)."""
+        P = self.buf
+        P[s:n - 2, :n] = P[s + 2:n, :n]
+        P[:n - 2, s:n - 2] = P[:n - 2, s + 2:n]
+
+    def grow(self, size: int, n: int) -> None:
+        """A larger buffer holding the same n x n block."""
+        P = np.zeros((size, size))
+        P[:n, :n] = self.buf[:n, :n]
+        self.buf = P
+
+    def add_outer(self, n: int, a: np.ndarray, alpha: float) -> None:
+        """``P += alpha a a^T`` in place."""
+        syrk_lower(self.buf, n, a, alpha)
+
+    def add_symmetric_outer(self, n: int, a: np.ndarray, b: np.ndarray, alpha: float) -> None:
+        """``P += alpha (a b^T + b a^T)`` in place."""
+        syr2k_lower(self.buf, n, a, b, alpha)
+
+
 class EkfSlam:
     """EKF-SLAM with known data association; landmark ids are arbitrary ints mapped to slots."""
 
@@ -110,11 +182,11 @@ class EkfSlam:
         self.config = config
         size = max(3, 3 + 2 * capacity)
         self._mean = np.zeros(size)
-        self._P = np.zeros((size, size))
+        self._P = _Covariance(size)
         self._n = 3
         self._mean[:3] = initial_pose
         self._mean[2] = wrap_angle(self._mean[2])
-        self._P[np.diag_indices(3)] = np.square(config.initial_pose_std)
+        self._P.buf[np.diag_indices(3)] = np.square(config.initial_pose_std)
         self._ids: list[int] = []
         self._slot: dict[int, int] = {}
         self._version = 0  # bumped by every change of the state
@@ -136,7 +208,7 @@ class EkfSlam:
         ekf._n = n
         ekf._mean[:n] = mean
         ekf._mean[2] = wrap_angle(mean[2])
-        ekf._P[:n, :n] = cov
+        ekf._P.buf[:n, :n] = cov
         ekf._first[:n] = ekf._mean[:n]
         ekf._predicted_xy = ekf._mean[:2].copy()
         ekf._ids = ids
@@ -159,8 +231,7 @@ class EkfSlam:
     @property
     def cov(self) -> np.ndarray:
         """The full symmetric state covariance (a new n x n array, built from the lower triangle)."""
-        low = np.tril(self._P[: self._n, : self._n])
-        return low + np.tril(low, -1).T
+        return self._P.full(self._n)
 
     @property
     def pose(self) -> np.ndarray:
@@ -185,11 +256,7 @@ class EkfSlam:
         return self._mean[s : s + 2].copy(), self._block(s, 2)
 
     def _block(self, s: int, size: int) -> np.ndarray:
-        """Symmetric diagonal block ``P[s:s+size, s:s+size]`` from the stored lower triangle."""
-        blk = self._P[s : s + size, s : s + size].copy()
-        for i in range(1, size):  # mirror the lower triangle onto the stale upper one
-            blk[:i, i] = blk[i, :i]
-        return blk
+        return self._P.block(s, size)
 
     def robot_columns(self) -> np.ndarray:
         """Full columns of P for the robot: n x 3."""
@@ -204,11 +271,10 @@ class EkfSlam:
         s = self._slot.pop(landmark_id)
         self._version += 1
         n = self._n
-        P, mean = self._P, self._mean
+        mean = self._mean
         mean[s:n - 2] = mean[s + 2:n]
         self._first[s:n - 2] = self._first[s + 2:n]
-        P[s:n - 2, :n] = P[s + 2:n, :n]
-        P[:n - 2, s:n - 2] = P[:n - 2, s + 2:n]
+        self._P.remove(s, n)
         self._n = n - 2
         self._ids.remove(landmark_id)
         for lid, slot in self._slot.items():
@@ -217,21 +283,11 @@ class EkfSlam:
 
     def landmark_covariances(self) -> np.ndarray:
         """(N, 3) array of [cxx, cxy, cyy] of every landmark, in slot order."""
-        s = np.arange(3, self._n, 2)
-        P = self._P
-        return np.stack([P[s, s], P[s + 1, s], P[s + 1, s + 1]], axis=1)
+        return self._P.landmark_entries(self._n)
 
     def _columns(self, slots) -> np.ndarray:
-        """Full columns of P for the robot and the given landmark slots: n x (3 + 2 len(slots)).
-
-        Assembled from the stored lower triangle: rows at or below a column come from that
-        column, rows above it from the transposed row.
-        """
-        n = self._n
-        P = self._P[:n, :n]
-        cols = np.array([0, 1, 2, *(x for s in slots for x in (s, s + 1))])
-        below = np.arange(n)[:, None] >= cols
-        return np.where(below, P[:, cols], P[cols].T)
+        """Full columns of P for the robot and the given landmark slots: n x (3 + 2 len(slots))."""
+        return self._P.columns(self._n, np.array([0, 1, 2, *(x for s in slots for x in (s, s + 1))]))
 
     # -- predict ------------------------------------------------------------------------------
     def predict(self, v: float, omega: float, dt: float, v_std=None, omega_std=None) -> None:
@@ -262,7 +318,7 @@ class EkfSlam:
             cfg.pose_noise_std,
         )
         prr = fx @ self._block(0, 3) @ fx.T + q
-        cross = self._P[3:n, :3] @ fx.T
+        cross = self._P.pose_cross(n) @ fx.T
         return PreparedPredict(new_pose, 0.5 * (prr + prr.T), cross, self._version)
 
     def apply_predict(self, prepared: "PreparedPredict") -> None:
@@ -273,8 +329,7 @@ class EkfSlam:
         self._version += 1
         self._mean[:3] = prepared.pose
         self._predicted_xy[:] = prepared.pose[:2]
-        self._P[:3, :3] = prepared.pose_cov
-        self._P[3:n, :3] = prepared.cross
+        self._P.set_pose(n, prepared.pose_cov, prepared.cross)
 
     # -- update ---------------------------------------------------------------------------------
     def update(self, observations, range_std=None, bearing_std=None) -> UpdateResult:
@@ -357,16 +412,15 @@ class EkfSlam:
             #                             = P + W K^T + K W^T  with W = K S / 2 - PHt.
             K = L @ chol_inv  # P H^T S^-1
             W = 0.5 * (K @ S) - PHt
-            syr2k_lower(self._P, n, W, K, 1.0)
+            self._P.add_symmetric_outer(n, W, K, 1.0)
         else:
-            syrk_lower(self._P, n, L, -1.0)
+            self._P.add_outer(n, L, -1.0)
         return UpdateResult(nu, S, nis, len(nu), accepted, rejected)
 
     # -- augmentation -------------------------------------------------------------------------
     def _add_landmark(self, ob: Observation, r_var: float, b_var: float) -> None:
         n = self._n
         self._reserve(n + 2)
-        P = self._P
         pose = self._mean[:3]
         m, gx, gz = inverse_observation(pose, (ob.range, ob.bearing))
         if self.config.first_estimate_jacobians:
@@ -375,9 +429,8 @@ class EkfSlam:
             gx[0, 2] = self._predicted_xy[1] - m[1]
             gx[1, 2] = m[0] - self._predicted_xy[0]
         robot = self._columns([])  # n x 3
-        P[n : n + 2, :n] = gx @ robot.T
         mm = gx @ robot[:3] @ gx.T + (gz * np.array(ob.variances(r_var, b_var))) @ gz.T
-        P[n : n + 2, n : n + 2] = 0.5 * (mm + mm.T)
+        self._P.append(n, gx @ robot.T, 0.5 * (mm + mm.T))
         self._mean[n : n + 2] = m
         self._first[n : n + 2] = m
         self._slot[ob.landmark_id] = n
@@ -385,18 +438,17 @@ class EkfSlam:
         self._n = n + 2
 
     def _reserve(self, size: int) -> None:
-        cap = self._P.shape[0]
+        cap = self._P.capacity
         if size <= cap:
             return
         new_cap = max(size, 2 * cap - 3)
         n = self._n
-        P = np.zeros((new_cap, new_cap))
-        P[:n, :n] = self._P[:n, :n]
+        self._P.grow(new_cap, n)
         mean = np.zeros(new_cap)
         mean[:n] = self._mean[:n]
         first = np.zeros(new_cap)
         first[:n] = self._first[:n]
-        self._P, self._mean, self._first = P, mean, first
+        self._mean, self._first = mean, first
 
 
 def _linearize(x: np.ndarray, oc: np.ndarray, z: np.ndarray, at: np.ndarray | None = None):
