@@ -46,33 +46,65 @@ def sinc_prime(h):
     return np.where(small, _sinc_prime_series(h, h * h), (np.cos(h) - np.sin(h) / safe) / safe)
 
 
+def _trig(x):
+    """cos and sin for a float (math: fast) or an array (NumPy)."""
+    return (math.cos, math.sin) if isinstance(x, float) else (np.cos, np.sin)
+
+
+def _matrix(rows) -> np.ndarray:
+    """A matrix from rows of floats, or a stack (N, r, c) from rows of floats and length-N arrays."""
+    if all(isinstance(v, float | int) for row in rows for v in row):
+        return np.array(rows, dtype=float)
+    n = next(len(v) for row in rows for v in row if not isinstance(v, float | int))
+    out = np.empty((n, len(rows), len(rows[0])))
+    for i, row in enumerate(rows):
+        for j, v in enumerate(row):
+            out[:, i, j] = v
+    return out
+
+
+def arc(v, omega, dt):
+    """The exact arc of one unicycle step, the model's core: half the turn ``h = omega dt / 2``
+    and the chord ``v dt sinc(h)`` (the step runs along the chord at heading ``theta + h``).
+    Floats or arrays."""
+    h = 0.5 * omega * dt
+    return h, v * dt * sinc(h)
+
+
 def motion(pose, v: float, omega: float, dt: float) -> np.ndarray:
     """Exact-arc unicycle step: the pose after driving (v, omega) for dt seconds."""
     x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
-    h = 0.5 * omega * dt
-    chord = v * dt * sinc(h)
+    h, chord = arc(v, omega, dt)
     c = th + h
     return np.array([x + chord * math.cos(c), y + chord * math.sin(c), wrap_angle(th + omega * dt)])
 
 
-def motion_jacobians(pose, v: float, omega: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Jacobians of :func:`motion`: ``F_x`` (3x3, to the pose) and ``F_u`` (3x2, to (v, omega))."""
-    th = float(pose[2])
-    h = 0.5 * omega * dt
+def motion_increment(v, omega, dt):
+    """The step of :func:`motion` in the frame of the pose it starts from: (dx, dy, dtheta), for
+    floats or arrays of controls."""
+    h, chord = arc(v, omega, dt)
+    cos, sin = _trig(h)
+    return chord * cos(h), chord * sin(h), omega * dt
+
+
+def motion_jacobians(pose, v, omega, dt) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians of :func:`motion`: ``F_x`` (3x3, to the pose) and ``F_u`` (3x2, to (v, omega)).
+    With arrays (poses N x 3, controls of length N) they are stacks (N, 3, 3) and (N, 3, 2)."""
+    th = pose[..., 2] if isinstance(pose, np.ndarray) and pose.ndim == 2 else float(pose[2])
+    h, chord = arc(v, omega, dt)
     s = sinc(h)
     ds = sinc_prime(h)
     c = th + h
-    cc, sc = math.cos(c), math.sin(c)
-    chord = v * dt * s
-    fx = np.array([[1.0, 0.0, -chord * sc], [0.0, 1.0, chord * cc], [0.0, 0.0, 1.0]])
+    cos, sin = _trig(c)
+    cc, sc = cos(c), sin(c)
+    fx = _matrix([[1.0, 0.0, -chord * sc], [0.0, 1.0, chord * cc], [0.0, 0.0, 1.0]])
     half_dt = 0.5 * dt
-    fu = np.array(
-        [
-            [dt * s * cc, v * dt * half_dt * (ds * cc - s * sc)],
-            [dt * s * sc, v * dt * half_dt * (ds * sc + s * cc)],
-            [0.0, dt],
-        ]
-    )
+    zero = 0.0 if isinstance(dt, float | int) else np.zeros_like(dt)
+    fu = _matrix([
+        [dt * s * cc, v * dt * half_dt * (ds * cc - s * sc)],
+        [dt * s * sc, v * dt * half_dt * (ds * sc + s * cc)],
+        [zero, dt],
+    ])
     return fx, fu
 
 

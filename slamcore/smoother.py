@@ -27,7 +27,7 @@ from scipy.linalg import cho_solve_banded, cholesky_banded
 
 from slamcore.angles import wrap_angles
 from slamcore.consistency import chi2_quantile
-from slamcore.models import range_bearing_jacobian, sinc, sinc_prime
+from slamcore.models import motion_increment, motion_jacobians, range_bearing_jacobian
 
 # Per-step floor of the odometry noise: a unicycle step's control noise is rank 2 (no sideways
 # motion at all, nothing at all while stopped), which an information matrix cannot invert.
@@ -81,20 +81,10 @@ class SmoothedRun:
     initial_cost: float  # of the initial guess, with every sighting
 
 
-def control_jacobian(v, omega, dt) -> np.ndarray:
-    """F_u of :func:`slamcore.models.motion_jacobians` for arrays of controls (N, 3, 2), in the
-    frame of the pose the step starts from."""
-    h = 0.5 * omega * dt
-    s, ds = sinc(h), sinc_prime(h)
-    ch, sh = np.cos(h), np.sin(h)
-    half = v * dt * 0.5 * dt
-    fu = np.zeros((len(v), 3, 2))
-    fu[:, 0, 0] = dt * s * ch
-    fu[:, 1, 0] = dt * s * sh
-    fu[:, 0, 1] = half * (ds * ch - s * sh)
-    fu[:, 1, 1] = half * (ds * sh + s * ch)
-    fu[:, 2, 1] = dt
-    return fu
+def control_jacobian(controls: Controls) -> np.ndarray:
+    """F_u of :func:`slamcore.models.motion_jacobians` for every control (N, 3, 2), in the frame of
+    the pose its step starts from."""
+    return motion_jacobians(np.zeros((len(controls.v), 3)), controls.v, controls.omega, controls.dt)[1]
 
 
 def _t(m: np.ndarray) -> np.ndarray:
@@ -111,7 +101,7 @@ def odometry_information(controls: Controls, pose_noise_std=None) -> np.ndarray:
     """Inverse covariance (N, 3, 3) of each odometry residual, in the frame of the pose it
     starts from (so it does not depend on the estimate): the control noise through ``F_u``,
     the floor above and the optional additive pose noise (taken as the same in every direction)."""
-    fu = control_jacobian(controls.v, controls.omega, controls.dt)
+    fu = control_jacobian(controls)
     m = np.stack([controls.v_std ** 2, controls.omega_std ** 2], axis=1)
     q = (fu * m[:, None, :]) @ np.transpose(fu, (0, 2, 1))
     xy = np.square(SLIP * controls.v_std * controls.dt) + MIN_STD ** 2
@@ -154,11 +144,10 @@ class Problem:
         prev = poses[:-1]
         c, s = np.cos(prev[:, 2]), np.sin(prev[:, 2])
         step = poses[1:, :2] - prev[:, :2]
-        h = 0.5 * self.u.omega * self.u.dt
-        chord = self.u.v * self.u.dt * sinc(h)
-        e = np.stack([c * step[:, 0] + s * step[:, 1] - chord * np.cos(h),
-                      -s * step[:, 0] + c * step[:, 1] - chord * np.sin(h),
-                      wrap_angles(poses[1:, 2] - prev[:, 2] - self.u.omega * self.u.dt)], axis=1)
+        dx, dy, dth = motion_increment(self.u.v, self.u.omega, self.u.dt)
+        e = np.stack([c * step[:, 0] + s * step[:, 1] - dx,
+                      -s * step[:, 0] + c * step[:, 1] - dy,
+                      wrap_angles(poses[1:, 2] - prev[:, 2] - dth)], axis=1)
         return e, c, s, step
 
     def _observation(self, poses, landmarks):

@@ -12,6 +12,7 @@ from nodes.mcapwriter import McapRecorder
 from schemas import Keys, MapEstimate, PoseEstimate, decode
 from slamcore import EkfSlam, FilterConfig, Observation, motion, motion_jacobians, observe
 from slamcore.angles import wrap_angle
+from slamcore.models import motion_increment
 from slamcore.simulation import LOOP_COMMANDS, command_at, sightings_of, simulated_run
 from slamcore.smoother import (
     Controls,
@@ -32,14 +33,23 @@ from zslam.smooth import smooth_log
 V_STD, W_STD, R_STD, B_STD = 0.05, 0.03, 0.05, 0.01
 
 
-def test_control_jacobian_matches_the_motion_model():
+def test_the_motion_model_on_arrays_agrees_with_it_on_floats():
+    """The smoother runs slamcore.models' one motion model on arrays of controls: the stacked
+    Jacobians, the body-frame increment and F_u at the start frame equal the scalar path's."""
     rng = np.random.default_rng(0)
     v = rng.uniform(-1, 2, 50)
     w = np.r_[rng.uniform(-2, 2, 45), [0.0, 1e-9, -1e-5, 1e-3, 5e-3]]
     dt = rng.uniform(1e-4, 0.5, 50)
-    fu = control_jacobian(v, w, dt)
+    poses = rng.uniform(-3, 3, (50, 3))
+    fx, fu = motion_jacobians(poses, v, w, dt)
+    dx, dy, dth = motion_increment(v, w, dt)
+    fu0 = control_jacobian(Controls(v, w, dt, np.full(50, V_STD), np.full(50, W_STD)))
     for k in range(50):
-        np.testing.assert_allclose(fu[k], motion_jacobians((0.0, 0.0, 0.0), v[k], w[k], dt[k])[1], atol=1e-12)
+        fx_k, fu_k = motion_jacobians(poses[k], v[k], w[k], dt[k])
+        np.testing.assert_allclose(fx[k], fx_k, atol=1e-12)
+        np.testing.assert_allclose(fu[k], fu_k, atol=1e-12)
+        np.testing.assert_allclose(fu0[k], motion_jacobians((0.0, 0.0, 0.0), v[k], w[k], dt[k])[1], atol=1e-12)
+        np.testing.assert_allclose([dx[k], dy[k], dth[k]], motion((0.0, 0.0, 0.0), v[k], w[k], dt[k]), atol=1e-12)
 
 
 def _random_problem(rng, n_controls=6, n_landmarks=2):

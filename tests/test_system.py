@@ -93,7 +93,18 @@ def test_launch_records_every_channel_and_an_outside_client_decodes_estimates(ns
                          capture_output=True, text=True, timeout=60)
     with zenoh.open(zenoh_config("client", [endpoint], ())) as session:
         replies = list(session.get(Keys(ns).estimate_state, timeout=10.0))
+    # the same through zslam's own commands, keys relative to --ns
+    got = subprocess.run([*ZSLAM, "get", "--connect", endpoint, "--ns", ns], capture_output=True, text=True,
+                         timeout=60)
+    echoed = subprocess.run([*ZSLAM, "echo", "estimate/pose", "--connect", endpoint, "--ns", ns, "--count", "3"],
+                            capture_output=True, text=True, timeout=60)
     rc, stdout, stderr = finish(proc)
+    assert got.returncode == 0, got.stderr
+    (line,) = got.stdout.splitlines()
+    got_state = json.loads(line)
+    assert got_state["key"] == f"{ns}/estimate/state" and len(got_state["message"]["mean"]) >= 3
+    assert echoed.returncode == 0, echoed.stderr
+    assert [json.loads(e)["key"] for e in echoed.stdout.splitlines()] == [f"{ns}/estimate/pose"] * 3
     assert len(replies) == 1 and replies[0].ok is not None, replies
     state = decode(StateSnapshot, replies[0].ok.payload.to_bytes())
     n = 3 + 2 * len(state.landmark_ids)
@@ -356,6 +367,22 @@ def test_cli_errors_are_one_line_with_nonzero_exit(tmp_path):
         assert last.startswith("zslam: error: ") and text in last, res.stderr
         if "-v" not in argv:
             assert res.stderr.strip().count("\n") == 0, res.stderr
+
+
+def test_a_node_with_no_router_and_a_launch_on_a_busy_port_say_what_to_do(ns):
+    nobody = free_tcp_endpoint()
+    res = subprocess.run([*ZSLAM, "node", "sensor", "--ns", ns, "--connect", nobody], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 2
+    assert res.stderr.strip() == (f"zslam: error: cannot connect to {nobody}: nothing answers there; start "
+                                  "`zslam launch` (or a Zenoh router) first, or point --connect at one")
+    busy = free_tcp_endpoint()
+    with zenoh.open(zenoh_config("router", (), [busy])):
+        res = subprocess.run([*ZSLAM, "launch", "--ns", ns, "--listen", busy, "--duration", "1"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"zslam: error: cannot listen on {busy}: the address is in use") and "--listen" in last
 
 
 def test_jcbb_with_clutter_replays_byte_identical(ns, tmp_path):
