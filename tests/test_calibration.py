@@ -1,0 +1,91 @@
+"""The calibration fits on synthetic data with known answers: each recovers what was put in."""
+
+import math
+
+import numpy as np
+
+from slamcore.calibration import (
+    camera_calibration,
+    command_lag,
+    corrected_sighting,
+    motion_scales,
+    range_noise_model,
+    trimmed_std,
+)
+from slamcore.models import motion, observe
+
+
+def test_odometry_scales_and_curvature_are_recovered():
+    rng = np.random.default_rng(1)
+    cmd_s = rng.uniform(0.0, 1.0, 300)
+    cmd_th = rng.uniform(-1.0, 1.0, 300)
+    true_s, true_th = 0.93 * cmd_s, 0.9 * cmd_th - 0.025 * cmd_s
+    v_scale, omega_scale, curvature = motion_scales(cmd_s, cmd_th, true_s, true_th)
+    assert math.isclose(v_scale, 0.93, abs_tol=1e-9)
+    assert math.isclose(omega_scale, 0.9, abs_tol=1e-9) and math.isclose(curvature, -0.025, abs_tol=1e-9)
+    assert motion_scales(cmd_s[:5], cmd_th[:5], true_s[:5], true_th[:5]) == (1.0, 1.0, 0.0)  # too little motion
+
+
+def _drive(rng, seconds=60.0, lag_s=0.25, cmd_dt=0.1, gt_dt=0.01):
+    """Commands every cmd_dt (held for 1 s), and the true poses every gt_dt of a robot that
+    executes each command lag_s after it was logged."""
+    n = int(seconds / cmd_dt)
+    held = np.repeat(np.stack([rng.uniform(0.2, 0.6, n // 10), rng.uniform(-1.0, 1.0, n // 10)], 1), 10, 0)
+    od_t = (np.arange(n) * cmd_dt * 1e9).astype(np.int64)
+    gt_t = (np.arange(int(seconds / gt_dt)) * gt_dt * 1e9).astype(np.int64)
+    pose, gt = np.zeros(3), []
+    for t in gt_t:
+        gt.append(pose)
+        k = int((t / 1e9 - lag_s) // cmd_dt)
+        v, w = held[k] if k >= 0 else (0.0, 0.0)
+        pose = motion(pose, v, w, gt_dt)
+    return gt_t, np.array(gt), od_t, held
+
+
+def test_the_command_lag_is_found_from_the_data():
+    gt_t, gt, od_t, od_u = _drive(np.random.default_rng(2), lag_s=0.25)
+    assert command_lag(gt_t, gt, od_t, od_u) == 250_000_000
+    gt_t, gt, od_t, od_u = _drive(np.random.default_rng(3), lag_s=0.0)
+    assert command_lag(gt_t, gt, od_t, od_u) == 0
+
+
+def test_the_cameras_depth_scale_and_bearing_errors_are_recovered():
+    rng = np.random.default_rng(4)
+    gt_t = (np.arange(2000) * 1e7).astype(np.int64)
+    gt = np.stack([np.cos(gt_t / 4e9), np.sin(gt_t / 4e9), gt_t / 4e9 + math.pi / 2], 1)
+    landmarks = {i: tuple(rng.uniform(-4, 4, 2)) for i in range(15)}
+    true_cal = {"range_scale": 1.03, "bearing_offset": 0.02, "bearing_scale_error": 0.05}
+    scans = {}
+    for t, pose in zip(gt_t[::10], gt[::10]):
+        sightings = []
+        for slot, lm in landmarks.items():
+            r, b = observe(pose, lm)
+            if abs(b) < 0.6 and r > 0.3:
+                b_meas = (b + true_cal["bearing_offset"]) / (1.0 - true_cal["bearing_scale_error"])
+                r_meas = r * math.cos(b_meas) / true_cal["range_scale"]
+                sightings.append((r_meas + rng.normal(0, 1e-4), b_meas + rng.normal(0, 1e-5), slot))
+        scans[int(t)] = sightings
+    cal = camera_calibration(gt_t, gt, scans, landmarks)
+    for k, want in true_cal.items():
+        assert math.isclose(cal[k], want, abs_tol=2e-3), (k, cal[k], want)
+    # applied, the calibration gives back the true distance and bearing
+    t0 = next(t for t in scans if scans[t])
+    r_meas, b_meas, slot = scans[t0][0]
+    r_true, b_true = observe(gt[list(gt_t).index(t0)], landmarks[slot])
+    r, b = corrected_sighting(r_meas, b_meas, cal)
+    assert abs(r - r_true) < 0.01 and abs(b - b_true) < 1e-3
+
+
+def test_a_range_sigma_that_grows_with_range_is_recovered():
+    rng = np.random.default_rng(5)
+    true_range = rng.uniform(0.5, 6.0, 40_000)
+    residual = rng.normal(0.0, np.sqrt(0.05 ** 2 + (0.04 * true_range) ** 2))
+    s0, k = range_noise_model(true_range, residual)
+    assert abs(s0 - 0.05) < 0.01 and abs(k - 0.04) < 0.004
+
+
+def test_the_trimmed_spread_ignores_gross_outliers_only():
+    rng = np.random.default_rng(6)
+    x = rng.normal(0.0, 0.1, 5000)
+    with_outliers = np.r_[x, np.full(50, 40.0)]
+    assert abs(trimmed_std(with_outliers) - 0.1) < 0.005 and np.std(with_outliers) > 3
