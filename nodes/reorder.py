@@ -95,13 +95,6 @@ class StreamSequencer:
         """The lowest seq held back (waiting for an earlier one), if any."""
         return min(self._pending, default=None)
 
-    def waiting_for(self) -> list[int]:
-        """The seqs not yet received below the highest held one (or the end marker's last)."""
-        top = max(self._pending, default=self.next_seq - 1)
-        if self.last_seq is not None:
-            top = max(top, self.last_seq)
-        return [s for s in range(self.next_seq, top + 1) if s not in self._pending]
-
 
 _ABSENT = object()
 

@@ -221,6 +221,20 @@ def test_hostile_inputs_are_refused_for_the_same_reason_in_any_order_and_change_
         assert cause in causes
 
 
+def test_a_hole_that_holds_back_too_much_is_given_up_and_what_waited_goes_on():
+    """A live stream that lost a seq but goes on: once more than ``gap_limit`` later messages
+    wait behind the hole, the hole is declared missing and they are consumed in order."""
+    logic = EstimatorLogic(small_scenario().estimator, KEYS)
+    logic.gap_limit = 10
+    for seq in [s for s in range(30) if s != 5]:
+        logic.on_input(KEYS.odom, encode(Odometry(stamp_ns=(seq + 1) * 100, seq=seq, v=1.0, omega=0.0, dt=0.1)))
+        logic.on_input(KEYS.scan, encode(RangeBearingScan(stamp_ns=(seq + 1) * 100, seq=seq, observations=[])))
+    odom = logic.accounting()["odom"]
+    assert odom["missing_seqs"] == [5] and odom["held"] == 0
+    assert logic.input_seq["odom"] >= 28  # the stream went on past the hole
+    assert "odom: 1 input seq(s) never arrived: 5" in logic.problems()
+
+
 def test_a_seq_that_never_arrives_is_named_when_the_stream_ends():
     inputs = generate_inputs(small_scenario(), KEYS)
     data = [(k, d) for k, d in inputs if k in (KEYS.odom, KEYS.scan)]

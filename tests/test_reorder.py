@@ -80,7 +80,6 @@ def test_sequencer_takes_each_seq_once_in_order():
     assert sq.offer(1, "b again") == "duplicate seq"
     assert sq.offer(5, "e") is None and sq.offer(5, "e again") == "duplicate seq"
     assert sq.offer(13, "far") == "seq too far ahead of the stream"
-    assert sq.waiting_for() == [3, 4]
     assert sq.set_end(4) == [(5, "e")]  # past the end marker: handed back, refused
     assert sq.offer(9, "after") == "seq after the stream's end marker"
     assert not sq.complete
