@@ -2,25 +2,23 @@
 
 Prints one JSON line per landmark count with the median step time, the dense seed-style
 reference's time on the same inputs, the memory floor (one in-place pass over P of the same size)
-and the step's peak traced memory. Usage: python benchmarks/ekf_step.py --json [--sizes 10 100]
+and the step's peak traced memory.
+
+Usage, from the repository root: python -m benchmarks.ekf_step --json [--sizes 10 100]
 """
 
 import argparse
 import json
-import pathlib
 import statistics
-import sys
 import time
 import tracemalloc
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-
-from slamcore import EkfSlam, FilterConfig, Observation, observe  # noqa: E402
-from slamcore.models import motion_jacobians, process_noise  # noqa: E402
-from tests import seed_reference as dense  # noqa: E402
+from slamcore import EkfSlam, FilterConfig, Observation, observe
+from slamcore.models import motion_jacobians, process_noise
+from tests import seed_reference as dense  # the seed's dense EKF, the test oracle
 
 K_OBSERVED = 10
 CONFIG = FilterConfig(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02, gate_prob=None)

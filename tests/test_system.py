@@ -318,8 +318,7 @@ def test_an_estimator_paused_longer_than_the_stall_timeout_changes_nothing(ns, t
     proc = start(["replay", str(src), "--out", str(out), "--rate", "4"])  # about 15 s
     wait_for(lambda: _pid_of(proc, "estimator") is not None and out.exists() and out.stat().st_size > 0, 60,
              "the estimator")
-    pid = _pid_of(proc, "estimator")
-    time.sleep(1.0)  # let it get going: the pause must fall in the middle of the stream
+    pid = _pid_of(proc, "estimator")  # the paced stream takes about 15 s: the pause falls inside it
     os.kill(pid, signal.SIGSTOP)
     time.sleep(small_scenario().estimator.stall_timeout + 2.0)  # the pause itself is what is tested
     os.kill(pid, signal.SIGCONT)

@@ -146,3 +146,25 @@ def test_plot_writes_a_png_of_the_requested_size(run_log, tmp_path):
     assert res.returncode == 0, res.stderr
     assert png_size(out) == (1200, 700)
     assert out.stat().st_size > 30_000  # a drawn figure, not an empty canvas
+
+
+@pytest.mark.slow
+def test_plot_draws_a_log_without_pose_truth(run_log, tmp_path):
+    """A real run (Victoria Park, say) has no truth/pose: the picture shows the estimate, the map
+    and the filter's own consistency instead of refusing."""
+    pytest.importorskip("matplotlib")
+    path, _, _ = run_log
+    no_truth = tmp_path / "no_truth.mcap"
+    rec = McapRecorder(no_truth, KEYS)
+    for topic, _, _, data in read_log(path).messages:
+        if topic not in (KEYS.truth_pose, KEYS.truth_landmarks, KEYS.truth_associations):
+            rec.write(topic, data)
+    rec.finish()
+    out = tmp_path / "no_truth.png"
+    res = subprocess.run([sys.executable, "-m", "zslam", "plot", str(no_truth), "--out", str(out), "--width", "800",
+                          "--height", "500"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert png_size(out) == (800, 500) and out.stat().st_size > 20_000
+    ev = subprocess.run([sys.executable, "-m", "zslam", "eval", str(no_truth)], cwd=ROOT, capture_output=True,
+                        text=True, timeout=120)
+    assert ev.returncode == 2 and "no truth/pose channel" in ev.stderr  # scoring still needs the truth
