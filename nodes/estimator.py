@@ -464,7 +464,7 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
                 out[s] = 0.0
             else:
                 if late:
-                    idle_since[s] = since = max(since, now)
+                    idle_since[s] = since = now
                 out[s] = now - since
         return out
 

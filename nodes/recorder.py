@@ -50,9 +50,7 @@ async def run(ctx, out_path: str, metadata: dict[str, str], attachments, expect_
                 if key.startswith(ack_prefix):
                     continue
                 seq = rec.write(key, data)
-                acker.received(key)
-                if not len(ctx.inbox):
-                    acker.idle()
+                acker.received(key, drained=not len(ctx.inbox))
                 if seq is not None:
                     streams.seen(key, seq)
                 if key in final_diag and _is_final(data):

@@ -83,9 +83,7 @@ async def run(ctx, scenario: Scenario, flow: dict[str, list[str]] | None = None)
                         ctx.pubs.put(k, msg)
                         if k == keys.scan:
                             sent = (msg.seq, msg.stamp_ns)
-                acker.received(key)
-                if not len(ctx.inbox):
-                    acker.idle()
+                acker.received(key, drained=not len(ctx.inbox))
             else:
                 eos = decode_or_drop(EndOfStream, key, data, drops)
                 if eos is not None and eos.stream == "truth/pose":

@@ -37,9 +37,7 @@ async def run(ctx, rrd: str | None) -> int:
             if key.startswith(keys.ns + "/ack/"):
                 continue
             logger.on_message(key, data)
-            acker.received(key)
-            if not len(ctx.inbox):
-                acker.idle()
+            acker.received(key, drained=not len(ctx.inbox))
             try:
                 if key == eos_key:
                     eos = decode(EndOfStream, data)

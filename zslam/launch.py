@@ -9,7 +9,6 @@ named, the others are stopped in the same order and the recorder still finishes 
 import asyncio
 import contextlib
 import datetime
-import json
 import math
 import os
 import pathlib
@@ -21,11 +20,9 @@ import time
 
 import zenoh
 
-from nodes.reorder import CompletionTracker, seq_ranges
 from nodes.runtime import open_session, zenoh_config
 from nodes.support import DEFAULT_ENDPOINT, add_zenoh_arguments
 from schemas import (
-    EndOfStream,
     Keys,
     LandmarkLayout,
     MapEstimate,
@@ -37,7 +34,7 @@ from schemas import (
 from schemas.errors import ZslamError
 from schemas.scenario import ASSOCIATIONS
 from zslam import common
-from zslam.logread import LogReader
+from zslam.logread import LogCheck, LogReader
 
 INTERRUPT_GRACE_S = 20.0  # after Ctrl-C, how long the nodes may take to finish from the end markers
 NODE_ORDER = ("sim", "sensor", "estimator", "viewer", "recorder")  # shutdown order
@@ -260,50 +257,6 @@ async def _monitor(nodes, watcher, stop, progress, scenario, rate) -> str | None
         await asyncio.sleep(0.05)
 
 
-class LogCheck:
-    """What makes a launch's log incomplete, gathered message by message: an expected end marker
-    missing, a gap in a stream below its end marker's last seq, or the estimator's own account of
-    its inputs (a seq never received, a stalled stream)."""
-
-    def __init__(self, keys: Keys, expected_eos=EXPECTED_EOS):
-        self.keys = keys
-        self.expected_eos = expected_eos
-        self.tracker = CompletionTracker()
-        self.pairs: set[str] = set()
-        self.diag = None
-        self._eos_prefix = keys.ns + "/eos/"
-
-    def add(self, topic: str, seq: int, data: bytes) -> None:
-        """One message (``seq``: the MCAP sequence, which the recorder sets to the message's seq)."""
-        if topic.startswith(self._eos_prefix):
-            with contextlib.suppress(SchemaError):
-                eos = decode(EndOfStream, data)
-                self.pairs.add(f"{topic[len(self._eos_prefix):]}:{eos.stream}")
-                self.tracker.ended(f"{self.keys.ns}/{eos.stream}", eos.last_seq)
-        elif topic == self.keys.diag("estimator"):
-            with contextlib.suppress(ValueError):
-                d = json.loads(data)
-                if d.get("final") or self.diag is None or not self.diag.get("final"):
-                    self.diag = d
-        else:
-            self.tracker.seen(topic, seq)
-
-    def problems(self) -> list[str]:
-        problems = []
-        missing_eos = sorted(set(self.expected_eos) - self.pairs)
-        if missing_eos:
-            problems.append(f"no end-of-stream marker for {', '.join(missing_eos)}")
-        for key in sorted(self.tracker.last_seq):
-            gaps = self.tracker.missing(key)
-            if gaps:
-                problems.append(f"{self.keys.suffix(key)}: seq(s) missing from the log: {seq_ranges(gaps)}")
-        if self.diag is None or not self.diag.get("final"):
-            problems.append("no final diagnostics from the estimator: its input accounting is unknown")
-        else:
-            problems += self.diag.get("problems", [])
-        return problems
-
-
 def _summary(out: pathlib.Path, wall: float, keys: Keys) -> list[str]:
     """The closing summary, read back from the log in one streaming pass; returns what is
     incomplete."""
@@ -311,7 +264,7 @@ def _summary(out: pathlib.Path, wall: float, keys: Keys) -> list[str]:
         print(f"no log written ({out})")
         return [f"no log written ({out})"]
     reader = LogReader(out)
-    check = LogCheck(keys)
+    check = LogCheck(keys, EXPECTED_EOS)
     counts: dict[str, int] = {}
     truth: dict[int, bytes] = {}
     last: dict[str, bytes] = {}  # the last estimate/pose, estimate/map and truth/landmarks

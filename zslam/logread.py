@@ -1,6 +1,8 @@
 """Reading MCAP logs back, even when the writer was killed (the indexed reader refuses such
 files; the stream reader reads forward up to the cut)."""
 
+import contextlib
+import json
 import pathlib
 from dataclasses import dataclass, field
 
@@ -8,6 +10,8 @@ from mcap.exceptions import McapError
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
+from nodes.reorder import CompletionTracker, seq_ranges
+from schemas import EndOfStream, Keys, SchemaError, decode
 from schemas.errors import LogError
 from schemas.scenario import Scenario, parse_scenario
 
@@ -106,3 +110,53 @@ def scenario_of(contents: LogContents) -> tuple[Scenario, str]:
     if not text:
         return Scenario(), ""
     return parse_scenario(text, "scenario stored in the log"), text
+
+
+class LogCheck:
+    """Whether a log, or the messages a command records, is complete, gathered message by message
+    (launch reads its log back through it, replay its estimator's answers): every expected end
+    marker (``node:stream``) in, every announced stream gap-free up to its end marker's last seq,
+    and the estimator's final account of its inputs, with no seq missing and no stall."""
+
+    def __init__(self, keys: Keys, expected_eos):
+        self.keys = keys
+        self.expected_eos = expected_eos
+        self.tracker = CompletionTracker()
+        self.pairs: set[str] = set()
+        self.diag = None
+        self._eos_prefix = keys.ns + "/eos/"
+
+    def add(self, topic: str, seq: int, data: bytes) -> None:
+        """One message (``seq``: the MCAP sequence, which the recorder sets to the message's seq)."""
+        if topic.startswith(self._eos_prefix):
+            with contextlib.suppress(SchemaError):
+                eos = decode(EndOfStream, data)
+                self.pairs.add(f"{topic[len(self._eos_prefix):]}:{eos.stream}")
+                self.tracker.ended(f"{self.keys.ns}/{eos.stream}", eos.last_seq)
+        elif topic == self.keys.diag("estimator"):
+            with contextlib.suppress(ValueError):
+                d = json.loads(data)
+                if d.get("final") or self.diag is None or not self.diag.get("final"):
+                    self.diag = d
+        else:
+            self.tracker.seen(topic, seq)
+
+    def complete(self) -> bool:
+        """Everything expected is in (the estimator's own account may still name problems)."""
+        return (set(self.expected_eos) <= self.pairs and self.tracker.complete()
+                and self.diag is not None and bool(self.diag.get("final")))
+
+    def problems(self) -> list[str]:
+        problems = []
+        missing_eos = sorted(set(self.expected_eos) - self.pairs)
+        if missing_eos:
+            problems.append(f"no end-of-stream marker for {', '.join(missing_eos)}")
+        for key in sorted(self.tracker.last_seq):
+            gaps = self.tracker.missing(key)
+            if gaps:
+                problems.append(f"{self.keys.suffix(key)}: seq(s) missing from the log: {seq_ranges(gaps)}")
+        if self.diag is None or not self.diag.get("final"):
+            problems.append("no final diagnostics from the estimator: its input accounting is unknown")
+        else:
+            problems += self.diag.get("problems", [])
+        return problems

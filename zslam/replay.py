@@ -9,7 +9,6 @@ with --in-process. Either way the new log holds the replayed inputs and the new 
 import argparse
 import asyncio
 import contextlib
-import json
 import os
 import pathlib
 import subprocess
@@ -21,13 +20,13 @@ import numpy as np
 
 from nodes.estimator import EstimatorLogic
 from nodes.mcapwriter import McapRecorder
-from nodes.reorder import RANKS, CompletionTracker, seq_ranges
+from nodes.reorder import RANKS, seq_ranges
 from nodes.support import add_zenoh_arguments, log
 from schemas import EndOfStream, Header, Keys, SchemaError, decode, encode
 from schemas.errors import ZslamError
 from schemas.scenario import ASSOCIATIONS, Scenario
 from zslam import common
-from zslam.logread import read_log, scenario_of
+from zslam.logread import LogCheck, read_log, scenario_of
 
 
 class ReplayInputs:
@@ -330,54 +329,28 @@ async def _wait(event: asyncio.Event, proc, timeout: float, what: str) -> None:
 
 
 class _Record:
-    """The estimator's messages into the output log until its end markers and every seq they
-    announce are in; keeps its last diagnostics (the estimator's own account of its inputs)."""
-
-    STREAMS = ("estimate/pose", "estimate/map", "estimate/stats")
+    """The estimator's messages into the output log until its end markers, every seq they
+    announce and its final diagnostics are in (a :class:`LogCheck`); remembers when anything
+    last came from it."""
 
     def __init__(self, rec: McapRecorder, keys: Keys):
         self.rec = rec
-        self.keys = keys
-        self.tracker = CompletionTracker()
-        self.streams = [f"{keys.ns}/{s}" for s in self.STREAMS]
-        self.last_diag: dict | None = None
+        self.check = LogCheck(keys, [f"estimator:{s}" for s in ("estimate/pose", "estimate/map", "estimate/stats")])
         self.last_message = time.monotonic()
 
-    def done(self) -> bool:
-        return self.tracker.complete(self.streams) and self.last_diag is not None and self.last_diag.get("final")
-
     async def run(self, inbox) -> None:
-        eos_key, diag_key = self.keys.eos("estimator"), self.keys.diag("estimator")
-        while not self.done():
+        while not self.check.complete():
             item = await inbox.next()
             if item is None:
                 return
             self.last_message = time.monotonic()
             key, data = item
             seq = self.rec.write(key, data)
-            if key == diag_key:
-                with contextlib.suppress(ValueError):
-                    diag = json.loads(data)
-                    if not (self.last_diag or {}).get("final"):
-                        self.last_diag = diag
-            elif seq is not None:
-                self.tracker.seen(key, seq)
-            if key == eos_key:
-                with contextlib.suppress(SchemaError):
-                    eos = decode(EndOfStream, data)
-                    self.tracker.ended(f"{self.keys.ns}/{eos.stream}", eos.last_seq)
+            if seq is not None:
+                self.check.add(key, seq, data)
 
     def problems(self) -> list[str]:
-        out = []
-        for key in self.streams:
-            missing = self.tracker.missing(key)
-            if missing:
-                out.append(f"{self.keys.suffix(key)}: output seq(s) missing: {seq_ranges(missing)}")
-        if not (self.last_diag or {}).get("final"):
-            out.append("no final diagnostics from the estimator: its input accounting is unknown")
-        else:
-            out += self.last_diag.get("problems", [])
-        return out
+        return self.check.problems()
 
 
 def default_out(log_path) -> pathlib.Path:
