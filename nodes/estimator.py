@@ -13,7 +13,7 @@ import time
 import msgspec
 import numpy as np
 
-from nodes.reorder import INPUT_STREAMS, ReorderBuffer, StreamSequencer, seq_ranges
+from nodes.reorder import INPUT_STREAMS, ReorderBuffer, StreamSequencer, format_runs, run_length
 from nodes.support import DropCounter, decode_or_drop
 from schemas import (
     EndOfStream,
@@ -182,11 +182,11 @@ class EstimatorLogic:
         sequencer = self.sequencers[stream]
         if last_seq is not None and sequencer.last_seq is None:
             sequencer.set_end(last_seq)
-        before = len(sequencer.missing)
+        before = len(sequencer.missing_runs)
         taken = sequencer.give_up_gaps()
-        lost = sequencer.missing[before:]
+        lost = sequencer.missing_runs[before:]
         if lost:
-            self.log.warning("%s: %d seq(s) never arrived: %s", stream, len(lost), seq_ranges(lost))
+            self.log.warning("%s: %d seq(s) never arrived: %s", stream, run_length(lost), format_runs(lost))
         out = self._accept(stream, taken)
         self.buffer.end(stream)
         out += [o for ev in self.buffer.pop_ready() for o in self._process(ev)]
@@ -237,7 +237,8 @@ class EstimatorLogic:
         out = {}
         for s, sq in self.sequencers.items():
             out[s] = {"last_seq": sq.last_seq, "consumed": self.consumed[s], "dropped": self.dropped[s],
-                      "missing": len(sq.missing), "missing_seqs": sq.missing[:20], "held": len(sq),
+                      "missing": sq.missing_count, "missing_runs": [list(r) for r in sq.missing_runs[:20]],
+                      "held": len(sq),
                       "ended": self.buffer.ended[s]}
         return out
 
@@ -247,7 +248,7 @@ class EstimatorLogic:
         for s, a in self.accounting().items():
             sq = self.sequencers[s]
             if a["missing"]:
-                out.append(f"{s}: {a['missing']} input seq(s) never arrived: {seq_ranges(sq.missing)}")
+                out.append(f"{s}: {a['missing']} input seq(s) never arrived: {format_runs(sq.missing_runs)}")
             if a["last_seq"] is None:
                 out.append(f"{s}: no end-of-stream marker (stream cut short)")
             elif a["held"] or sq.next_seq <= a["last_seq"]:

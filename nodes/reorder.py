@@ -21,16 +21,30 @@ RANKS = {"odom": 0, "scan": 1}
 INPUT_STREAMS = tuple(RANKS)
 
 
-def seq_ranges(seqs: list[int], limit: int = 8) -> str:
-    """'3, 7-9, 12' for [3, 7, 8, 9, 12] (the first ``limit`` runs, then '...')."""
-    runs: list[list[int]] = []
-    for s in seqs:
-        if runs and s == runs[-1][1] + 1:
-            runs[-1][1] = s
-        else:
-            runs.append([s, s])
+def format_runs(runs: list[tuple[int, int]], limit: int = 8) -> str:
+    """'3, 7-9, 12' for the runs [(3, 3), (7, 9), (12, 12)] (the first ``limit``, then '...')."""
     text = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs[:limit])
     return text + (", ..." if len(runs) > limit else "")
+
+
+def run_length(runs: list[tuple[int, int]]) -> int:
+    """How many seqs the runs hold."""
+    return sum(b - a + 1 for a, b in runs)
+
+
+def gaps(received, start: int, last: int) -> list[tuple[int, int]]:
+    """The runs of seqs from ``start`` to ``last`` not among ``received`` (ascending): work in
+    proportion to what was received, never to the span, which one bad end marker can make huge."""
+    runs, nxt = [], start
+    for s in received:
+        if s > last:
+            break
+        if s > nxt:
+            runs.append((nxt, s - 1))
+        nxt = max(nxt, s + 1)
+    if nxt <= last:
+        runs.append((nxt, last))
+    return runs
 
 
 class StreamSequencer:
@@ -41,7 +55,7 @@ class StreamSequencer:
         self.next_seq = 0
         self.last_seq: int | None = None  # from the end marker, once known
         self._pending: dict[int, object] = {}
-        self.missing: list[int] = []  # seqs declared lost (never received)
+        self.missing_runs: list[tuple[int, int]] = []  # seqs declared lost (never received)
 
     def __len__(self) -> int:
         return len(self._pending)
@@ -82,21 +96,24 @@ class StreamSequencer:
         if upto is None:
             upto = self.last_seq if self.last_seq is not None else max(self._pending, default=self.next_seq - 1)
         out = []
-        while self.next_seq <= upto:
-            item = self._pending.pop(self.next_seq, _ABSENT)
-            if item is _ABSENT:
-                self.missing.append(self.next_seq)
-            else:
-                out.append((self.next_seq, item))
-            self.next_seq += 1
+        for seq in sorted(s for s in self._pending if s <= upto):
+            if seq > self.next_seq:
+                self.missing_runs.append((self.next_seq, seq - 1))
+            out.append((seq, self._pending.pop(seq)))
+            self.next_seq = seq + 1
+        if upto >= self.next_seq:
+            self.missing_runs.append((self.next_seq, upto))
+            self.next_seq = upto + 1
         return out
+
+    @property
+    def missing_count(self) -> int:
+        return run_length(self.missing_runs)
 
     def lowest_held(self) -> int | None:
         """The lowest seq held back (waiting for an earlier one), if any."""
         return min(self._pending, default=None)
 
-
-_ABSENT = object()
 
 
 @dataclass(order=True)
@@ -207,16 +224,9 @@ class CompletionTracker:
         keys = self.last_seq.keys() if keys is None else keys
         return all(k in self.last_seq and self._next.get(k, 0) > self.last_seq[k] for k in keys)
 
-    def missing(self, key: str, limit: int = 20) -> list[int]:
-        """The first seqs up to the end marker's that were not seen."""
+    def missing_runs(self, key: str) -> list[tuple[int, int]]:
+        """The runs of seqs up to the end marker's that were not seen."""
         last = self.last_seq.get(key)
         if last is None:
             return []
-        ahead = self._ahead.get(key, set())
-        out = []
-        for s in range(self._next.get(key, 0), last + 1):
-            if s not in ahead:
-                out.append(s)
-                if len(out) >= limit:
-                    break
-        return out
+        return gaps(sorted(self._ahead.get(key, ())), self._next.get(key, 0), last)

@@ -8,6 +8,7 @@ import pytest
 from nodes.estimator import EstimatorLogic
 from nodes.inprocess import generate_inputs, run_estimator
 from schemas import (
+    EndOfStream,
     FilterStats,
     Keys,
     MapEstimate,
@@ -230,9 +231,25 @@ def test_a_hole_that_holds_back_too_much_is_given_up_and_what_waited_goes_on():
         logic.on_input(KEYS.odom, encode(Odometry(stamp_ns=(seq + 1) * 100, seq=seq, v=1.0, omega=0.0, dt=0.1)))
         logic.on_input(KEYS.scan, encode(RangeBearingScan(stamp_ns=(seq + 1) * 100, seq=seq, observations=[])))
     odom = logic.accounting()["odom"]
-    assert odom["missing_seqs"] == [5] and odom["held"] == 0
+    assert odom["missing_runs"] == [[5, 5]] and odom["held"] == 0
     assert logic.input_seq["odom"] >= 28  # the stream went on past the hole
     assert "odom: 1 input seq(s) never arrived: 5" in logic.problems()
+
+
+def test_an_end_marker_announcing_a_huge_seq_ends_loudly_at_once():
+    """A forged marker says odom goes on to seq 2**60: once the stream is silent the run ends,
+    naming the run of seqs that never came, in work bounded by what arrived."""
+    inputs = generate_inputs(small_scenario(), KEYS)
+    data = [(k, d) for k, d in inputs if k in (KEYS.odom, KEYS.scan)]
+    eos = [(k, d) for k, d in inputs if "/eos/" in k]
+    n_odom = sum(k == KEYS.odom for k, _ in data)
+    forged = (KEYS.eos("sim"), encode(EndOfStream(stamp_ns=1, seq=9, stream="odom", last_seq=2**60,
+                                                  last_stamp_ns=1)))
+    logic, _ = _feed([forged] + data + eos)
+    assert not logic.finished  # the first marker counts: it waits for the announced seqs
+    logic.poll({"odom": logic.cfg.stall_timeout + 1, "scan": 0.0})
+    assert logic.finished
+    assert logic.problems() == [f"odom: {2**60 - n_odom + 1} input seq(s) never arrived: {n_odom}-{2**60}"]
 
 
 def test_a_seq_that_never_arrives_is_named_when_the_stream_ends():
@@ -244,7 +261,7 @@ def test_a_seq_that_never_arrives_is_named_when_the_stream_ends():
     assert not logic.finished  # the end marker came, but seq 40 did not: it waits for it
     out += logic.poll({"odom": logic.cfg.stall_timeout + 1, "scan": 0.0})  # silence: it is lost
     assert logic.finished
-    assert logic.accounting()["odom"]["missing_seqs"] == [40]
+    assert logic.accounting()["odom"]["missing_runs"] == [[40, 40]]
     assert logic.problems() == ["odom: 1 input seq(s) never arrived: 40"]
     assert sum(k == KEYS.estimate_pose for k, _ in out) == len(data) - 1
 

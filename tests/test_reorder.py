@@ -5,7 +5,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nodes.reorder import CompletionTracker, ReorderBuffer, StreamSequencer, seq_ranges
+from nodes.reorder import CompletionTracker, ReorderBuffer, StreamSequencer, format_runs, gaps
 
 
 def interleavings(streams, rng, n):
@@ -83,7 +83,7 @@ def test_sequencer_takes_each_seq_once_in_order():
     assert sq.set_end(4) == [(5, "e")]  # past the end marker: handed back, refused
     assert sq.offer(9, "after") == "seq after the stream's end marker"
     assert not sq.complete
-    assert sq.give_up_gaps() == [] and sq.missing == [3, 4] and sq.complete
+    assert sq.give_up_gaps() == [] and sq.missing_runs == [(3, 4)] and sq.complete
 
 
 def test_giving_up_a_gap_releases_what_waited_behind_it():
@@ -92,7 +92,7 @@ def test_giving_up_a_gap_releases_what_waited_behind_it():
         sq.offer(seq, seq)
     assert sq.take() == [(0, 0)]
     assert sq.lowest_held() == 3
-    assert sq.give_up_gaps(sq.lowest_held() - 1) == [] and sq.missing == [1, 2]
+    assert sq.give_up_gaps(sq.lowest_held() - 1) == [] and sq.missing_runs == [(1, 2)]
     assert sq.take() == [(3, 3), (4, 4)]
 
 
@@ -122,7 +122,7 @@ def _run(arrivals, last_seq):
         accept(stream, sq.give_up_gaps())
         buf.end(stream)
         released += [e.item for e in buf.pop_ready()]
-    return released, sorted(set(refused)), {s: sq.missing for s, sq in seqs.items()}
+    return released, sorted(set(refused)), {s: sq.missing_runs for s, sq in seqs.items()}
 
 
 message = st.tuples(st.sampled_from(["odom", "scan"]), st.integers(0, 30), st.integers(0, 400))
@@ -151,7 +151,8 @@ def test_what_is_accepted_and_its_order_do_not_depend_on_arrival_order(messages,
     released, refused, missing = results[0]
     for s in ("odom", "scan"):
         got = {q for st_, q in released if st_ == s} | {q for st_, q, c in refused if st_ == s}
-        assert got | set(missing[s]) >= set(range(26))  # every seq up to the end is accounted for
+        lost = {q for a, b in missing[s] for q in range(a, b + 1)}
+        assert got | lost >= set(range(26))  # every seq up to the end is accounted for
 
 
 def test_completion_needs_every_seq_up_to_the_end_marker():
@@ -159,14 +160,26 @@ def test_completion_needs_every_seq_up_to_the_end_marker():
     for seq in (0, 1, 3):
         t.seen("k", seq)
     t.ended("k", 3)
-    assert not t.complete() and t.missing("k") == [2]
+    assert not t.complete() and t.missing_runs("k") == [(2, 2)]
     t.seen("k", 999)  # a far seq does not stand in for the missing one
     assert not t.complete()
     t.seen("k", 2)
-    assert t.complete() and t.missing("k") == []
+    assert t.complete() and t.missing_runs("k") == []
     assert not t.complete(["k", "other"])  # a stream without its end marker is not complete
 
 
-def test_seq_ranges_names_runs():
-    assert seq_ranges([3, 7, 8, 9, 12]) == "3, 7-9, 12"
-    assert seq_ranges(list(range(0, 40, 2)), limit=2) == "0, 2, ..."
+def test_runs_are_named_and_found_in_work_bounded_by_what_was_received():
+    assert format_runs([(3, 3), (7, 9), (12, 12)]) == "3, 7-9, 12"
+    assert format_runs([(a, a) for a in range(0, 40, 2)], limit=2) == "0, 2, ..."
+    assert gaps([0, 1, 3, 7, 8], 0, 10) == [(2, 2), (4, 6), (9, 10)]
+    huge = 2 ** 60  # one bad end marker: the answer is immediate, not a walk over the span
+    assert gaps([0, 1], 0, huge) == [(2, huge)]
+    sq = StreamSequencer()
+    sq.offer(0, "a")
+    sq.take()
+    sq.set_end(huge)
+    assert sq.give_up_gaps() == [] and sq.missing_runs == [(1, huge)] and sq.missing_count == huge
+    t = CompletionTracker()
+    t.seen("k", 0)
+    t.ended("k", huge)
+    assert t.missing_runs("k") == [(1, huge)]

@@ -10,7 +10,7 @@ from mcap.exceptions import McapError
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from nodes.reorder import CompletionTracker, seq_ranges
+from nodes.reorder import CompletionTracker, format_runs
 from schemas import EndOfStream, Keys, SchemaError, decode
 from schemas.errors import LogError
 from schemas.scenario import Scenario, parse_scenario
@@ -152,9 +152,9 @@ class LogCheck:
         if missing_eos:
             problems.append(f"no end-of-stream marker for {', '.join(missing_eos)}")
         for key in sorted(self.tracker.last_seq):
-            gaps = self.tracker.missing(key)
-            if gaps:
-                problems.append(f"{self.keys.suffix(key)}: seq(s) missing from the log: {seq_ranges(gaps)}")
+            runs = self.tracker.missing_runs(key)
+            if runs:
+                problems.append(f"{self.keys.suffix(key)}: seq(s) missing from the log: {format_runs(runs)}")
         if self.diag is None or not self.diag.get("final"):
             problems.append("no final diagnostics from the estimator: its input accounting is unknown")
         else:

@@ -20,7 +20,7 @@ import numpy as np
 
 from nodes.estimator import EstimatorLogic
 from nodes.mcapwriter import McapRecorder
-from nodes.reorder import RANKS, seq_ranges
+from nodes.reorder import RANKS, format_runs, gaps, run_length
 from nodes.support import add_zenoh_arguments, log
 from schemas import EndOfStream, Header, Keys, SchemaError, decode, encode
 from schemas.errors import ZslamError
@@ -71,7 +71,7 @@ class ReplayInputs:
         for stream, (last_seq, last_stamp) in self.end_marker.items():
             self.last_seq[stream], self.last_stamp[stream] = last_seq, last_stamp
         # seqs the log lacks below its end: the replay cannot be complete (it says so at the end)
-        self.holes = {s: [q for q in range(self.last_seq[s] + 1) if q not in seen[s]] for s in RANKS}
+        self.holes = {s: gaps(sorted(seen[s]), 0, self.last_seq[s]) for s in RANKS}
 
     def copy_truth(self, rec: McapRecorder) -> None:
         """Ground truth of the source log into the output, so it can be evaluated on its own."""
@@ -122,8 +122,8 @@ class ReplayInputs:
     def warn_holes(self) -> None:
         for stream, holes in self.holes.items():
             if holes:
-                log.warning("%s: the log lacks %d seq(s) below its last (%d): %s", stream, len(holes),
-                            self.last_seq[stream], seq_ranges(holes))
+                log.warning("%s: the log lacks %d seq(s) below its last (%d): %s", stream, run_length(holes),
+                            self.last_seq[stream], format_runs(holes))
 
 
 def _find_namespace(contents) -> str:
