@@ -66,3 +66,14 @@ def test_eval_of_a_cut_short_log_says_so_and_scores_what_is_there(tmp_path):
     assert res.returncode == 0, res.stderr
     assert "was cut short" in res.stderr and '"ate_aligned_rmse_m"' in res.stdout
     assert "was cut short" not in zslam("eval", str(whole), "--json").stderr
+
+
+def test_a_missing_viz_extra_is_one_line_that_says_how_to_install_it():
+    import pytest
+
+    from schemas.errors import ZslamError
+    from zslam.common import require_viz
+
+    with pytest.raises(ZslamError, match=r"^zslam view needs rerun-sdk: pip install 'zslam\[viz\]'$"):
+        require_viz("no_such_module_here", "rerun-sdk", "view")
+    require_viz("json", "json", "view")  # present: no error

@@ -5,6 +5,7 @@ import json
 import pathlib
 import sys
 
+from schemas.errors import ZslamError
 from schemas.scenario import ScenarioError, load_scenario
 
 REPO_SCENARIOS = pathlib.Path(__file__).resolve().parents[1] / "scenarios"
@@ -91,3 +92,11 @@ class Progress:
             sys.stderr.write("\n")
             sys.stderr.flush()
         self._last = ""
+
+
+def require_viz(module: str, package: str, command: str) -> None:
+    """Refuse, in one line, a command whose optional dependency (the viz extra) is missing."""
+    try:
+        importlib.import_module(module)
+    except ImportError:
+        raise ZslamError(f"zslam {command} needs {package}: pip install 'zslam[viz]'") from None

@@ -8,6 +8,7 @@ import numpy as np
 from schemas.errors import ZslamError
 from slamcore.consistency import chi2_bounds
 from slamcore.consistency import covariance_ellipse as ellipse
+from zslam.common import require_viz
 
 
 def add_arguments(parser) -> None:
@@ -19,10 +20,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        raise ZslamError("zslam plot needs matplotlib: pip install 'zslam[viz]'") from None
+    require_viz("matplotlib", "matplotlib", "plot")
     return _plot(args)
 
 

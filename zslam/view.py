@@ -5,7 +5,7 @@ import pathlib
 
 from nodes.rerun_logger import RerunLogger, has_display, open_recording
 from schemas.errors import ZslamError
-from zslam.common import Progress
+from zslam.common import Progress, require_viz
 from zslam.logread import read_log
 
 
@@ -39,10 +39,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    try:
-        import rerun  # noqa: F401
-    except ImportError:
-        raise ZslamError("zslam view needs rerun-sdk: pip install 'zslam[viz]'") from None
+    require_viz("rerun", "rerun-sdk", "view")
     return _view(args)
 
 
