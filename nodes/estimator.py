@@ -1,4 +1,4 @@
-"""The estimator: EKF-SLAM from slamcore behind a reorder buffer, and its Zenoh node.
+"""The estimator: EKF-SLAM (or FastSLAM 2.0) from slamcore behind a reorder buffer, and its Zenoh node.
 
 :class:`EstimatorLogic` is pure (no Zenoh, no clock): it takes raw input payloads and the current
 time, and returns the encoded output messages. The live node, ``zslam replay --in-process`` and
@@ -23,13 +23,16 @@ from schemas import (
     LandmarkEstimate,
     MapEstimate,
     Odometry,
+    ParticleFilterStats,
     PoseEstimate,
     RangeBearingScan,
     StateSnapshot,
     encode,
 )
 from schemas.scenario import Estimator as EstimatorConfig
+from schemas.scenario import estimator_method
 from slamcore import EkfSlam, FilterConfig, Observation, UpdateResult
+from slamcore.fastslam import FastSlam2, ParticleConfig, UnknownAssociation
 from slamcore.mapping import ManagedMap, MapPolicy, RejectionStreaks
 
 log = logging.getLogger("zslam.estimator")
@@ -47,8 +50,19 @@ def filter_config(cfg: EstimatorConfig) -> FilterConfig:
         gate_prob=cfg.gate_prob,
         joseph=cfg.joseph,
         initial_pose_std=cfg.initial_pose_std,
-        first_estimate_jacobians=cfg.first_estimate_jacobians,
+        first_estimate_jacobians=estimator_method(cfg) == "fej",
     )
+
+
+def particle_filter(cfg: EstimatorConfig, initial_pose) -> FastSlam2:
+    """The FastSLAM 2.0 filter a config describes (``method = "fastslam2"``)."""
+    unknown = None
+    if cfg.association != "known":
+        unknown = UnknownAssociation(cfg.gate_prob if cfg.gate_prob is not None else 0.999,
+                                     cfg.new_landmark_gate_prob, cfg.promote_after, cfg.delete_after,
+                                     cfg.max_range, cfg.fov)
+    return FastSlam2(filter_config(cfg), ParticleConfig(cfg.particles, cfg.seed, cfg.resample_threshold),
+                     initial_pose, unknown)
 
 
 class EstimatorLogic:
@@ -63,12 +77,15 @@ class EstimatorLogic:
         self.sink = sink
         self.keys = keys
         self.log = logger
-        self.ekf = EkfSlam(filter_config(cfg), initial_pose)
-        self.managed = None if cfg.association == "known" else ManagedMap(self.ekf, MapPolicy(
+        self.method = estimator_method(cfg)
+        self.particles = particle_filter(cfg, initial_pose) if self.method == "fastslam2" else None
+        self.ekf = None if self.particles is not None else EkfSlam(filter_config(cfg), initial_pose)
+        self.managed = None if cfg.association == "known" or self.ekf is None else ManagedMap(self.ekf, MapPolicy(
             cfg.association, cfg.gate_prob if cfg.gate_prob is not None else 0.999, cfg.new_landmark_gate_prob,
             cfg.promote_after, cfg.delete_after, cfg.provisional_lifetime, cfg.max_range, cfg.fov))
         self.streaks = (RejectionStreaks(cfg.remap_after_rejections)
-                        if self.managed is None and cfg.remap_after_rejections > 0 else None)
+                        if cfg.association == "known" and self.ekf is not None and cfg.remap_after_rejections > 0
+                        else None)
         self.remapped = 0
         self.buffer = ReorderBuffer(INPUT_STREAMS)
         self.sequencers = {s: StreamSequencer() for s in INPUT_STREAMS}
@@ -87,9 +104,15 @@ class EstimatorLogic:
         self._next_map_ns: int | None = None
         self.finished = False
         self._stream_of = {keys.odom: "odom", keys.scan: "scan"}
-        self.prepare_ahead = prepare_ahead
+        self.prepare_ahead = prepare_ahead and self.ekf is not None
         self._prepared = None  # (event, processed count, PreparedPredict, encoded pose)
         self.prepared_used = self.prepared_discarded = 0
+
+    @property
+    def filter(self):
+        """The filter in use: both kinds take predict and update alike and have pose, pose_cov
+        and landmark_ids."""
+        return self.ekf if self.ekf is not None else self.particles
 
     # -- inputs -------------------------------------------------------------------------------
     def on_input(self, key: str, data: bytes) -> list[tuple[str, bytes]]:
@@ -290,7 +313,7 @@ class EstimatorLogic:
                 self.ekf.apply_predict(step)
                 pose = self._pose_message(msg.stamp_ns, step.pose, step.pose_cov)
             else:
-                self.ekf.predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
+                self.filter.predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
                 pose, data = self._pose_message(msg.stamp_ns), None
             out.append(self._emit(self.keys.estimate_pose, pose, data))
         else:
@@ -299,11 +322,15 @@ class EstimatorLogic:
             # the pose goes out first: it is what latency-sensitive subscribers wait for
             out.append(self._emit(self.keys.estimate_pose, self._pose_message(msg.stamp_ns)))
             key = self.keys.estimate_stats
-            out.append(self._emit(key, FilterStats(
-                stamp_ns=msg.stamp_ns, seq=self._next_seq(key), nis=res.nis, dof=res.dof,
-                accepted=len(res.accepted), rejected=len(res.rejected),
-                new_landmarks=len(res.new_landmarks), late=self.late,
-                stalled=self.buffer.stalled_streams(), ignored=ignored, associations=assoc)))
+            fields = dict(stamp_ns=msg.stamp_ns, seq=self._next_seq(key), nis=res.nis, dof=res.dof,
+                          accepted=len(res.accepted), rejected=len(res.rejected),
+                          new_landmarks=len(res.new_landmarks), late=self.late,
+                          stalled=self.buffer.stalled_streams(), ignored=ignored, associations=assoc)
+            pf = self.particles
+            stats = (FilterStats(**fields) if pf is None else
+                     ParticleFilterStats(**fields, particles=pf.particles, ess=pf.last_ess, resampled=pf.resampled,
+                                         resamples=pf.resamples))
+            out.append(self._emit(key, stats))
         if self._next_map_ns is None:
             self._next_map_ns = msg.stamp_ns
         if msg.stamp_ns >= self._next_map_ns:
@@ -325,10 +352,13 @@ class EstimatorLogic:
     def _fuse(self, msg):
         """Fuse a scan: ids from the message (known) or from association (nn, jcbb)."""
         cfg = self.cfg
-        if self.managed is not None:
+        if cfg.association != "known":
             r_std = msg.range_std if msg.range_std is not None else cfg.range_std
             b_std = msg.bearing_std if msg.bearing_std is not None else cfg.bearing_std
-            return self.managed.update([(o.range, o.bearing) for o in msg.observations], r_std ** 2, b_std ** 2)
+            z = [(o.range, o.bearing) for o in msg.observations]
+            if self.particles is not None:
+                return self.particles.update_unknown(z, r_std ** 2, b_std ** 2)
+            return self.managed.update(z, r_std ** 2, b_std ** 2)
         obs, assoc = [], []
         for o in msg.observations:
             assoc.append(o.landmark_id)
@@ -336,7 +366,7 @@ class EstimatorLogic:
                 self.drops.drop(self.keys.scan, "observation without landmark id (association: known)")
                 continue
             obs.append(Observation(o.range, o.bearing, o.landmark_id, o.range_std, o.bearing_std))
-        res = self.ekf.update(obs, msg.range_std, msg.bearing_std)
+        res = self.filter.update(obs, msg.range_std, msg.bearing_std)
         if self.streaks is not None:
             for lid in self.streaks.due(res):
                 self.ekf.remove_landmark(lid)
@@ -347,12 +377,12 @@ class EstimatorLogic:
         return res, [None if a in rejected else a for a in assoc], 0
 
     def _published_ids(self) -> list[int]:
-        return self.ekf.landmark_ids if self.managed is None else self.managed.landmark_ids
+        return self.managed.landmark_ids if self.managed is not None else self.filter.landmark_ids
 
     def _pose_message(self, stamp_ns: int, pose=None, pose_cov=None, odom_seq: int | None = None) -> PoseEstimate:
         """The estimate now, or with the given pose, covariance and odometry seq."""
-        x, y, th = (float(v) for v in (self.ekf.pose if pose is None else pose))
-        cov = self.ekf.pose_cov if pose_cov is None else pose_cov
+        x, y, th = (float(v) for v in (self.filter.pose if pose is None else pose))
+        cov = self.filter.pose_cov if pose_cov is None else pose_cov
         return PoseEstimate(
             stamp_ns=stamp_ns, seq=self._next_seq(self.keys.estimate_pose), x=x, y=y, theta=th,
             covariance=cov.ravel().tolist(), landmark_count=len(self._published_ids()),
@@ -360,20 +390,27 @@ class EstimatorLogic:
                                scan=self.input_seq["scan"]))
 
     def _map_message(self) -> MapEstimate:
-        pts = self.ekf.mean[3:].reshape(-1, 2).tolist()
-        covs = self.ekf.landmark_covariances().tolist()
+        if self.particles is not None:  # its map rule: slamcore.fastslam.FastSlam2.landmarks
+            ids, means, covs = self.particles.landmarks()
+            pts, covs = means.tolist(), covs[:, [0, 0, 1], [0, 1, 1]].tolist()
+        else:
+            ids, pts, covs = self.ekf.landmark_ids, self.ekf.mean[3:].reshape(-1, 2).tolist(), \
+                self.ekf.landmark_covariances().tolist()
         published = set(self._published_ids())
         lms = [LandmarkEstimate(id=lid, x=p[0], y=p[1], covariance=c)
-               for lid, p, c in zip(self.ekf.landmark_ids, pts, covs) if lid in published]
+               for lid, p, c in zip(ids, pts, covs) if lid in published]
         return MapEstimate(stamp_ns=self.stamp_ns, seq=self._next_seq(self.keys.estimate_map), landmarks=lms)
 
     def snapshot(self) -> StateSnapshot:
         """The full mean and covariance now (the answer to an ``estimate/state`` query)."""
         key = self.keys.estimate_state
         self._seq[key] = self._seq.get(key, 0) + 1
+        if self.particles is not None:
+            mean, cov, ids = self.particles.state()
+        else:
+            mean, cov, ids = self.ekf.mean, self.ekf.cov, self.ekf.landmark_ids
         return StateSnapshot(stamp_ns=self.stamp_ns, seq=self._seq[key] - 1,
-                             mean=self.ekf.mean.tolist(), covariance=self.ekf.cov.ravel().tolist(),
-                             landmark_ids=self.ekf.landmark_ids)
+                             mean=mean.tolist(), covariance=cov.ravel().tolist(), landmark_ids=ids)
 
 
 INPUT_QUEUE = 4096  # inputs waiting per stream before Zenoh is back-pressured

@@ -134,6 +134,17 @@ class FilterStats(Message):
     associations: list[int | None] = []  # landmark id given to each observation of the scan, or null
 
 
+class ParticleFilterStats(FilterStats):
+    """FilterStats of the particle filter (fastslam2), with its particle count, the effective
+    sample size after this scan's weighting, whether it resampled and how often so far. Any
+    FilterStats decoder reads it (the fields are appended)."""
+
+    particles: NonNegInt = 0
+    ess: NonNegFloat = 0.0
+    resampled: bool = False
+    resamples: NonNegInt = 0
+
+
 class StateSnapshot(Message):
     stamp_ns: NonNegInt
     seq: NonNegInt
@@ -182,6 +193,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         PoseEstimate,
         MapEstimate,
         FilterStats,
+        ParticleFilterStats,
         StateSnapshot,
         EndOfStream,
         TruthAssociations,

@@ -14,6 +14,8 @@ from schemas.errors import ScenarioError
 from schemas.messages import LandmarkPoint
 
 ASSOCIATIONS = ("known", "nn", "jcbb")  # data association policies of the estimator
+# estimators: the seed's EKF-SLAM, the FEJ-EKF, FastSLAM 2.0 (slamcore.fastslam)
+METHODS = ("ekf", "fej", "fastslam2")
 
 
 class Strict(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -78,8 +80,15 @@ class Estimator(Strict):
     initial_pose_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
     gate_prob: float | None = 0.999
     joseph: bool = False
+    # the estimator: "ekf", "fej" or "fastslam2"; unset: "fej" if first_estimate_jacobians, else "ekf"
+    method: str | None = None
     # FEJ-EKF linearisation (slamcore.FilterConfig): consistent over long runs; false: the seed's filter
     first_estimate_jacobians: bool = True
+    # fastslam2: particle count, the seed of its random generator, and the effective sample size
+    # (a fraction of the particles) under which it resamples
+    particles: int = 100
+    seed: int = 0
+    resample_threshold: float = 0.5
     map_period: float = 1.0
     stall_timeout: float = 5.0
     association: str = "known"
@@ -94,6 +103,13 @@ class Estimator(Strict):
     provisional_lifetime: int = 10
     max_range: float = 6.0  # the sensor's range and field of view, to predict what should be seen
     fov: float = math.pi
+
+
+def estimator_method(cfg: Estimator) -> str:
+    """The estimator a config selects (``method``, else by ``first_estimate_jacobians``)."""
+    if cfg.method is not None:
+        return cfg.method
+    return "fej" if cfg.first_estimate_jacobians else "ekf"
 
 
 class Scenario(Strict):
@@ -121,10 +137,35 @@ class Scenario(Strict):
             problems.append("estimator.association must be known, nn or jcbb")
         if self.estimator.gate_prob is not None and not 0.0 < self.estimator.gate_prob < 1.0:
             problems.append("estimator.gate_prob must be in (0, 1)")
+        if self.estimator.method is not None and self.estimator.method not in METHODS:
+            problems.append("estimator.method must be ekf, fej or fastslam2")
+        if not 1 <= self.estimator.particles <= 1_000_000:
+            problems.append("estimator.particles must be in [1, 1000000]")
+        if not 0.0 <= self.estimator.resample_threshold <= 1.0:
+            problems.append("estimator.resample_threshold must be in [0, 1]")
         if self.estimator.remap_after_rejections < 0:
             problems.append("estimator.remap_after_rejections must be >= 0")
         if problems:
             raise ValueError("; ".join(problems))
+
+
+ESTIMATOR_OVERRIDES = ("method", "association", "particles")  # what a command line may change
+
+
+def with_estimator(scenario: Scenario, overrides: dict) -> Scenario:
+    """``scenario`` with estimator settings replaced (keys of ESTIMATOR_OVERRIDES), checked
+    as the file's own would be."""
+    unknown = set(overrides) - set(ESTIMATOR_OVERRIDES)
+    if unknown:
+        raise ScenarioError(f"cannot override estimator setting(s) {', '.join(sorted(unknown))}")
+    if not overrides:
+        return scenario
+    changed = msgspec.structs.replace(scenario, estimator=msgspec.structs.replace(scenario.estimator, **overrides))
+    try:
+        changed.__post_init__()
+    except ValueError as exc:
+        raise ScenarioError(f"estimator override: {exc}") from None
+    return changed
 
 
 def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:

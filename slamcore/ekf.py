@@ -358,7 +358,7 @@ class EkfSlam:
             result.new_landmarks.append(ob.landmark_id)
         if after:
             second = self._stacked_update(after, r_var, b_var)
-            result = _merge(result, second)
+            result = merge_updates(result, second)
         return result
 
     def _stacked_update(self, obs, r_var: float, b_var: float) -> UpdateResult:
@@ -487,7 +487,8 @@ def _inverse_cholesky(S: np.ndarray) -> np.ndarray:
     return inv
 
 
-def _merge(a: UpdateResult, b: UpdateResult) -> UpdateResult:
+def merge_updates(a: UpdateResult, b: UpdateResult) -> UpdateResult:
+    """Two updates of one scan as one result (stacked innovations, block-diagonal S)."""
     m = len(a.innovation) + len(b.innovation)
     S = np.zeros((m, m))
     S[: len(a.innovation), : len(a.innovation)] = a.S

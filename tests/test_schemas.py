@@ -20,6 +20,7 @@ from schemas import (
     LandmarkPoint,
     MapEstimate,
     Odometry,
+    ParticleFilterStats,
     Pose2D,
     PoseEstimate,
     RangeBearing,
@@ -44,6 +45,8 @@ EXAMPLES = [
                  landmark_count=3, input_seq=InputSeq(odom=4, scan=-1)),
     MapEstimate(stamp_ns=1, seq=0, landmarks=[LandmarkEstimate(id=2, x=1.0, y=2.0, covariance=[1.0, 0.1, 2.0])]),
     FilterStats(stamp_ns=1, seq=0, nis=2.5, dof=4, accepted=2, rejected=1, new_landmarks=0),
+    ParticleFilterStats(stamp_ns=1, seq=0, nis=2.5, dof=4, accepted=2, rejected=1, new_landmarks=0, particles=100,
+                        ess=37.5, resampled=True, resamples=4),
     StateSnapshot(stamp_ns=1, seq=0, mean=[0.1, 0.2, 0.3], covariance=[1.0] * 9, landmark_ids=[]),
     EndOfStream(stamp_ns=1, seq=0, stream="odom", last_seq=5, last_stamp_ns=100),
     TruthAssociations(stamp_ns=1, seq=0, scan_seq=0, landmark_ids=[3, None]),
@@ -58,6 +61,15 @@ def test_round_trip_is_bit_exact(msg):
     assert back == msg
     assert encode(back) == data
     assert json.loads(data)["stamp_ns"] == msg.stamp_ns
+
+
+def test_particle_filter_stats_read_as_filter_stats_and_leave_filter_stats_bytes_unchanged():
+    """The fastslam2 estimator's stats extend FilterStats on the same key: any FilterStats reader
+    takes them, and the EKF's FilterStats encode exactly as before the extension existed."""
+    fields = dict(stamp_ns=1, seq=0, nis=2.5, dof=4, accepted=2, rejected=1, new_landmarks=0)
+    ext = ParticleFilterStats(**fields, particles=10, ess=3.5, resampled=False, resamples=1)
+    assert decode(FilterStats, encode(ext)) == FilterStats(**fields)
+    assert b"ess" not in encode(FilterStats(**fields))
 
 
 def test_every_message_type_has_an_example():

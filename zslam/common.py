@@ -6,7 +6,7 @@ import pathlib
 import sys
 
 from schemas.errors import ZslamError
-from schemas.scenario import ScenarioError, load_scenario
+from schemas.scenario import ASSOCIATIONS, ESTIMATOR_OVERRIDES, METHODS, ScenarioError, load_scenario
 
 REPO_SCENARIOS = pathlib.Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -54,8 +54,12 @@ def versions() -> dict[str, str]:
     return out
 
 
-def run_metadata(scenario, scenario_text: str, command_line: str, ns: str) -> dict[str, str]:
-    return {
+def run_metadata(scenario, scenario_text: str, command_line: str, ns: str,
+                 estimator_overrides: dict | None = None) -> dict[str, str]:
+    """A log's ``zslam`` metadata. ``estimator_overrides`` (settings the command line changed
+    over the scenario text's, e.g. ``--method``) are stored beside the text, so a replay of the
+    log runs the estimator that made it."""
+    meta = {
         "scenario": scenario.name,
         "scenario_toml": scenario_text,
         "seed": str(scenario.seed),
@@ -63,6 +67,28 @@ def run_metadata(scenario, scenario_text: str, command_line: str, ns: str) -> di
         "versions": json.dumps(versions(), sort_keys=True),
         "command_line": command_line,
     }
+    if estimator_overrides:
+        meta["estimator_overrides"] = json.dumps(estimator_overrides, sort_keys=True)
+    return meta
+
+
+def add_estimator_arguments(parser) -> None:
+    """--method, --particles and --association: the estimator settings a command line may override."""
+    parser.add_argument("--method", choices=METHODS,
+                        help="estimator: ekf (the seed's), fej (FEJ-EKF) or fastslam2 (default: the scenario's)")
+    parser.add_argument("--particles", type=int, help="fastslam2: particle count (default: the scenario's)")
+    parser.add_argument("--association", choices=ASSOCIATIONS,
+                        help="estimator's data association (default: the scenario's)")
+
+
+def estimator_overrides(args) -> dict:
+    """The estimator settings given on the command line (see :func:`add_estimator_arguments`)."""
+    return {k: getattr(args, k) for k in ESTIMATOR_OVERRIDES if getattr(args, k, None) is not None}
+
+
+def override_argv(overrides: dict) -> list[str]:
+    """The node command-line flags that carry ``overrides``."""
+    return [a for k, v in sorted(overrides.items()) for a in (f"--{k}", str(v))]
 
 
 class Progress:

@@ -32,7 +32,7 @@ from schemas import (
     decode,
 )
 from schemas.errors import ZslamError
-from schemas.scenario import ASSOCIATIONS
+from schemas.scenario import with_estimator
 from zslam import common
 from zslam.logread import LogCheck, LogReader
 
@@ -122,6 +122,7 @@ def node_argv(name: str, args, endpoint_args: list[str], extra: list[str]) -> li
 
 async def launch(args) -> int:
     path, scenario, text = common.load(args.scenario)
+    scenario = with_estimator(scenario, common.estimator_overrides(args))  # checked before anything starts
     if args.duration is not None:
         if not (args.duration > 0 and math.isfinite(args.duration)):
             raise ZslamError("--duration must be > 0")
@@ -160,17 +161,19 @@ async def launch(args) -> int:
     t_start = time.monotonic()
     try:
         scen = ["--scenario", str(path)]
+        # the estimator runs with the command line's settings; the recorder stores them
+        estimator_args = common.override_argv(common.estimator_overrides(args))
         nodes["recorder"] = Node("recorder", node_argv("recorder", args, endpoint_args, scen + [
             "--out", str(out), "--command-line", command_line, *([] if args.no_foxglove else ["--foxglove"]),
-            *sum((["--expect-eos", e] for e in EXPECTED_EOS), []), "--expect-final-diag", "estimator"]), env)
-        assoc = ["--association", args.association] if args.association else []
+            *sum((["--expect-eos", e] for e in EXPECTED_EOS), []), "--expect-final-diag", "estimator",
+            *estimator_args]), env)
         viewing = ["viewer"] if args.view else []
         sim_flow = _flow_args({"sensor": ["truth/pose"], "estimator": ["odom"],
                                "recorder": ["truth/landmarks", "truth/pose", "odom"],
                                **{v: ["truth/pose", "odom"] for v in viewing}})
         sensor_flow = _flow_args({"estimator": ["scan"], "recorder": ["scan", "truth/associations"],
                                   **{v: ["scan", "truth/associations"] for v in viewing}})
-        nodes["estimator"] = Node("estimator", node_argv("estimator", args, endpoint_args, scen + assoc), env)
+        nodes["estimator"] = Node("estimator", node_argv("estimator", args, endpoint_args, scen + estimator_args), env)
         nodes["sensor"] = Node("sensor", node_argv("sensor", args, endpoint_args, scen + sensor_flow), env)
         if args.view:
             rrd = ["--rrd", args.rrd or str(out.with_suffix(".rrd"))] if (args.rrd or not _display()) else []
@@ -313,8 +316,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--rrd", help="with --view: save the live recording here instead of spawning the viewer")
     parser.add_argument("--no-foxglove", action="store_true",
                         help="do not add the trajectory/map channels in Foxglove's schemas to the log")
-    parser.add_argument("--association", choices=ASSOCIATIONS,
-                        help="estimator's data association (default: the scenario's)")
+    common.add_estimator_arguments(parser)
     add_zenoh_arguments(parser)
 
 

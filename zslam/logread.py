@@ -13,7 +13,7 @@ from mcap.stream_reader import StreamReader
 from nodes.reorder import CompletionTracker, format_runs
 from schemas import EndOfStream, Keys, SchemaError, decode
 from schemas.errors import LogError
-from schemas.scenario import Scenario, parse_scenario
+from schemas.scenario import Scenario, parse_scenario, with_estimator
 
 
 @dataclass
@@ -109,7 +109,22 @@ def scenario_of(contents: LogContents) -> tuple[Scenario, str]:
         text = next((d.decode() for n, d in contents.attachments.items() if n.endswith(".toml")), None)
     if not text:
         return Scenario(), ""
-    return parse_scenario(text, "scenario stored in the log"), text
+    scenario = parse_scenario(text, "scenario stored in the log")
+    return with_estimator(scenario, estimator_overrides_of(contents)), text
+
+
+def estimator_overrides_of(contents: LogContents) -> dict:
+    """The estimator settings the log's command line changed over its scenario text."""
+    stored = contents.metadata.get("zslam", {}).get("estimator_overrides")
+    if not stored:
+        return {}
+    try:
+        overrides = json.loads(stored)
+    except ValueError:
+        raise LogError("the log's estimator_overrides metadata is not JSON") from None
+    if not isinstance(overrides, dict):
+        raise LogError("the log's estimator_overrides metadata is not a JSON object")
+    return overrides
 
 
 class LogCheck:

@@ -6,7 +6,7 @@ import asyncio
 
 from nodes.support import add_zenoh_arguments
 from schemas.errors import ZslamError
-from schemas.scenario import ASSOCIATIONS
+from schemas.scenario import with_estimator
 from zslam import common
 
 NODES = ("sim", "sensor", "estimator", "recorder", "viewer")
@@ -27,7 +27,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--command-line", default="", help="recorder: command line to store in the metadata")
     parser.add_argument("--foxglove", action="store_true", help="recorder: add channels in Foxglove's schemas")
     parser.add_argument("--rrd", help="viewer: save to this .rrd instead of spawning the Rerun viewer")
-    parser.add_argument("--association", choices=ASSOCIATIONS, help="estimator: association policy")
+    common.add_estimator_arguments(parser)  # estimator: what it runs; recorder: stored in the metadata
     parser.add_argument("--flow", action="append", default=[], metavar="NODE=KEY[,KEY]",
                         help="sim, sensor: flow control, stay a window ahead of NODE's acknowledged count of "
                              "these keys (repeatable; launch sets it)")
@@ -40,6 +40,8 @@ def run(args) -> int:
     from nodes.support import parse_flow
 
     path, scenario, text = common.load(args.scenario)
+    overrides = common.estimator_overrides(args)
+    scenario = with_estimator(scenario, overrides)
     if args.name == "sim":
         from nodes import sim
 
@@ -59,8 +61,6 @@ def run(args) -> int:
 
         threadpool_limits(1)  # one BLAS thread: the pipeline's processes share the cores
         cfg = scenario.estimator
-        if args.association:
-            cfg.association = args.association
         body = lambda ctx: estimator.run(ctx, cfg, scenario.robot.initial_pose, slow_ms=args.slow_ms)
     elif args.name == "viewer":
         try:
@@ -73,7 +73,7 @@ def run(args) -> int:
 
         if not args.out:
             raise ZslamError("recorder needs --out FILE.mcap")
-        meta = common.run_metadata(scenario, text, args.command_line, args.ns)
+        meta = common.run_metadata(scenario, text, args.command_line, args.ns, overrides)
         attachments = [(path.name, "application/toml", text.encode())]
         body = lambda ctx: recorder.run(ctx, args.out, meta, attachments, args.expect_eos,
                                         foxglove=args.foxglove, expect_final_diag=args.expect_final_diag)

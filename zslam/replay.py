@@ -24,15 +24,18 @@ from nodes.reorder import RANKS, format_runs, gaps, run_length
 from nodes.support import add_zenoh_arguments, log
 from schemas import EndOfStream, Header, Keys, SchemaError, decode, encode
 from schemas.errors import ZslamError
-from schemas.scenario import ASSOCIATIONS, Scenario
+from schemas.scenario import Scenario, with_estimator
 from zslam import common
-from zslam.logread import LogCheck, read_log, scenario_of
+from zslam.logread import LogCheck, estimator_overrides_of, read_log, scenario_of
 
 
 class ReplayInputs:
     """A log's odom and scan payloads in delivery order, and the config to replay them with."""
 
-    def __init__(self, path, scenario_override: str | None = None, ns: str | None = None):
+    def __init__(self, path, scenario_override: str | None = None, ns: str | None = None,
+                 estimator: dict | None = None):
+        """``scenario_override``: a scenario file or name to take the config from instead of the
+        log's; ``estimator``: estimator settings to change over it (``--method`` and peers)."""
         contents = read_log(path)
         self.source_complete = contents.complete
         if not contents.complete:
@@ -40,6 +43,10 @@ class ReplayInputs:
         self.log_ns = _find_namespace(contents)
         self.keys = Keys(ns or self.log_ns)
         self.scenario, self.scenario_text = _scenario(contents, scenario_override)
+        # what the estimator runs with beyond the scenario text: the log's own overrides (kept
+        # unless another scenario is given), then the caller's
+        self.overrides = {**({} if scenario_override else estimator_overrides_of(contents)), **(estimator or {})}
+        self.scenario = with_estimator(self.scenario, estimator or {})
         self.metadata = dict(contents.metadata.get("zslam", {}))
         self.truth = []  # (suffix, stamp, seq, data): copied to the output for evaluation, never fed
         self.events: list[tuple[str, bytes]] = []  # (stream, data) in the log's order: arrival order
@@ -146,18 +153,16 @@ def _scenario(contents, override: str | None) -> tuple[Scenario, str]:
 
 def output_metadata(inputs: ReplayInputs, command_line: str, mode: str) -> dict[str, str]:
     """The metadata of a log made from ``inputs``' log (by replay, or ``mode`` 'smooth')."""
-    meta = common.run_metadata(inputs.scenario, inputs.scenario_text, command_line, inputs.keys.ns)
+    meta = common.run_metadata(inputs.scenario, inputs.scenario_text, command_line, inputs.keys.ns,
+                               inputs.overrides)
     meta["replay_of"] = inputs.metadata.get("command_line", "")
     meta["replay_mode"] = mode
     return meta
 
 
-def estimator_logic(inputs: ReplayInputs, association: str | None = None) -> EstimatorLogic:
-    """A fresh estimator with the log's configuration (``association`` overrides its policy)."""
-    cfg = inputs.scenario.estimator
-    if association:
-        cfg.association = association
-    return EstimatorLogic(cfg, inputs.keys, inputs.scenario.robot.initial_pose)
+def estimator_logic(inputs: ReplayInputs) -> EstimatorLogic:
+    """A fresh estimator with the replay's configuration."""
+    return EstimatorLogic(inputs.scenario.estimator, inputs.keys, inputs.scenario.robot.initial_pose)
 
 
 def feed(logic: EstimatorLogic, inputs: ReplayInputs, order, progress: common.Progress | None = None):
@@ -175,9 +180,9 @@ def feed(logic: EstimatorLogic, inputs: ReplayInputs, order, progress: common.Pr
 
 
 def replay_in_process(inputs: ReplayInputs, out_path, command_line: str = "", jitter_window: int = 0,
-                      association: str | None = None, progress: common.Progress | None = None) -> dict:
+                      progress: common.Progress | None = None) -> dict:
     """Feed the inputs straight into EstimatorLogic and write the new log; returns counts."""
-    logic = estimator_logic(inputs, association)
+    logic = estimator_logic(inputs)
     rec = McapRecorder(out_path, inputs.keys, output_metadata(inputs, command_line, "in-process"))
     inputs.copy_truth(rec)
     t0 = time.perf_counter()
@@ -194,7 +199,7 @@ def replay_in_process(inputs: ReplayInputs, out_path, command_line: str = "", ji
 
 
 async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, command_line: str = "",
-                       jitter_window: int = 0, association: str | None = None, connect=(),
+                       jitter_window: int = 0, connect=(),
                        zenoh_config_file: str | None = None, progress: common.Progress | None = None,
                        estimator_slow_ms: float = 0.0, silence_limit: float = 60.0) -> dict:
     """Publish the inputs to a fresh estimator process and record what it answers.
@@ -233,8 +238,7 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
             *sum((["--connect", e] for e in endpoints), [])]
     if inputs.scenario_text:
         argv += ["--scenario", scenario_file]
-    if association:
-        argv += ["--association", association]
+    argv += common.override_argv(inputs.overrides)
     if zenoh_config_file:
         argv += ["--zenoh-config", zenoh_config_file]
     if estimator_slow_ms:
@@ -367,7 +371,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--rate", type=float, default=0.0, help="pace by stamps at this rate; 0 = as fast as possible")
     parser.add_argument("--in-process", action="store_true", help="run the estimator code in this process, no Zenoh")
     parser.add_argument("--scenario", help="scenario file or name whose [estimator] section to use")
-    parser.add_argument("--association", choices=ASSOCIATIONS, help="override the association policy")
+    common.add_estimator_arguments(parser)
     parser.add_argument("--jitter-window", type=int, default=0, help=argparse.SUPPRESS)  # test hook
     parser.add_argument("--estimator-slow-ms", type=float, default=0.0, help=argparse.SUPPRESS)  # test hook
     add_zenoh_arguments(parser)
@@ -375,7 +379,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    inputs = ReplayInputs(args.log, args.scenario, args.ns)
+    inputs = ReplayInputs(args.log, args.scenario, args.ns, common.estimator_overrides(args))
     out = pathlib.Path(args.out) if args.out else default_out(args.log)
     if out.resolve() == pathlib.Path(args.log).resolve():
         raise ZslamError("--out must differ from the log being replayed")
@@ -384,10 +388,10 @@ def run(args) -> int:
     progress = common.Progress("replay", len(inputs.events), " events")
     try:
         if args.in_process:
-            res = replay_in_process(inputs, out, command_line, args.jitter_window, args.association, progress)
+            res = replay_in_process(inputs, out, command_line, args.jitter_window, progress)
         else:
             res = asyncio.run(replay_zenoh(inputs, out, args.rate, command_line, args.jitter_window,
-                                           args.association, args.connect, args.zenoh_config, progress,
+                                           args.connect, args.zenoh_config, progress,
                                            args.estimator_slow_ms))
     finally:
         progress.close()

@@ -33,7 +33,6 @@ from schemas import (
     encode,
 )
 from schemas.errors import ZslamError
-from schemas.scenario import ASSOCIATIONS
 from slamcore.smoother import Controls, Sightings, SmoothedRun, smooth
 from zslam import common
 from zslam.replay import ReplayInputs, estimator_logic, feed, output_metadata
@@ -109,11 +108,10 @@ class SmoothingProblem:
                       self.mapped, cfg.pose_noise_std, cfg.gate_prob, self.trusted, on_iteration=on_iteration)
 
 
-def smooth_log(inputs: ReplayInputs, out_path, command_line: str = "", association: str | None = None,
-               progress=None, on_iteration=None) -> dict:
+def smooth_log(inputs: ReplayInputs, out_path, command_line: str = "", progress=None, on_iteration=None) -> dict:
     """Filter, smooth and write the smoothed log; returns a summary."""
     t0 = time.perf_counter()
-    steps = list(feed(estimator_logic(inputs, association), inputs, inputs.events, progress))
+    steps = list(feed(estimator_logic(inputs), inputs, inputs.events, progress))
     problem = SmoothingProblem(inputs, [kd for *_, released in steps for kd in released])
     if not problem.filter_poses:
         raise ZslamError("the log has no odometry or scans the estimator could use")
@@ -191,11 +189,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("log")
     parser.add_argument("--out", help="MCAP to write (default: logs/<LOG stem>.smoothed.mcap)")
     parser.add_argument("--scenario", help="scenario file or name whose [estimator] section to use")
-    parser.add_argument("--association", choices=ASSOCIATIONS, help="override the association policy")
+    common.add_estimator_arguments(parser)
 
 
 def run(args) -> int:
-    inputs = ReplayInputs(args.log, args.scenario)
+    inputs = ReplayInputs(args.log, args.scenario, estimator=common.estimator_overrides(args))
     out = pathlib.Path(args.out) if args.out else default_out(args.log)
     if out.resolve() == pathlib.Path(args.log).resolve():
         raise ZslamError("--out must differ from the log being smoothed")
@@ -207,7 +205,7 @@ def run(args) -> int:
         smoothing.update(iteration, f"cost {cost:.1f}")
 
     try:
-        summary = smooth_log(inputs, out, " ".join(["zslam", *sys.argv[1:]]), args.association, filtering,
+        summary = smooth_log(inputs, out, " ".join(["zslam", *sys.argv[1:]]), filtering,
                              on_iteration)
     finally:
         filtering.close()
