@@ -54,8 +54,7 @@ def smoothed(tmp: pathlib.Path, name: str) -> dict:
 
 def standard_ekf(tmp: pathlib.Path, name: str) -> dict:
     """The same log through the standard EKF (Jacobians at the current estimates, not FEJ)."""
-    inputs = ReplayInputs(tmp / f"{name}.mcap")
-    inputs.scenario.estimator.first_estimate_jacobians = False
+    inputs = ReplayInputs(tmp / f"{name}.mcap", estimator={"method": "ekf"})
     est = tmp / f"{name}.standard.mcap"
     replay_in_process(inputs, est)
     rep = Evaluation(est).report()

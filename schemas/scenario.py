@@ -160,12 +160,10 @@ def with_estimator(scenario: Scenario, overrides: dict) -> Scenario:
         raise ScenarioError(f"cannot override estimator setting(s) {', '.join(sorted(unknown))}")
     if not overrides:
         return scenario
-    changed = msgspec.structs.replace(scenario, estimator=msgspec.structs.replace(scenario.estimator, **overrides))
-    try:
-        changed.__post_init__()
+    try:  # replace() checks the new Scenario (its __post_init__)
+        return msgspec.structs.replace(scenario, estimator=msgspec.structs.replace(scenario.estimator, **overrides))
     except ValueError as exc:
         raise ScenarioError(f"estimator override: {exc}") from None
-    return changed
 
 
 def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:

@@ -20,6 +20,7 @@ from schemas import (
     decode,
     encode,
 )
+from schemas.scenario import METHODS
 from slamcore import EkfSlam
 from tests.helpers import small_scenario
 
@@ -105,8 +106,10 @@ def test_steps_prepared_ahead_give_the_same_bytes_as_steps_computed_in_turn():
     assert used > 20 and discarded > 20, (used, discarded)  # both paths were taken
 
 
-def test_bad_inputs_are_counted_and_do_not_change_the_estimates():
+@pytest.mark.parametrize("method", METHODS)
+def test_bad_inputs_are_counted_and_do_not_change_the_estimates(method):
     scenario = small_scenario()
+    scenario.estimator.method = method
     inputs = [(k, d) for k, d in generate_inputs(scenario, KEYS) if k in (KEYS.odom, KEYS.scan)]
     _, reference = run_estimator(scenario, KEYS, inputs)
     garbage = [
@@ -172,9 +175,10 @@ def test_a_stream_silent_past_the_timeout_while_the_other_waits_is_declared_stal
     assert any("stalled: scan" in p for p in logic.problems())
 
 
-def _feed(inputs, order=None):
+def _feed(inputs, order=None, method=None):
     """Inputs (odom, scan, eos) in ``order`` into a fresh estimator; returns (logic, outputs)."""
     scenario = small_scenario()
+    scenario.estimator.method = method
     logic = EstimatorLogic(scenario.estimator, KEYS, scenario.robot.initial_pose)
     out = []
     for k, d in (order or inputs):
@@ -182,19 +186,21 @@ def _feed(inputs, order=None):
     return logic, out
 
 
-def test_seq_order_decides_not_arrival_order():
+@pytest.mark.parametrize("method", METHODS)
+def test_seq_order_decides_not_arrival_order(method):
     inputs = generate_inputs(small_scenario(), KEYS)
     data = [(k, d) for k, d in inputs if k in (KEYS.odom, KEYS.scan)]
     eos = [(k, d) for k, d in inputs if "/eos/" in k]
-    _, reference = _feed(data + eos)
+    _, reference = _feed(data + eos, method=method)
     rng = np.random.default_rng(5)
     for _ in range(3):
         shuffled = [data[i] for i in rng.permutation(len(data))]  # streams themselves out of seq order
-        logic, out = _feed(shuffled + eos)
+        logic, out = _feed(shuffled + eos, method=method)
         assert out == reference and logic.problems() == [] and logic.drops.total == 0
 
 
-def test_hostile_inputs_are_refused_for_the_same_reason_in_any_order_and_change_nothing():
+@pytest.mark.parametrize("method", METHODS)
+def test_hostile_inputs_are_refused_for_the_same_reason_in_any_order_and_change_nothing(method):
     inputs = generate_inputs(small_scenario(), KEYS)
     data = [(k, d) for k, d in inputs if k in (KEYS.odom, KEYS.scan)]
     eos = [(k, d) for k, d in inputs if "/eos/" in k]
@@ -208,10 +214,10 @@ def test_hostile_inputs_are_refused_for_the_same_reason_in_any_order_and_change_
                (KEYS.scan, b'{"stamp_ns": 1, "seq": 0, "observations": [{"range": -1, "bearing": 0}]}'),
                (KEYS.odom, b'not json')]
     n_odom = sum(k == KEYS.odom for k, _ in data)
-    _, reference = _feed(data + eos)
+    _, reference = _feed(data + eos, method=method)
     results = []
     for at in (0, len(data) // 2, len(data)):
-        logic, out = _feed(data[:at] + hostile + data[at:] + eos)
+        logic, out = _feed(data[:at] + hostile + data[at:] + eos, method=method)
         assert logic.accounting()["odom"]["consumed"] == n_odom
         results.append((out, sorted(logic.drops.counts.items())))
     assert all(out == reference for out, _ in results)

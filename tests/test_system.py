@@ -21,7 +21,7 @@ from nodes.mcapwriter import McapRecorder
 from nodes.runtime import free_tcp_endpoint, zenoh_config
 from schemas import InputSeq, Keys, Pose2D, PoseEstimate, StateSnapshot, decode, encode
 from tests.conftest import descendants, kill_tree, snapshot, still_running
-from tests.helpers import small_scenario
+from tests.helpers import SMALL_SCENARIO, small_scenario
 from zslam.diff import compare
 from zslam.info import summarize
 from zslam.logread import read_log
@@ -411,3 +411,33 @@ def test_launch_view_streams_live_to_a_rerun_file(ns, tmp_path):
     stamps = {json.loads(d)["stamp_ns"] for k, _, _, d in read_log(out).messages if k == f"{ns}/estimate/pose"}
     assert rows["/plots/landmarks"] == len(stamps)
     assert "/world/estimate/landmark_ellipses" in rows and "/world/truth/trajectory" in rows
+
+
+def test_fastslam2_replays_identically_in_process_and_over_zenoh_and_eval_compares_it_with_the_ekf(ns, tmp_path):
+    """``zslam replay LOG --method fastslam2``: the same bytes in-process and over Zenoh; the
+    override is stored in the new log, so replaying that log again runs FastSLAM again; ``zslam
+    eval`` scores both logs side by side."""
+    keys = Keys(ns)
+    scenario = small_scenario(duration=30.0)
+    inputs = generate_inputs(scenario, keys)
+    _, outputs = run_estimator(scenario, keys, inputs)
+    src = tmp_path / "ekf.mcap"
+    rec = McapRecorder(src, keys, {"scenario_toml": SMALL_SCENARIO})
+    for k, d in inputs + outputs:
+        rec.write(k, d)
+    rec.finish()
+    method = ("--method", "fastslam2", "--particles", "30")
+    for out, extra in (("fs.mcap", ("--in-process",)), ("fs_zenoh.mcap", ())):
+        res = _replay(src, tmp_path / out, *method, *extra)
+        assert res.returncode == 0, res.stderr
+    assert compare(tmp_path / "fs.mcap", tmp_path / "fs_zenoh.mcap") is None
+    assert compare(src, tmp_path / "fs.mcap") is not None  # a different estimator, different estimates
+    res = _replay(tmp_path / "fs.mcap", tmp_path / "again.mcap", "--in-process")
+    assert res.returncode == 0, res.stderr
+    assert compare(tmp_path / "fs.mcap", tmp_path / "again.mcap") is None
+    res = subprocess.run([*ZSLAM, "eval", str(src), str(tmp_path / "fs.mcap"), "--json"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    reports = [json.loads(line) for line in res.stdout.splitlines()]
+    assert [r["estimator"] for r in reports] == ["fej", "fastslam2 (30 particles)"]
+    assert all(r["ate_aligned_rmse_m"] < 0.3 for r in reports)

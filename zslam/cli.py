@@ -3,6 +3,7 @@ comparing and inspecting logs. Errors are one line on stderr with a non-zero exi
 
 import argparse
 import importlib.metadata
+import os
 import sys
 import traceback
 
@@ -81,6 +82,9 @@ def main(argv=None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # the reader went away (``zslam eval LOG | head``): nothing more to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit's flush
+        return 141
     except Exception:  # a bug: show where
         traceback.print_exc()
         print("zslam: internal error (the traceback above is a bug: please report it)", file=sys.stderr)

@@ -9,6 +9,7 @@ estimator's initial pose); landmark error of the final map against ``truth/landm
 import json
 import logging
 import math
+import pathlib
 
 import numpy as np
 from scipy.stats import chi2
@@ -25,6 +26,7 @@ from schemas import (
     decode,
 )
 from schemas.errors import ZslamError
+from schemas.scenario import estimator_method
 from slamcore.angles import interpolate_poses, wrap_angles
 from slamcore.models import motion
 from zslam.logread import read_log, scenario_of
@@ -90,6 +92,8 @@ class Evaluation:
         self.est_cov = np.array([e.covariance for e in ests]).reshape(-1, 3, 3)
         self.est_truth = _truth_at(self.est_t, self.truth) if self.has_truth else np.full_like(self.est, np.nan)
         scenario, _ = scenario_of(contents)
+        method = estimator_method(scenario.estimator)
+        self.estimator = f"{method} ({scenario.estimator.particles} particles)" if method == "fastslam2" else method
         odom = sorted(_decoded(contents, "odom", Odometry), key=lambda m: m.stamp_ns)
         pose = np.array(scenario.robot.initial_pose, dtype=float)
         dr = []
@@ -162,10 +166,16 @@ class Evaluation:
                 for ti, (x, y, th) in zip(t.tolist(), p.tolist())]
 
     def nees(self) -> np.ndarray:
-        """Pose NEES of every estimate against the interpolated truth."""
+        """Pose NEES of every estimate against the interpolated truth; infinite where the
+        estimate claims a singular (e.g. zero) covariance, as a collapsed particle set can."""
         err = self.est - self.est_truth
         err[:, 2] = wrap_angles(err[:, 2])
-        return np.einsum("ni,ni->n", err, np.linalg.solve(self.est_cov, err[:, :, None])[:, :, 0])
+        out = np.full(len(err), np.inf)
+        regular = np.linalg.cond(self.est_cov) < 1e15
+        if regular.any():
+            e = err[regular]
+            out[regular] = np.einsum("ni,ni->n", e, np.linalg.solve(self.est_cov[regular], e[:, :, None])[:, :, 0])
+        return out
 
     def position_errors(self) -> np.ndarray:
         return np.hypot(*(self.est[:, :2] - self.est_truth[:, :2]).T)
@@ -175,6 +185,7 @@ class Evaluation:
         R, t = align_se2(est_xy, gt_xy)
         aligned = est_xy @ R.T + t
         out = {
+            "estimator": self.estimator,
             "estimates": len(self.est),
             "ate_rmse_m": _rmse(est_xy - gt_xy),
             "ate_aligned_rmse_m": _rmse(aligned - gt_xy),
@@ -189,6 +200,7 @@ class Evaluation:
             out["improvement_over_dead_reckoning"] = dead_reckoning / out["ate_aligned_rmse_m"]
         nees = self.nees()
         out["nees_mean"] = float(nees.mean())
+        out["nees_median"] = float(np.median(nees))
         out["nees_within_95_percent"] = float(np.mean(nees <= chi2.ppf(0.95, 3)))
         out["landmarks_mapped"] = len(self.map)
         out["landmarks_true"] = len(self.true_landmarks)
@@ -205,15 +217,29 @@ class Evaluation:
 def add_arguments(parser) -> None:
     parser.description = ("ATE raw and SE(2)-aligned against truth/pose, dead reckoning, landmark error against "
                           "truth/landmarks, NEES; a table, or --json.")
-    parser.add_argument("log")
-    parser.add_argument("--json", action="store_true", help="one JSON object")
+    parser.add_argument("log", nargs="+", help="one log, or several to compare side by side (e.g. replays of "
+                                               "one log with --method ekf, fej and fastslam2)")
+    parser.add_argument("--json", action="store_true", help="one JSON object (several logs: one per line)")
+
+
+def _cell(v) -> str:
+    return f"{v:.4f}" if isinstance(v, float) else str(v)
 
 
 def run(args) -> int:
-    rep = Evaluation(args.log).report()
+    reports = [Evaluation(path).report() for path in args.log]
     if args.json:
-        print(json.dumps(rep))
+        for path, rep in zip(args.log, reports):
+            print(json.dumps(rep if len(args.log) == 1 else {"log": path, **rep}, allow_nan=True))
         return 0
-    for k, v in rep.items():
-        print(f"{k:<36} {v:.4f}" if isinstance(v, float) else f"{k:<36} {v}")
+    keys = list(dict.fromkeys(k for rep in reports for k in rep))
+    if len(reports) == 1:
+        for k in keys:
+            print(f"{k:<36} {_cell(reports[0][k])}")
+        return 0
+    names = [pathlib.Path(p).name for p in args.log]
+    columns = [[name, *(_cell(rep.get(k, "-")) for k in keys)] for name, rep in zip(names, reports)]
+    widths = [max(len(c) for c in col) + 2 for col in columns]
+    for row, k in enumerate(["", *keys]):
+        print(f"{k:<36}" + "".join(f"{col[row]:>{w}}" for col, w in zip(columns, widths)))
     return 0
