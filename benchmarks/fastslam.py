@@ -15,6 +15,7 @@ import json
 import math
 import pathlib
 import statistics
+import sys
 import tempfile
 import time
 
@@ -49,10 +50,12 @@ def write_scenario_log(name: str, seed: int, path: pathlib.Path) -> None:
 def score(src: pathlib.Path, out: pathlib.Path, **estimator) -> dict:
     """Replay ``src`` in-process with the estimator settings given, and evaluate the result."""
     inputs = ReplayInputs(src, estimator=estimator)
+    print(f"{src.name}: {estimator}", file=sys.stderr, flush=True)
     res = replay_in_process(inputs, out)
     rep = Evaluation(out).report()
     return {"ate_aligned_rmse_m": rep["ate_aligned_rmse_m"], "ate_rmse_m": rep["ate_rmse_m"],
-            "nees_mean": rep["nees_mean"], "nees_within_95_percent": rep["nees_within_95_percent"],
+            "nees_mean": rep["nees_mean"], "nees_median": rep["nees_median"],
+            "nees_within_95_percent": rep["nees_within_95_percent"],
             "landmark_aligned_rmse_m": rep.get("landmark_aligned_rmse_m"),
             "us_per_event": 1e6 * res["seconds"] / max(res["events"], 1)}
 
@@ -76,25 +79,33 @@ def compare(logs: list[pathlib.Path], tmp: pathlib.Path, particles, label: str) 
     return out
 
 
-def step_times(particle_counts, landmark_counts, repeats: int = 50) -> list[dict]:
-    """Median time of one scan update (every landmark in view, sighted each scan) with an odometry
-    step before it, after the map is built; slamcore alone."""
+def step_times(particle_counts, landmark_counts, sightings: int = 8, repeats: int = 100) -> list[dict]:
+    """Median time of one odometry step and of one scan update with ``sightings`` sightings of a
+    map of N landmarks (cycling through the map), after the map is built; slamcore alone."""
     rows = []
     cfg = FilterConfig(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02)
     for n in landmark_counts:
         angles = np.linspace(-1.4, 1.4, n)
-        scan = [Observation(5.0 + 0.01 * j, float(a), j) for j, a in enumerate(angles)]
+        every = [Observation(5.0 + 0.01 * j, float(a), j) for j, a in enumerate(angles)]
+        k = min(sightings, n)
+        scans = [[every[(i * k + j) % n] for j in range(k)] for i in range(repeats)]
         for p in particle_counts:
             f = FastSlam2(cfg, ParticleConfig(p, 0))
-            f.update(scan)
-            times = []
-            for _ in range(repeats):
-                f.predict(0.0, 0.0, 0.1)
+            f.update(every)
+            predict, update = [], []
+            for scan in scans:
                 t0 = time.perf_counter()
+                f.predict(0.0, 0.0, 0.1)
+                t1 = time.perf_counter()
                 f.update(scan)
-                times.append(time.perf_counter() - t0)
-            rows.append({"particles": p, "landmarks": n, "sightings_per_scan": n,
-                         "update_ms_median": round(1e3 * statistics.median(times), 3)})
+                t2 = time.perf_counter()
+                predict.append(t1 - t0)
+                update.append(t2 - t1)
+            f.maps.collect()  # what the maps hold, shared, against a copy per particle
+            rows.append({"particles": p, "landmarks": n, "sightings_per_scan": k,
+                         "predict_ms_median": round(1e3 * statistics.median(predict), 3),
+                         "update_ms_median": round(1e3 * statistics.median(update), 3),
+                         "landmark_records_stored": int(f.maps.stored[1]), "landmark_records_if_copied": p * n})
     return rows
 
 
@@ -121,14 +132,24 @@ def main():
                 res = import_mrclam(pathlib.Path(args.datasets) / "utias_mrclam" / "MRCLAM_Dataset6", robot)
                 logs.append(tmp / f"mrclam6_{robot}.mcap")
                 write_import(res, logs[-1], Keys("zslam"), f"mrclam6-robot{robot}", "benchmarks/fastslam.py")
-            report["mrclam6"] = compare(logs, tmp, PARTICLES[:2], "mrclam")
-    report["step"] = step_times((10, 100, 1000), (10, 40, 160))
+            report["mrclam6"] = compare(logs, tmp, PARTICLES, "mrclam")
+    report["step"] = step_times((10, 100, 1000), (10, 40, 160, 640))
     at40 = next(r for r in report["step"] if r["particles"] == 100 and r["landmarks"] == 40)
     ratio = report["default"]["fastslam2_100"]["ate_ratio_to_fej"]
     report["targets"] = {"default_ate_ratio_100_particles": ratio, "default_ate_ratio_met": ratio <= 1.2,
                          "update_ms_100_particles_40_landmarks": at40["update_ms_median"],
                          "update_ms_met": at40["update_ms_median"] < 2.0}
-    print(json.dumps(report, allow_nan=False, default=lambda x: None if isinstance(x, float) and math.isnan(x) else x))
+    print(json.dumps(_finite(report), allow_nan=False))
+
+
+def _finite(x):
+    """The report with non-finite numbers as None (a NEES is infinite where a collapsed particle
+    set claims a singular covariance: ``nees_median`` and the in-band share still say how it did)."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    return None if isinstance(x, float) and not math.isfinite(x) else x
 
 
 if __name__ == "__main__":

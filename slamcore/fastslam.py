@@ -287,9 +287,7 @@ class FastSlam2:
         v_std = cfg.v_std if v_std is None else v_std
         omega_std = cfg.omega_std if omega_std is None else omega_std
         poses = self.poses
-        fx, fu = motion_jacobians(poses, v, omega, dt)
-        if fx.ndim == 2:  # one particle: motion_jacobians took the pose as a single pose
-            fx, fu = fx[None], fu[None]
+        fx, fu = motion_jacobians(poses, v, omega, dt)  # stacks (P, 3, 3), (P, 3, 2)
         dx, dy, dth = motion_increment(float(v), float(omega), float(dt))
         c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
         poses[:, 0] += c * dx - s * dy
@@ -370,11 +368,18 @@ class FastSlam2:
 
     # -- the steps ----------------------------------------------------------------------------------
     def _gate(self, pred: "_Prediction") -> np.ndarray:
-        """Observation j passes if it is inside the gate (its marginal predictive covariance
-        ``Q + H_x Sigma_p H_x^T``) in particles holding at least half the weight."""
+        """Observation j passes if it is inside the gate of the mixture's predictive distribution
+        of its sighting: the weighted mean innovation against the weighted mean of the particles'
+        ``Q + H_x Sigma_p H_x^T`` plus the spread of their innovations. The spread is where the
+        pose uncertainty of drawn particles lives: a per-particle gate would see none of it and
+        refuse sightings after a long blind stretch, exactly when they are needed."""
+        nu = pred.sight.nu
         marg = pred.q + _diagonal_blocks(pred.pose_part, pred.q.shape[1])
-        d2 = _maha2(marg, pred.sight.nu)
-        return self.weights @ (d2 <= self.config.gate_threshold) >= 0.5
+        w = self.weights
+        nu_bar = np.tensordot(w, nu, 1)  # (k, 2)
+        dev = nu - nu_bar
+        s_bar = np.tensordot(w, marg, 1) + np.einsum("p,pki,pkj->kij", w, dev, dev)
+        return _maha2(s_bar, nu_bar) <= self.config.gate_threshold
 
     def _propose(self, pred: "_Prediction", use: np.ndarray):
         """The FastSLAM 2.0 proposal and weights for the sightings ``use`` (P, k) of a
@@ -454,7 +459,11 @@ class FastSlam2:
         self.maps.write(pi, slots[pi, ji], mean, cov, ones, 0 * ones)
 
     def _reweight(self, log_likelihood: np.ndarray) -> None:
-        """Multiply the weights by the likelihoods (in log space) and normalise."""
+        """Multiply the weights by the likelihoods (in log space) and normalise. A non-finite
+        likelihood (a numerically broken landmark or pose covariance) is refused before any state
+        changes, as a LinAlgError (the estimator counts the scan as not fused)."""
+        if not np.all(np.isfinite(log_likelihood)):
+            raise np.linalg.LinAlgError("a particle's likelihood is not finite")
         lw = self.log_weights + log_likelihood
         top = lw.max()
         self.log_weights = lw - (top + math.log(np.exp(lw - top).sum()))

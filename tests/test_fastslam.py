@@ -264,3 +264,16 @@ def test_method_and_particles_are_checked_like_the_scenario_file():
         with_estimator(scenario, {"range_std": 1.0})
     assert with_estimator(scenario, {"method": "ekf"}).estimator.method == "ekf"
     assert scenario.estimator.method is None  # the original is untouched
+
+
+def test_a_numerically_broken_map_is_rejected_and_spreads_no_nan():
+    f = FastSlam2(FilterConfig(gate_prob=0.999), ParticleConfig(5, 0))
+    f.update([Observation(4.0, 0.3, 7)])
+    f.maps.cov[:] = np.nan  # every landmark record broken
+    weights = f.log_weights.copy()
+    res = f.update([Observation(4.0, 0.3, 7)])
+    assert res.rejected == [7] and res.accepted == [] and res.dof == 0
+    assert np.array_equal(f.log_weights, weights) and np.all(np.isfinite(f.poses))
+    with pytest.raises(np.linalg.LinAlgError, match="not finite"):
+        f._reweight(np.array([0.0, np.nan, 0.0, 0.0, 0.0]))
+    assert np.array_equal(f.log_weights, weights)
