@@ -84,8 +84,7 @@ class EstimatorLogic:
             cfg.association, cfg.gate_prob if cfg.gate_prob is not None else 0.999, cfg.new_landmark_gate_prob,
             cfg.promote_after, cfg.delete_after, cfg.provisional_lifetime, cfg.max_range, cfg.fov))
         self.streaks = (RejectionStreaks(cfg.remap_after_rejections)
-                        if cfg.association == "known" and self.ekf is not None and cfg.remap_after_rejections > 0
-                        else None)
+                        if cfg.association == "known" and cfg.remap_after_rejections > 0 else None)
         self.remapped = 0
         self.buffer = ReorderBuffer(INPUT_STREAMS)
         self.sequencers = {s: StreamSequencer() for s in INPUT_STREAMS}
@@ -369,7 +368,7 @@ class EstimatorLogic:
         res = self.filter.update(obs, msg.range_std, msg.bearing_std)
         if self.streaks is not None:
             for lid in self.streaks.due(res):
-                self.ekf.remove_landmark(lid)
+                self.filter.remove_landmark(lid)
                 self.remapped += 1
                 self.log.info("landmark %d: sightings rejected %d scans in a row, re-mapped from its next one "
                               "(scan seq %d)", lid, self.streaks.after, msg.seq)

@@ -182,7 +182,7 @@ class FastSlam2:
         self.log_weights = np.full(p, -math.log(p))
         self.maps = LandmarkForest(p)
         self._slot: dict[int, int] = {}  # known association: landmark id -> slot (same in every particle)
-        self._ids: list[int] = []  # landmark id of each slot
+        self._ids: list[int | None] = []  # landmark id of each slot (None: removed)
         self._held = np.zeros(0, dtype=np.int64)  # unknown ids: slots some particle may still hold (sorted)
         self._lead = 0
         self.resamples = 0
@@ -233,7 +233,7 @@ class FastSlam2:
         """Known association: every landmark id in slot order. Unknown: the best particle's
         promoted landmarks (ids are slots)."""
         if self.unknown is None:
-            return list(self._ids)
+            return [i for i in self._ids if i is not None]
         return self._promoted_slots(self.best).tolist()
 
     def landmarks(self) -> tuple[list[int], np.ndarray, np.ndarray]:
@@ -244,16 +244,17 @@ class FastSlam2:
         Unknown association: the best particle's promoted landmarks, since particles may hold
         different maps (a weighted mean of different data associations is no map at all)."""
         if self.unknown is None:
-            n = len(self._ids)
+            slots = [s for s, i in enumerate(self._ids) if i is not None]
+            n = len(slots)
             if n == 0:
                 return [], np.zeros((0, 2)), np.zeros((0, 2, 2))
-            rec = self.maps.find(np.broadcast_to(np.arange(n), (self.particles, n)))
+            rec = self.maps.find(np.broadcast_to(slots, (self.particles, n)))
             mean, cov = self.maps.mean[rec], self.maps.cov[rec]  # (P, N, 2), (P, N, 2, 2)
             w = self.weights
             avg = np.einsum("p,pni->ni", w, mean)
             d = mean - avg
             spread = np.einsum("p,pni,pnj->nij", w, d, d)
-            return list(self._ids), avg, _sym(spread + np.einsum("p,pnij->nij", w, cov))
+            return [self._ids[s] for s in slots], avg, _sym(spread + np.einsum("p,pnij->nij", w, cov))
         best = self.best
         slots = self._promoted_slots(best)
         rec = self.maps.find(slots[None, :], np.array([best]))[0]
@@ -279,6 +280,12 @@ class FastSlam2:
         for j in range(len(slots)):
             cov[3 + 2 * j:5 + 2 * j, 3 + 2 * j:5 + 2 * j] += within[j]
         return mean, _sym(cov), ids
+
+    def remove_landmark(self, landmark_id: int) -> None:
+        """Known ids: forget a landmark in every particle; its next sighting founds it afresh."""
+        slot = self._slot.pop(landmark_id)
+        self._ids[slot] = None
+        self.maps.remove(np.arange(self.particles), np.full(self.particles, slot))
 
     # -- predict ----------------------------------------------------------------------------------
     def predict(self, v: float, omega: float, dt: float, v_std=None, omega_std=None) -> None:

@@ -277,3 +277,15 @@ def test_a_numerically_broken_map_is_rejected_and_spreads_no_nan():
     with pytest.raises(np.linalg.LinAlgError, match="not finite"):
         f._reweight(np.array([0.0, np.nan, 0.0, 0.0, 0.0]))
     assert np.array_equal(f.log_weights, weights)
+
+
+def test_a_removed_landmark_is_founded_afresh_from_its_next_sighting():
+    f = FastSlam2(CFG, ParticleConfig(20, 0))
+    f.update([Observation(4.0, 0.3, 7), Observation(3.0, -0.2, 8)])
+    f.remove_landmark(7)
+    assert f.landmark_ids == [8] and [i for i, *_ in zip(*f.landmarks()[:1])] == [8]
+    res = f.update([Observation(5.0, 0.3, 7)])  # 1 m further than its first sighting
+    assert res.new_landmarks == [7] and res.rejected == [] and sorted(f.landmark_ids) == [7, 8]
+    ids, means, _ = f.landmarks()
+    expected = np.array([5.0 * math.cos(0.3), 5.0 * math.sin(0.3)])
+    assert np.linalg.norm(means[ids.index(7)] - expected) < 0.2
