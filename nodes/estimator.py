@@ -131,6 +131,10 @@ class EstimatorLogic:
         msg = decode_or_drop(Odometry if stream == "odom" else RangeBearingScan, key, data, self.drops)
         if msg is None:
             return []
+        cause = implausible(msg, self.cfg.limits)
+        if cause:
+            self.drops.drop(key, "implausible input", f"seq {msg.seq}: {cause}")
+            return []
         sequencer = self.sequencers[stream]
         cause = sequencer.offer(msg.seq, msg)
         if cause:
@@ -153,7 +157,14 @@ class EstimatorLogic:
         """The stream's next messages (in seq order) into the merge buffer; releases what is ready."""
         key = self.keys.odom if stream == "odom" else self.keys.scan
         out = []
+        lead_ns = self.cfg.limits.max_stamp_lead * 1e9
         for _, msg in taken:
+            last = self.buffer.watermark[stream]
+            if last is not None and msg.stamp_ns - last > lead_ns:  # in seq order: the same live and in replay
+                self.dropped[stream] += 1
+                self.drops.drop(key, "stamp too far ahead of its stream",
+                                f"seq {msg.seq} stamp {msg.stamp_ns} after {last}")
+                continue
             cause, late = self.buffer.push(stream, msg.stamp_ns, msg.seq, msg)
             if cause:
                 self.dropped[stream] += 1
@@ -176,7 +187,10 @@ class EstimatorLogic:
         if self._prepared is not None and self._prepared[0] is head:
             return
         msg = head.item
-        step = self.ekf.prepare_predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
+        try:
+            step = self.ekf.prepare_predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
+        except np.linalg.LinAlgError:
+            return  # its turn will count it as not applied
         pose = self._pose_message(msg.stamp_ns, step.pose, step.pose_cov, msg.seq)
         self._prepared = (head, self.processed, step, encode(pose))
 
@@ -312,7 +326,11 @@ class EstimatorLogic:
                 self.ekf.apply_predict(step)
                 pose = self._pose_message(msg.stamp_ns, step.pose, step.pose_cov)
             else:
-                self.filter.predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
+                try:
+                    self.filter.predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
+                except np.linalg.LinAlgError as err:
+                    self.drops.drop(self.keys.odom, "not applied: the prediction is not finite",
+                                    f"seq {msg.seq} stamp {msg.stamp_ns}: {err}")
                 pose, data = self._pose_message(msg.stamp_ns), None
             out.append(self._emit(self.keys.estimate_pose, pose, data))
         else:
@@ -359,11 +377,21 @@ class EstimatorLogic:
                 return self.particles.update_unknown(z, r_std ** 2, b_std ** 2)
             return self.managed.update(z, r_std ** 2, b_std ** 2)
         obs, assoc = [], []
+        room = cfg.limits.max_landmarks - len(self.filter.landmark_ids)
+        fresh: set[int] = set()
         for o in msg.observations:
             assoc.append(o.landmark_id)
             if o.landmark_id is None:
                 self.drops.drop(self.keys.scan, "observation without landmark id (association: known)")
                 continue
+            if not self.filter.has_landmark(o.landmark_id) and o.landmark_id not in fresh:
+                if len(fresh) >= room:
+                    assoc[-1] = None
+                    self.drops.drop(self.keys.scan, "landmark limit reached",
+                                    f"seq {msg.seq}: landmark {o.landmark_id} not mapped "
+                                    f"(limits.max_landmarks = {cfg.limits.max_landmarks})")
+                    continue
+                fresh.add(o.landmark_id)
             obs.append(Observation(o.range, o.bearing, o.landmark_id, o.range_std, o.bearing_std))
         res = self.filter.update(obs, msg.range_std, msg.bearing_std)
         if self.streaks is not None:
@@ -410,6 +438,36 @@ class EstimatorLogic:
             mean, cov, ids = self.ekf.mean, self.ekf.cov, self.ekf.landmark_ids
         return StateSnapshot(stamp_ns=self.stamp_ns, seq=self._seq[key] - 1,
                              mean=mean.tolist(), covariance=cov.ravel().tolist(), landmark_ids=ids)
+
+
+def implausible(msg, limits) -> str | None:
+    """Why an odometry or scan message is physically impossible under ``limits`` (None: it is
+    not). Decided by the message alone, so live and replay refuse the same ones."""
+    if isinstance(msg, Odometry):
+        if abs(msg.v) > limits.max_speed or (msg.v_std or 0.0) > limits.max_speed:
+            return f"speed {msg.v} (std {msg.v_std}) beyond limits.max_speed {limits.max_speed}"
+        if abs(msg.omega) > limits.max_turn_rate or (msg.omega_std or 0.0) > limits.max_turn_rate:
+            return f"turn rate {msg.omega} (std {msg.omega_std}) beyond limits.max_turn_rate {limits.max_turn_rate}"
+        if msg.dt > limits.max_dt:
+            return f"dt {msg.dt} beyond limits.max_dt {limits.max_dt}"
+        return None
+    if len(msg.observations) > limits.max_observations:
+        return f"{len(msg.observations)} observations beyond limits.max_observations {limits.max_observations}"
+    lo, hi = limits.landmark_ids
+    for sd in (msg.range_std, *(o.range_std for o in msg.observations)):
+        if sd is not None and sd > limits.max_range:
+            return f"range_std {sd} beyond limits.max_range {limits.max_range}"
+    for sd in (msg.bearing_std, *(o.bearing_std for o in msg.observations)):
+        if sd is not None and sd > limits.max_bearing:
+            return f"bearing_std {sd} beyond limits.max_bearing {limits.max_bearing}"
+    for o in msg.observations:
+        if o.range > limits.max_range:
+            return f"range {o.range} beyond limits.max_range {limits.max_range}"
+        if abs(o.bearing) > limits.max_bearing:
+            return f"bearing {o.bearing} beyond limits.max_bearing {limits.max_bearing}"
+        if o.landmark_id is not None and not lo <= o.landmark_id <= hi:
+            return f"landmark id {o.landmark_id} outside limits.landmark_ids [{lo}, {hi}]"
+    return None
 
 
 INPUT_QUEUE = 4096  # inputs waiting per stream before Zenoh is back-pressured

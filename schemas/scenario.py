@@ -69,6 +69,22 @@ class Sensor(Strict):
     declare_noise: bool = True
 
 
+class Limits(Strict):
+    """What the estimator takes as physically possible input; beyond it an input is a counted,
+    logged drop (never a crash, never a silent change of the estimate). The defaults are far
+    beyond any real robot or sensor, and within what the filters' arithmetic handles."""
+
+    max_speed: float = 100.0  # |v| [m/s], and v_std
+    max_turn_rate: float = 100.0  # |omega| [rad/s], and omega_std
+    max_dt: float = 3600.0  # odometry interval [s]
+    max_range: float = 1.0e4  # range [m], and range_std
+    max_bearing: float = 2 * math.pi  # |bearing| [rad], and bearing_std
+    landmark_ids: tuple[int, int] = (0, 2**31 - 1)  # the ids a sighting may carry, inclusive
+    max_observations: int = 10_000  # per scan
+    max_landmarks: int = 5_000  # in the state (known ids): sightings of new ids beyond are dropped
+    max_stamp_lead: float = 3600.0  # [s] a stamp this far past its stream's last one is refused
+
+
 class Estimator(Strict):
     """Filter noise used when a message does not declare its own, the gate, and output rates."""
 
@@ -103,6 +119,7 @@ class Estimator(Strict):
     provisional_lifetime: int = 10
     max_range: float = 6.0  # the sensor's range and field of view, to predict what should be seen
     fov: float = math.pi
+    limits: Limits = msgspec.field(default_factory=Limits)
 
 
 def estimator_method(cfg: Estimator) -> str:

@@ -319,6 +319,8 @@ class EkfSlam:
         )
         prr = fx @ self._block(0, 3) @ fx.T + q
         cross = self._P.pose_cross(n) @ fx.T
+        if not (np.all(np.isfinite(new_pose)) and np.all(np.isfinite(prr)) and np.all(np.isfinite(cross))):
+            raise np.linalg.LinAlgError("the predicted state is not finite")
         return PreparedPredict(new_pose, 0.5 * (prr + prr.T), cross, self._version)
 
     def apply_predict(self, prepared: "PreparedPredict") -> None:
@@ -405,6 +407,8 @@ class EkfSlam:
         nis = float(white @ white)
         PHt = Pc @ Hc.T  # n x m
         L = PHt @ chol_inv.T  # P H^T C^-T (n x m, C-contiguous): K S K^T = L L^T
+        if not (np.all(np.isfinite(L)) and np.all(np.isfinite(white))):
+            raise np.linalg.LinAlgError("the update is not finite")  # before anything changes
         mean[:n] += L @ white
         mean[2] = wrap_angle(mean[2])
         if self.config.joseph:
@@ -430,6 +434,8 @@ class EkfSlam:
             gx[1, 2] = m[0] - self._predicted_xy[0]
         robot = self._columns([])  # n x 3
         mm = gx @ robot[:3] @ gx.T + (gz * np.array(ob.variances(r_var, b_var))) @ gz.T
+        if not (np.all(np.isfinite(m)) and np.all(np.isfinite(mm))):
+            raise np.linalg.LinAlgError(f"landmark {ob.landmark_id} would not be finite")
         self._P.append(n, gx @ robot.T, 0.5 * (mm + mm.T))
         self._mean[n : n + 2] = m
         self._first[n : n + 2] = m

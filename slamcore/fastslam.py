@@ -281,6 +281,10 @@ class FastSlam2:
             cov[3 + 2 * j:5 + 2 * j, 3 + 2 * j:5 + 2 * j] += within[j]
         return mean, _sym(cov), ids
 
+    def has_landmark(self, landmark_id: int) -> bool:
+        """Known ids: whether the landmark is mapped."""
+        return landmark_id in self._slot
+
     def remove_landmark(self, landmark_id: int) -> None:
         """Known ids: forget a landmark in every particle; its next sighting founds it afresh."""
         slot = self._slot.pop(landmark_id)
@@ -293,17 +297,19 @@ class FastSlam2:
         cfg = self.config
         v_std = cfg.v_std if v_std is None else v_std
         omega_std = cfg.omega_std if omega_std is None else omega_std
-        poses = self.poses
-        fx, fu = motion_jacobians(poses, v, omega, dt)  # stacks (P, 3, 3), (P, 3, 2)
+        old = self.poses
+        fx, fu = motion_jacobians(old, v, omega, dt)  # stacks (P, 3, 3), (P, 3, 2)
         dx, dy, dth = motion_increment(float(v), float(omega), float(dt))
-        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-        poses[:, 0] += c * dx - s * dy
-        poses[:, 1] += s * dx + c * dy
-        poses[:, 2] = wrap_angles(poses[:, 2] + dth)
+        c, s = np.cos(old[:, 2]), np.sin(old[:, 2])
+        poses = np.stack([old[:, 0] + c * dx - s * dy, old[:, 1] + s * dx + c * dy,
+                          wrap_angles(old[:, 2] + dth)], axis=1)
         q = (fu * np.array([v_std * v_std, omega_std * omega_std])) @ np.swapaxes(fu, 1, 2)
         if cfg.pose_noise_std is not None:
             q[:, np.arange(3), np.arange(3)] += np.square(cfg.pose_noise_std)
-        self.pose_covs = _sym(fx @ self.pose_covs @ np.swapaxes(fx, 1, 2) + q)
+        covs = _sym(fx @ self.pose_covs @ np.swapaxes(fx, 1, 2) + q)
+        if not (np.all(np.isfinite(poses)) and np.all(np.isfinite(covs))):
+            raise np.linalg.LinAlgError("the predicted poses are not finite")  # before anything changes
+        self.poses, self.pose_covs = poses, covs
 
     # -- update with known ids --------------------------------------------------------------------
     def update(self, observations, range_std=None, bearing_std=None) -> UpdateResult:
@@ -447,6 +453,8 @@ class FastSlam2:
 
     def _draw(self, mean: np.ndarray, cov: np.ndarray) -> None:
         """Each particle's pose drawn from N(mean, cov); its pending covariance is spent."""
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+            raise np.linalg.LinAlgError("a particle's pose is not finite")
         eps = self.rng.standard_normal(mean.shape)
         self.poses = mean + _matvec(_sqrt_psd(cov), eps)
         self.poses[:, 2] = wrap_angles(self.poses[:, 2])

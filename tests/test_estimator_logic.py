@@ -2,6 +2,7 @@
 
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -332,3 +333,65 @@ def test_one_rejected_sighting_between_accepted_ones_does_not_remap():
     logic = EstimatorLogic(cfg, KEYS)
     _, stats = _stationary_sightings(logic, [3.0] * 5 + [2.0, 3.0, 2.0, 2.0, 3.0, 2.0, 2.0, 3.0])
     assert logic.remapped == 0 and sum(s.rejected for s in stats) == 5
+
+
+def _absurd(odom: Odometry, scan: RangeBearingScan) -> list[tuple[str, bytes]]:
+    """Well-typed inputs no robot or sensor produces, each with the seq of a real message (so a
+    refused one costs that message nothing): the attacks of issue 17."""
+    def o(**kw):
+        return (KEYS.odom, encode(msgspec.structs.replace(odom, **kw)))
+
+    def s(observations=None, **kw):
+        return (KEYS.scan, encode(msgspec.structs.replace(scan, observations=observations or scan.observations, **kw)))
+
+    real = scan.observations[0]
+    return [o(v=1e200), o(omega=-1e10), o(dt=1e308), o(v_std=1e200), o(omega_std=1e300),
+            s(range_std=1e200), s(bearing_std=1e9),
+            s([RangeBearing(range=1e308, bearing=0.1, landmark_id=999)]),
+            s([RangeBearing(range=real.range, bearing=1e6, landmark_id=real.landmark_id)]),
+            *(s([RangeBearing(range=real.range, bearing=real.bearing, landmark_id=i)]) for i in (2**63, -1, 10**30)),
+            s([RangeBearing(range=real.range, bearing=real.bearing, landmark_id=real.landmark_id,
+                            range_std=1e100)]),
+            s([real] * 10_001)]
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_absurd_but_well_typed_inputs_are_refused_and_change_nothing(method):
+    inputs = generate_inputs(small_scenario(), KEYS)
+    data = [(k, d) for k, d in inputs if k in (KEYS.odom, KEYS.scan)]
+    eos = [(k, d) for k, d in inputs if "/eos/" in k]
+    _, reference = _feed(data + eos, method=method)
+    odom = [decode(Odometry, d) for k, d in data if k == KEYS.odom]
+    scans = [decode(RangeBearingScan, d) for k, d in data if k == KEYS.scan]
+    at = next(i for i, sc in enumerate(scans) if sc.observations and i > 20)
+    absurd = _absurd(odom[at], scans[at])
+    where = next(i for i, (k, d) in enumerate(data) if k == KEYS.odom and decode(Odometry, d).seq == odom[at].seq)
+    logic, out = _feed(data[:where] + absurd + data[where:] + eos, method=method)
+    assert out == reference
+    assert logic.drops.counts.get(f"{KEYS.odom}: implausible input") == 5
+    assert logic.drops.counts.get(f"{KEYS.scan}: implausible input") == len(absurd) - 5
+    assert logic.problems() == []
+
+
+def test_a_stamp_far_ahead_is_refused_and_the_stream_goes_on():
+    """A message stamped hours past its stream is refused in seq order (not taken as the new
+    watermark, after which every real message would be refused as not increasing)."""
+    inputs = generate_inputs(small_scenario(), KEYS)
+    data = [(k, d) for k, d in inputs if k in (KEYS.odom, KEYS.scan)]
+    eos = [(k, d) for k, d in inputs if "/eos/" in k]
+    odom = [(i, decode(Odometry, d)) for i, (k, d) in enumerate(data) if k == KEYS.odom]
+    i, victim = odom[30]
+    forged = data[:i] + [(KEYS.odom, encode(msgspec.structs.replace(victim, stamp_ns=victim.stamp_ns + 2**62)))]
+    logic, _ = _feed(forged + data[i + 1:] + eos)
+    assert logic.drops.counts == {f"{KEYS.odom}: stamp too far ahead of its stream": 1}
+    assert logic.accounting()["odom"]["consumed"] == len(odom) - 1
+
+
+def test_sightings_of_new_landmarks_beyond_the_limit_are_dropped_and_counted():
+    scenario = small_scenario()
+    scenario.estimator.limits.max_landmarks = 5
+    inputs = generate_inputs(scenario, KEYS)
+    logic, out = run_estimator(scenario, KEYS, inputs)
+    final = last(out, KEYS.estimate_map, MapEstimate)
+    assert len(final.landmarks) == 5
+    assert logic.drops.counts[f"{KEYS.scan}: landmark limit reached"] > 0
