@@ -8,7 +8,7 @@ import sys
 from nodes.inprocess import generate_inputs, run_estimator
 from nodes.mcapwriter import McapRecorder
 from schemas import Keys
-from tests.helpers import small_scenario
+from tests.helpers import SMALL_SCENARIO, small_scenario
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 KEYS = Keys("c")
@@ -77,3 +77,67 @@ def test_a_missing_viz_extra_is_one_line_that_says_how_to_install_it():
     with pytest.raises(ZslamError, match=r"^zslam view needs rerun-sdk: pip install 'zslam\[viz\]'$"):
         require_viz("no_such_module_here", "rerun-sdk", "view")
     require_viz("json", "json", "view")  # present: no error
+
+
+def _corpus(tmp_path) -> tuple[pathlib.Path, list[pathlib.Path]]:
+    """A whole log (many small chunks) and damaged copies: cuts at several points, including
+    inside the summary, a bit flip inside each of three chunks, zero length, wrong magic."""
+    from mcap.reader import make_reader
+
+    scenario = small_scenario()
+    inputs = generate_inputs(scenario, KEYS)
+    _, outputs = run_estimator(scenario, KEYS, inputs)
+    whole = tmp_path / "whole.mcap"
+    rec = McapRecorder(whole, KEYS, {"scenario_toml": SMALL_SCENARIO})
+    for i, (k, d) in enumerate(inputs + outputs):
+        rec.write(k, d)
+        if i % 150 == 0:
+            rec.flush()
+    rec.finish()
+    data = whole.read_bytes()
+    with open(whole, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    damaged = {f"cut{i}": data[: len(data) * i // 4] for i in range(1, 4)}
+    damaged["cut_in_summary"] = data[: len(data) - 40]
+    for n in (1, len(chunks) - 1):
+        flipped = bytearray(data)
+        flipped[chunks[n].chunk_start_offset + chunks[n].chunk_length // 2] ^= 0x5A
+        damaged[f"flip{n}"] = bytes(flipped)
+    damaged["empty"] = b""
+    damaged["magic"] = b"NOTMCAP!" + data[8:]
+    paths = []
+    for name, content in damaged.items():
+        paths.append(tmp_path / f"{name}.mcap")
+        paths[-1].write_bytes(content)
+    return whole, paths
+
+
+def test_damaged_logs_give_one_line_errors_or_what_could_be_read_never_a_traceback(tmp_path):
+    """Every command that reads a log, on every damaged copy: exit 0 with a warning naming the
+    damage, or exit 2 with one line saying why; never a traceback (exit 1) and never a hang."""
+    whole, damaged = _corpus(tmp_path)
+    for path in damaged:
+        for argv in (["info", path], ["eval", path], ["diff", whole, path], ["export-tum", path, "--out-dir", tmp_path],
+                     ["replay", path, "--in-process", "--out", tmp_path / "r.mcap"],
+                     ["smooth", path, "--out", tmp_path / "s.mcap"], ["plot", path, "--out", tmp_path / "p.png"],
+                     ["view", path, "--rrd", tmp_path / "v.rrd"]):
+            res = zslam(*map(str, argv))
+            where = f"{' '.join(map(str, argv))}: rc {res.returncode}: {res.stderr[-400:]}"
+            assert res.returncode in (0, 1, 2) and "Traceback" not in res.stderr, where
+            assert res.returncode != 1 or argv[0] == "diff", where  # diff: 1 means "different"
+            if res.returncode == 2:
+                lines = [ln for ln in res.stderr.splitlines() if "error" in ln]
+                assert len(lines) == 1 and lines[0].startswith("zslam"), where
+
+
+def test_a_bit_flip_in_one_chunk_costs_that_chunk_only(tmp_path):
+    whole, damaged = _corpus(tmp_path)
+    flip = next(p for p in damaged if p.name.startswith("flip1"))
+    from zslam.logread import read_log
+
+    full, hurt = read_log(whole), read_log(flip)
+    assert not hurt.complete and len(hurt.damaged_chunks) == 1
+    assert 0 < len(full.messages) - len(hurt.messages) < len(full.messages) / 4  # one chunk's worth
+    assert set(hurt.messages) < set(full.messages)  # and nothing else changed
+    res = zslam("info", str(flip))
+    assert res.returncode == 0 and "damaged (1 chunk(s) unreadable" in res.stdout

@@ -196,3 +196,38 @@ def test_msgspec_float_round_trip_sample():
 
     vals = np.random.default_rng(0).standard_normal(2000) * 10.0 ** np.random.default_rng(1).integers(-300, 300, 2000)
     assert msgspec.json.decode(msgspec.json.encode(vals.tolist())) == vals.tolist()
+
+
+_json = st.recursive(st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats(allow_nan=False)
+                     | st.text(max_size=8), lambda inner: st.lists(inner, max_size=4)
+                     | st.dictionaries(st.text(max_size=12), inner, max_size=6), max_leaves=20)
+
+
+@settings(max_examples=300, deadline=None)
+@given(kind=st.sampled_from(sorted(MESSAGE_TYPES)), body=_json, raw=st.binary(max_size=64),
+       fields=st.dictionaries(st.sampled_from(["stamp_ns", "seq", "v", "omega", "dt", "observations", "range",
+                                               "bearing", "landmark_id", "covariance", "landmarks", "x", "y"]),
+                              _json, max_size=6))
+def test_every_decoder_refuses_anything_it_cannot_take_with_a_schema_error(kind, body, raw, fields):
+    """Fuzz: arbitrary bytes, arbitrary JSON, and objects with the right field names and wrong
+    values either decode to a valid message or raise SchemaError, nothing else."""
+    for data in (raw, json.dumps(body).encode(), json.dumps(fields).encode()):
+        try:
+            msg = decode(MESSAGE_TYPES[kind], data)
+        except SchemaError:
+            continue
+        encode(msg)  # what decodes is a message that encodes again
+
+
+@settings(max_examples=200, deadline=None)
+@given(text=st.text(max_size=200), table=st.dictionaries(
+    st.sampled_from(["name", "seed", "duration", "rate_hz", "world", "robot", "sensor", "estimator", "odometry",
+                     "typo"]), _json, max_size=5))
+def test_the_scenario_loader_refuses_anything_it_cannot_take_with_a_scenario_error(text, table):
+    toml_text = "\n".join(f"{k} = {json.dumps(v)}" for k, v in table.items() if v is not None
+                          and not isinstance(v, dict | list))
+    for candidate in (text, toml_text):
+        try:
+            parse_scenario(candidate)
+        except ScenarioError:
+            pass

@@ -73,7 +73,7 @@ class Evaluation:
         contents = read_log(path)
         self.complete = contents.complete
         if not contents.complete:
-            log.warning("%s was cut short (%s): using what was written before the cut", path, contents.error)
+            log.warning("%s was %s: using the messages that could be read", path, contents.damage)
         truth = _decoded(contents, "truth/pose", Pose2D)
         self.has_truth = len(truth) >= 2
         if not self.has_truth and require_truth:

@@ -28,6 +28,7 @@ def summarize(path) -> dict:
         "path": str(path),
         "complete": c.complete,
         "cut_short": None if c.complete else c.error,
+        "damage": c.damage,
         "messages": total,
         "start_ns": start,
         "end_ns": end,
@@ -49,7 +50,7 @@ def run(args) -> int:
         return 0
     print(f"log:      {s['path']}")
     if not s["complete"]:
-        print(f"WARNING:  file was cut short ({s['cut_short']}); showing everything up to the last flushed chunk")
+        print(f"WARNING:  file was {s['damage']}; showing every message that could be read")
     span = (s["end_ns"] - s["start_ns"]) / 1e9 if s["messages"] else 0.0
     print(f"messages: {s['messages']}   time span: {span:.3f} s")
     print("channels:")

@@ -280,7 +280,7 @@ def _summary(out: pathlib.Path, wall: float, keys: Keys) -> list[str]:
             last[topic] = data
     contents = reader.contents
     sim_s = max(truth, default=0) / 1e9
-    print(f"log: {out}{'' if contents.complete else ' (cut short: ' + contents.error + ')'}")
+    print(f"log: {out}{'' if contents.complete else ' (' + contents.damage + ')'}")
     print(f"sim time {sim_s:.1f} s in {wall:.1f} s wall ({sim_s / wall if wall else 0:.1f}x real time)")
     print("messages per key:")
     for topic in sorted(counts):
@@ -298,7 +298,7 @@ def _summary(out: pathlib.Path, wall: float, keys: Keys) -> list[str]:
             print(f"landmarks mapped: {len(decode(MapEstimate, last[keys.estimate_map]).landmarks)} (true: {true_n})")
     problems = check.problems()
     if not contents.complete:
-        problems.insert(0, f"cut short: {contents.error}")
+        problems.insert(0, contents.damage)
     print("complete: every stream gap-free, every input accounted for" if not problems
           else f"INCOMPLETE: {'; '.join(problems)}")
     return problems

@@ -1,14 +1,17 @@
-"""Reading MCAP logs back, even when the writer was killed (the indexed reader refuses such
-files; the stream reader reads forward up to the cut)."""
+"""Reading MCAP logs back, even when the writer was killed or the file is damaged (the indexed
+reader refuses such files): records are read forward up to a cut, and chunk by chunk, so a chunk
+that fails its checksum or does not decompress costs its own messages only."""
 
 import contextlib
 import json
 import pathlib
+import struct
 from dataclasses import dataclass, field
 
 from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.reader import SeekingReader
+from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
 
 from nodes.reorder import CompletionTracker, format_runs
 from schemas import EndOfStream, Keys, SchemaError, decode
@@ -27,7 +30,20 @@ class LogContents:
     attachments: dict[str, bytes] = field(default_factory=dict)
     complete: bool = True
     error: str = ""
+    damaged_chunks: list[str] = field(default_factory=list)  # one description per chunk skipped
     _by_topic: dict | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def damage(self) -> str:
+        """What is wrong with the file, as a phrase ("" if complete): cut short, damaged, or both."""
+        if self.complete:
+            return ""
+        cut = self.error.split("; ")[-1] if self.damaged_chunks else self.error
+        parts = [f"damaged ({len(self.damaged_chunks)} chunk(s) unreadable, their messages lost: "
+                 f"{'; '.join(self.damaged_chunks[:3])})"] if self.damaged_chunks else []
+        if cut and not (self.damaged_chunks and cut == self.error):
+            parts.append(f"cut short ({cut})")
+        return " and ".join(parts)
 
     def topic(self, topic: str) -> list[tuple[int, int, bytes]]:
         """The (log_time, seq, data) of one topic's messages, in file order (indexed once)."""
@@ -42,7 +58,8 @@ class LogReader:
     """One forward pass over a log, without holding it: :meth:`messages` yields (topic,
     log_time, seq, data) as the records come, and fills ``contents`` (channels, metadata,
     attachments; ``complete`` and ``error`` once the pass is over) but not its message list.
-    A file cut short yields what was flushed before the cut."""
+    A file cut short yields what was flushed before the cut; a damaged chunk is skipped, named in
+    ``contents.damaged_chunks``, and the pass goes on with the next one."""
 
     def __init__(self, path: str | pathlib.Path):
         self.path = pathlib.Path(path)
@@ -53,20 +70,24 @@ class LogReader:
     def messages(self, topics=None, progress=None):
         """The messages, all of them or those whose topic is in ``topics``."""
         out, path = self.contents, self.path
-        schemas: dict[int, str] = {}
-        names: dict[int, str] = {}
         try:
             f = open(path, "rb")
         except OSError as exc:
             raise LogError(f"cannot open {path}: {exc.strerror}") from None
-        count = 0
+        count = unnamed = 0
         with f:
+            names, schemas, channel_schema = _summary_channels(f)  # known up front if the summary is intact
+            for cid, topic in names.items():
+                out.channels[topic] = schemas.get(channel_schema[cid], "")
             saw_footer = False
             try:
-                for record in StreamReader(f, validate_crcs=True).records:
+                for record in self._records(f):
                     if isinstance(record, Message):
                         count += 1
-                        topic = names[record.channel_id]
+                        topic = names.get(record.channel_id)
+                        if topic is None:  # its channel was defined in a chunk that was lost
+                            unnamed += 1
+                            continue
                         if topics is None or topic in topics:
                             yield topic, record.log_time, record.sequence, record.data
                         if progress and count % 10000 == 0:
@@ -82,7 +103,7 @@ class LogReader:
                         out.attachments[record.name] = record.data
                     elif type(record).__name__ == "Footer":
                         saw_footer = True
-            except (McapError, EOFError, ValueError, KeyError, OSError) as exc:
+            except (McapError, EOFError, ValueError, KeyError, OSError, struct.error) as exc:
                 if not count and not out.channels:
                     reason = "the file is empty" if path.stat().st_size == 0 else (str(exc) or type(exc).__name__)
                     raise LogError(f"{path} is not a readable MCAP file: {reason}") from None
@@ -92,6 +113,45 @@ class LogReader:
                 if not saw_footer:
                     out.complete = False
                     out.error = "no footer"
+            if unnamed:
+                out.damaged_chunks.append(f"{unnamed} messages whose channel was defined in a lost chunk")
+            if out.damaged_chunks:
+                out.complete = False
+                lost = f"{len(out.damaged_chunks)} damaged chunk(s) skipped: {'; '.join(out.damaged_chunks[:3])}"
+                out.error = f"{lost}; {out.error}" if out.error else lost
+
+    def _records(self, f):
+        """The file's records in order, chunks broken up one at a time; a chunk that fails its
+        checksum or its decompression is recorded in ``damaged_chunks`` and skipped."""
+        for record in StreamReader(f, emit_chunks=True, record_size_limit=1 << 30).records:
+            if not isinstance(record, Chunk):
+                yield record
+                continue
+            try:
+                inner = breakup_chunk(record, validate_crc=True)
+            except Exception as exc:  # CRC, zstd or record-framing errors inside this chunk only
+                self.contents.damaged_chunks.append(
+                    f"{len(record.data)} bytes of messages logged {record.message_start_time / 1e9:.3f}-"
+                    f"{record.message_end_time / 1e9:.3f} s ({type(exc).__name__}: {str(exc)[:80]})")
+                continue
+            yield from inner
+
+
+def _summary_channels(f) -> tuple[dict[int, str], dict[int, str], dict[int, int]]:
+    """Channel topics, schema names and each channel's schema id, by id, from the file's summary
+    section if it can be read (so a lost chunk does not take the definitions of the channels it
+    held); else empty."""
+    try:
+        summary = SeekingReader(f, validate_crcs=False).get_summary()
+    except Exception:  # cut short or damaged: the forward pass will find what it can
+        summary = None
+    finally:
+        f.seek(0)
+    if summary is None:
+        return {}, {}, {}
+    return ({cid: c.topic for cid, c in summary.channels.items()},
+            {sid: sc.name for sid, sc in summary.schemas.items()},
+            {cid: c.schema_id for cid, c in summary.channels.items()})
 
 
 def read_log(path: str | pathlib.Path, progress=None, topics=None) -> LogContents:

@@ -39,7 +39,7 @@ class ReplayInputs:
         contents = read_log(path)
         self.source_complete = contents.complete
         if not contents.complete:
-            log.warning("%s was cut short (%s): replaying up to its last complete chunk", path, contents.error)
+            log.warning("%s was %s: replaying the messages that could be read", path, contents.damage)
         self.log_ns = _find_namespace(contents)
         self.keys = Keys(ns or self.log_ns)
         self.scenario, self.scenario_text = _scenario(contents, scenario_override)
