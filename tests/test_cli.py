@@ -1,9 +1,11 @@
 """The command line as a newcomer meets it, offline (no Zenoh): listing scenarios, messages on bad
-files, warnings on cut-short logs, the version."""
+files, warnings on cut-short and damaged logs, the version."""
 
 import pathlib
 import subprocess
 import sys
+
+import pytest
 
 from nodes.inprocess import generate_inputs, run_estimator
 from nodes.mcapwriter import McapRecorder
@@ -112,6 +114,7 @@ def _corpus(tmp_path) -> tuple[pathlib.Path, list[pathlib.Path]]:
     return whole, paths
 
 
+@pytest.mark.slow
 def test_damaged_logs_give_one_line_errors_or_what_could_be_read_never_a_traceback(tmp_path):
     """Every command that reads a log, on every damaged copy: exit 0 with a warning naming the
     damage, or exit 2 with one line saying why; never a traceback (exit 1) and never a hang."""
