@@ -18,7 +18,7 @@ import threading
 import msgspec
 import zenoh
 
-from nodes.support import DEFAULT_ENDPOINT
+from nodes.support import DEFAULT_ENDPOINT, watch_parent
 from schemas import Ack, encode
 from schemas.errors import ZslamError
 
@@ -494,6 +494,7 @@ async def run_node(name: str, args, body) -> int:
                       low_latency_config=low_latency)
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, ctx.request_stop)
+    watch_parent(ctx.request_stop)  # a node its launcher started ends with it, never an orphan
     try:
         return await body(ctx)
     finally:

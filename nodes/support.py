@@ -3,6 +3,7 @@ Zenoh options of every command, logging, flow-control options, and counted drops
 Importing this never loads Zenoh, so offline commands (info, diff, eval, smooth, ...) start fast."""
 
 import logging
+import os
 import sys
 
 from schemas import SchemaError, decode
@@ -11,6 +12,28 @@ from schemas.errors import ZslamError
 log = logging.getLogger("zslam")
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+PARENT_ENV = "ZSLAM_PARENT_PID"  # set by a command that starts nodes: they end when it does
+
+
+def watch_parent(stop) -> None:
+    """If this process was started by a zslam command (``ZSLAM_PARENT_PID``), call ``stop()``
+    when that command dies, however it dies (SIGKILL included): Linux delivers SIGTERM on the
+    parent's death (PR_SET_PDEATHSIG), which the node's handler turns into an orderly stop; a
+    parent already gone by now stops the node at once. Elsewhere, nothing."""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(1, signal.SIGTERM, 0, 0, 0) != 0:  # PR_SET_PDEATHSIG
+        log.warning("cannot watch the parent process (prctl: errno %d)", ctypes.get_errno())
+        return
+    if os.getppid() != int(parent):
+        stop()
 
 
 def setup_logging(name: str, verbose: bool = False) -> None:

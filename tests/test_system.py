@@ -441,3 +441,18 @@ def test_fastslam2_replays_identically_in_process_and_over_zenoh_and_eval_compar
     reports = [json.loads(line) for line in res.stdout.splitlines()]
     assert [r["estimator"] for r in reports] == ["fej", "fastslam2 (30 particles)"]
     assert all(r["ate_aligned_rmse_m"] < 0.3 for r in reports)
+
+
+def test_a_killed_launcher_leaves_no_node_running_and_the_log_readable(ns, tmp_path):
+    """SIGKILL gives the launcher no chance to stop its nodes: they notice its death themselves
+    (PR_SET_PDEATHSIG), stop in order, and the recorder finishes its file."""
+    out = tmp_path / "run.mcap"
+    proc, _ = launch(ns, out, "--rate", "0", "--duration", "3000")
+    wait_for(lambda: proc.poll() is not None or len(descendants(proc.pid)) >= 4 and out.exists()
+             and out.stat().st_size > 100_000, 120, "a running pipeline")
+    nodes = snapshot(proc)
+    assert len(nodes) >= 4
+    proc.kill()
+    proc.wait()
+    wait_for(lambda: still_running(nodes) == [], 60, "the orphaned nodes to stop")
+    assert summarize(out)["complete"] is True

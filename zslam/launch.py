@@ -21,7 +21,7 @@ import time
 import zenoh
 
 from nodes.runtime import open_session, zenoh_config
-from nodes.support import DEFAULT_ENDPOINT, add_zenoh_arguments
+from nodes.support import DEFAULT_ENDPOINT, PARENT_ENV, add_zenoh_arguments
 from schemas import (
     Keys,
     LandmarkLayout,
@@ -142,7 +142,7 @@ async def launch(args) -> int:
         endpoint_args += ["--zenoh-config", args.zenoh_config]
     session = await asyncio.to_thread(open_session, conf)
     watcher = Watcher(session, keys)
-    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())}
     command_line = shlex.join(["zslam", *sys.argv[1:]])
     nodes: dict[str, Node] = {}
     stop = asyncio.Event()

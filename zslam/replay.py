@@ -21,7 +21,7 @@ import numpy as np
 from nodes.estimator import EstimatorLogic
 from nodes.mcapwriter import McapRecorder
 from nodes.reorder import RANKS, format_runs, gaps, run_length
-from nodes.support import add_zenoh_arguments, log
+from nodes.support import PARENT_ENV, add_zenoh_arguments, log
 from schemas import EndOfStream, Header, Keys, SchemaError, decode, encode
 from schemas.errors import ZslamError
 from schemas.scenario import Scenario, with_estimator
@@ -243,7 +243,8 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
         argv += ["--zenoh-config", zenoh_config_file]
     if estimator_slow_ms:
         argv += ["--slow-ms", str(estimator_slow_ms)]
-    proc = subprocess.Popen(argv, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}, stdin=subprocess.DEVNULL,
+    proc = subprocess.Popen(argv, env={**os.environ, "OPENBLAS_NUM_THREADS": "1", PARENT_ENV: str(os.getpid())},
+                            stdin=subprocess.DEVNULL,
                             start_new_session=True)
     order = inputs.delivery_order(jitter_window)
     record = _Record(rec, keys)
