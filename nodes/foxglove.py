@@ -80,6 +80,37 @@ def _entity(stamp_ns: int, ident: str, spheres=(), lines=()) -> dict:
             "models": []}
 
 
+class _Trail:
+    """A trajectory kept at a uniform stride in at most 2 x ``limit`` poses, plus the latest:
+    when full it keeps every other pose and doubles the stride, so a recorder's memory stays
+    bounded however long the run, and the trajectory stays evenly sampled."""
+
+    def __init__(self, limit: int):
+        self.limit = limit
+        self.kept: list[dict] = []
+        self.stride = 1
+        self.count = 0
+        self.latest: dict | None = None
+
+    def __len__(self) -> int:
+        return len(self.kept)
+
+    def add(self, pose: dict) -> None:
+        if self.count % self.stride == 0:
+            self.kept.append(pose)
+            if len(self.kept) > 2 * self.limit:
+                self.kept = self.kept[::2]
+                self.stride *= 2
+        self.count += 1
+        self.latest = pose
+
+    def poses(self) -> list[dict]:
+        """The kept poses, oldest first, ending with the latest."""
+        if self.latest is None:
+            return []
+        return self.kept if self.kept[-1] is self.latest else [*self.kept, self.latest]
+
+
 class FoxgloveChannels:
     """Turns the zslam messages a recorder sees into Foxglove messages (topic, schema, stamp, bytes)."""
 
@@ -89,8 +120,8 @@ class FoxgloveChannels:
         self.topic_truth = f"{keys.ns}/foxglove/trajectory_truth"
         self.topic_map = f"{keys.ns}/foxglove/map"
         self.max_poses = max_poses
-        self.estimate: list[dict] = []  # poses in Foxglove's form, converted once on arrival
-        self.truth: list[dict] = []
+        self.estimate = _Trail(max_poses)  # poses in Foxglove's form, converted once on arrival
+        self.truth = _Trail(max_poses)
         self.true_landmarks: list[tuple[int, float, float]] = []
         self.seq = 0
 
@@ -99,10 +130,10 @@ class FoxgloveChannels:
         try:
             if key == self.keys.estimate_pose:
                 e = decode(PoseEstimate, data)
-                self.estimate.append(_pose(e.x, e.y, e.theta))
+                self.estimate.add(_pose(e.x, e.y, e.theta))
             elif key == self.keys.truth_pose:
                 p = decode(Pose2D, data)
-                self.truth.append(_pose(p.x, p.y, p.theta))
+                self.truth.add(_pose(p.x, p.y, p.theta))
             elif key == self.keys.truth_landmarks:
                 self.true_landmarks = [(lm.id, lm.x, lm.y) for lm in decode(LandmarkLayout, data).landmarks]
             elif key == self.keys.estimate_map:
@@ -119,7 +150,8 @@ class FoxgloveChannels:
     def _snapshot(self, m: MapEstimate) -> list[tuple[str, str, int, bytes, bytes]]:
         stamp = m.stamp_ns
         out = []
-        for topic, poses in ((self.topic_estimate, self.estimate), (self.topic_truth, self.truth)):
+        for topic, trail in ((self.topic_estimate, self.estimate), (self.topic_truth, self.truth)):
+            poses = trail.poses()
             if poses:
                 msg = {"timestamp": _time(stamp), "frame_id": "world", "poses": self._poses(poses)}
                 out.append((topic, "foxglove.PosesInFrame", stamp, msgspec.json.encode(msg),

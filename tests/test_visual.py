@@ -168,3 +168,19 @@ def test_plot_draws_a_log_without_pose_truth(run_log, tmp_path):
     ev = subprocess.run([sys.executable, "-m", "zslam", "eval", str(no_truth)], cwd=ROOT, capture_output=True,
                         text=True, timeout=120)
     assert ev.returncode == 2 and "no truth/pose channel" in ev.stderr  # scoring still needs the truth
+
+
+def test_the_foxglove_histories_stay_bounded_however_long_the_run():
+    from schemas import InputSeq, MapEstimate, PoseEstimate, encode
+
+    fox = FoxgloveChannels(KEYS, max_poses=10)
+    for i in range(5000):
+        fox.on_message(KEYS.estimate_pose, encode(PoseEstimate(
+            stamp_ns=i, seq=i, x=float(i), y=0.0, theta=0.0, covariance=[0.0] * 9, landmark_count=0,
+            input_seq=InputSeq(odom=i, scan=-1))))
+    assert len(fox.estimate) <= 20
+    out = fox.on_message(KEYS.estimate_map, encode(MapEstimate(stamp_ns=5000, seq=0, landmarks=[])))
+    poses = json.loads(next(d for t, _, _, d, _ in out if t == fox.topic_estimate))["poses"]
+    xs = [p["position"]["x"] for p in poses]
+    assert len(xs) <= 10 and xs[-1] == 4999.0 and xs == sorted(xs)
+    assert xs[0] < 1000  # the whole run, evenly thinned, not only its recent part
