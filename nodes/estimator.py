@@ -60,7 +60,7 @@ def particle_filter(cfg: EstimatorConfig, initial_pose) -> FastSlam2:
     if cfg.association != "known":
         unknown = UnknownAssociation(cfg.gate_prob if cfg.gate_prob is not None else 0.999,
                                      cfg.new_landmark_gate_prob, cfg.promote_after, cfg.delete_after,
-                                     cfg.max_range, cfg.fov)
+                                     cfg.max_range, cfg.fov, cfg.limits.max_landmarks)
     return FastSlam2(filter_config(cfg), ParticleConfig(cfg.particles, cfg.seed, cfg.resample_threshold),
                      initial_pose, unknown)
 
@@ -82,7 +82,8 @@ class EstimatorLogic:
         self.ekf = None if self.particles is not None else EkfSlam(filter_config(cfg), initial_pose)
         self.managed = None if cfg.association == "known" or self.ekf is None else ManagedMap(self.ekf, MapPolicy(
             cfg.association, cfg.gate_prob if cfg.gate_prob is not None else 0.999, cfg.new_landmark_gate_prob,
-            cfg.promote_after, cfg.delete_after, cfg.provisional_lifetime, cfg.max_range, cfg.fov))
+            cfg.promote_after, cfg.delete_after, cfg.provisional_lifetime, cfg.max_range, cfg.fov,
+            cfg.limits.max_landmarks))
         self.streaks = (RejectionStreaks(cfg.remap_after_rejections)
                         if cfg.association == "known" and cfg.remap_after_rejections > 0 else None)
         self.remapped = 0
@@ -373,9 +374,14 @@ class EstimatorLogic:
             r_std = msg.range_std if msg.range_std is not None else cfg.range_std
             b_std = msg.bearing_std if msg.bearing_std is not None else cfg.bearing_std
             z = [(o.range, o.bearing) for o in msg.observations]
-            if self.particles is not None:
-                return self.particles.update_unknown(z, r_std ** 2, b_std ** 2)
-            return self.managed.update(z, r_std ** 2, b_std ** 2)
+            owner = self.particles if self.particles is not None else self.managed
+            before = owner.refused
+            out = (self.particles.update_unknown(z, r_std ** 2, b_std ** 2) if self.particles is not None
+                   else self.managed.update(z, r_std ** 2, b_std ** 2))
+            for _ in range(owner.refused - before):
+                self.drops.drop(self.keys.scan, "landmark limit reached",
+                                f"seq {msg.seq}: no new landmark (limits.max_landmarks = {cfg.limits.max_landmarks})")
+            return out
         obs, assoc = [], []
         room = cfg.limits.max_landmarks - len(self.filter.landmark_ids)
         fresh: set[int] = set()

@@ -53,6 +53,7 @@ class UnknownAssociation:
     delete_after: int = 3
     max_range: float = 6.0
     fov: float = math.pi
+    max_landmarks: int = 5_000  # slots some particle holds: observations founding more are refused
 
 
 LOG_2PI = math.log(2.0 * math.pi)
@@ -189,6 +190,7 @@ class FastSlam2:
         self.last_ess = float(p)
         self.resampled = False
         self.deleted = 0
+        self.refused = 0  # unknown ids: observations that would have founded a landmark past the limit
 
     # -- the belief -------------------------------------------------------------------------------
     @property
@@ -544,6 +546,11 @@ class FastSlam2:
         # observation j founds slot n + j' (one slot per founding observation, shared by the
         # particles that found it there)
         founding = np.flatnonzero(new.any(axis=0))
+        room = max(policy.max_landmarks - len(self._held), 0)
+        if len(founding) > room:
+            self.refused += len(founding) - room
+            new[:, founding[room:]] = False  # left unexplained
+            founding = founding[:room]
         fresh_slot = np.full(k, -1, dtype=np.int64)
         fresh_slot[founding] = n + np.arange(len(founding))
         self._count_misses(use, choice)

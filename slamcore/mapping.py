@@ -26,6 +26,7 @@ class MapPolicy:
     provisional_lifetime: int = 10  # scans a provisional landmark has to get promoted
     max_range: float = 6.0
     fov: float = np.pi
+    max_landmarks: int = 5_000  # in the state, provisional included: new ones beyond are refused
 
 
 class ManagedMap:
@@ -42,6 +43,7 @@ class ManagedMap:
         self.age: dict[int, int] = {}
         self.promoted: set[int] = set()
         self.deleted = 0
+        self.refused = 0  # observations that would have founded a landmark past max_landmarks
 
     @property
     def landmark_ids(self) -> list[int]:
@@ -59,12 +61,17 @@ class ManagedMap:
         else:
             labels = jcbb(pred, z, p.gate_prob, p.new_landmark_gate_prob, r_var, b_var)
         obs, assoc, ignored = [], [], 0
+        room = p.max_landmarks - len(self.ekf.landmark_ids)
         for (r, b), label in zip(z.tolist(), labels):
+            if label == NEW and room <= 0:
+                self.refused += 1
+                label = IGNORED
             if label == IGNORED:
                 assoc.append(None)
                 ignored += 1
                 continue
             if label == NEW:
+                room -= 1
                 label = self.next_id
                 self.next_id += 1
                 self.sightings[label] = 0

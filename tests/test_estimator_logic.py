@@ -395,3 +395,24 @@ def test_sightings_of_new_landmarks_beyond_the_limit_are_dropped_and_counted():
     final = last(out, KEYS.estimate_map, MapEstimate)
     assert len(final.landmarks) == 5
     assert logic.drops.counts[f"{KEYS.scan}: landmark limit reached"] > 0
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_one_scan_of_ten_thousand_unknown_returns_grows_the_state_only_to_its_limit(method):
+    """Unknown association: a scan of 10,000 returns (the most limits allow) would found 10,000
+    landmarks; the state stops at limits.max_landmarks and the rest are counted drops."""
+    scenario = small_scenario()
+    scenario.estimator.association = "nn"
+    scenario.estimator.method = method
+    scenario.estimator.particles = 10
+    scenario.estimator.limits.max_landmarks = 50
+    logic = EstimatorLogic(scenario.estimator, KEYS, scenario.robot.initial_pose)
+    rng = np.random.default_rng(0)
+    flood = RangeBearingScan(stamp_ns=1, seq=0, observations=[
+        RangeBearing(range=float(r), bearing=float(b)) for r, b in zip(rng.uniform(1, 100, 10_000),
+                                                                      rng.uniform(-1.5, 1.5, 10_000))])
+    logic.on_input(KEYS.scan, encode(flood))
+    logic.on_input(KEYS.odom, encode(Odometry(stamp_ns=2, seq=0, v=0.0, omega=0.0, dt=0.1)))
+    held = len(logic.ekf.landmark_ids) if logic.ekf is not None else len(logic.particles._held)
+    assert held == 50
+    assert logic.drops.counts[f"{KEYS.scan}: landmark limit reached"] == 10_000 - 50
