@@ -176,7 +176,9 @@ def jcbb(pred: Predictions, z: np.ndarray, gate_prob: float, new_gate_prob: floa
                 rec(i + 1, hyp, trial, used)
                 used.discard(j)
                 hyp.pop()
-        if len(pairs) + remaining_possible[i + 1] > best["pairs"]:
+        # ">=": a hypothesis that can only tie the best on pairings may still beat it on joint
+        # NIS, so it is explored too (with ">", the first of equals won: order decided)
+        if len(pairs) + remaining_possible[i + 1] >= best["pairs"]:
             hyp.append(None)
             rec(i + 1, hyp, pairs, used)
             hyp.pop()

@@ -99,3 +99,18 @@ def test_map_management_promotes_real_landmarks_and_removes_state_cleanly():
     m, c = ekf.landmark(1)
     np.testing.assert_allclose(m, [4.0, -2.0], atol=0.05)
     assert np.linalg.eigvalsh(ekf.cov).min() > 0 and ekf.n == 5
+
+
+def test_jcbb_pairs_the_closer_of_two_returns_in_one_gate_whatever_their_order():
+    """Two returns inside one landmark's gate, at squared distances about 8.8 and 0: both orders
+    pair the exact return (lower joint NIS among hypotheses with as many pairings)."""
+    mean = np.array([0.0, 0.0, 0.0, 5.0, 0.0])
+    cov = np.eye(5) * 1e-6
+    ekf = EkfSlam.from_prior(FilterConfig(), mean, cov, [7])
+    pred = predict_all(ekf, R_VAR, B_VAR)
+    exact = observe(ekf.pose, [5.0, 0.0])
+    off = exact + np.array([0.0, math.sqrt(8.82 * float(pred.S[0][1, 1]))])
+    d2 = [float(v) for v in (off - exact) @ np.linalg.inv(pred.S[0]) @ (off - exact)[:, None]]
+    assert 8.0 < d2[0] < 9.21  # inside the 0.99 gate, far from the exact one
+    assert jcbb(pred, np.array([off, exact]), 0.99, 0.9999999, R_VAR, B_VAR)[1] == 7
+    assert jcbb(pred, np.array([exact, off]), 0.99, 0.9999999, R_VAR, B_VAR)[0] == 7
