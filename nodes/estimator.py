@@ -58,9 +58,10 @@ def particle_filter(cfg: EstimatorConfig, initial_pose) -> FastSlam2:
     """The FastSLAM 2.0 filter a config describes (``method = "fastslam2"``)."""
     unknown = None
     if cfg.association != "known":
-        unknown = UnknownAssociation(cfg.gate_prob if cfg.gate_prob is not None else 0.999,
-                                     cfg.new_landmark_gate_prob, cfg.promote_after, cfg.delete_after,
-                                     cfg.max_range, cfg.fov, cfg.limits.max_landmarks)
+        unknown = UnknownAssociation(
+            max_range=cfg.max_range, fov=cfg.fov, gate_prob=cfg.gate_prob if cfg.gate_prob is not None else 0.999,
+            new_landmark_gate_prob=cfg.new_landmark_gate_prob, promote_after=cfg.promote_after,
+            delete_after=cfg.delete_after, max_landmarks=cfg.limits.max_landmarks)
     return FastSlam2(filter_config(cfg), ParticleConfig(cfg.particles, cfg.seed, cfg.resample_threshold),
                      initial_pose, unknown)
 
@@ -81,9 +82,11 @@ class EstimatorLogic:
         self.particles = particle_filter(cfg, initial_pose) if self.method == "fastslam2" else None
         self.ekf = None if self.particles is not None else EkfSlam(filter_config(cfg), initial_pose)
         self.managed = None if cfg.association == "known" or self.ekf is None else ManagedMap(self.ekf, MapPolicy(
-            cfg.association, cfg.gate_prob if cfg.gate_prob is not None else 0.999, cfg.new_landmark_gate_prob,
-            cfg.promote_after, cfg.delete_after, cfg.provisional_lifetime, cfg.max_range, cfg.fov,
-            cfg.limits.max_landmarks))
+            max_range=cfg.max_range, fov=cfg.fov, association=cfg.association,
+            gate_prob=cfg.gate_prob if cfg.gate_prob is not None else 0.999,
+            new_landmark_gate_prob=cfg.new_landmark_gate_prob, promote_after=cfg.promote_after,
+            delete_after=cfg.delete_after, provisional_lifetime=cfg.provisional_lifetime,
+            max_landmarks=cfg.limits.max_landmarks))
         self.streaks = (RejectionStreaks(cfg.remap_after_rejections)
                         if cfg.association == "known" and cfg.remap_after_rejections > 0 else None)
         self.remapped = 0
@@ -376,8 +379,8 @@ class EstimatorLogic:
             z = [(o.range, o.bearing) for o in msg.observations]
             owner = self.particles if self.particles is not None else self.managed
             before = owner.refused
-            out = (self.particles.update_unknown(z, r_std ** 2, b_std ** 2) if self.particles is not None
-                   else self.managed.update(z, r_std ** 2, b_std ** 2))
+            out = (self.particles.update_unknown(z, r_std, b_std) if self.particles is not None
+                   else self.managed.update(z, r_std, b_std))
             for _ in range(owner.refused - before):
                 self.drops.drop(self.keys.scan, "landmark limit reached",
                                 f"seq {msg.seq}: no new landmark (limits.max_landmarks = {cfg.limits.max_landmarks})")

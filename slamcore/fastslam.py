@@ -43,16 +43,17 @@ class ParticleConfig:
     resample_threshold: float = 0.5  # resample when ESS < this x particles
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class UnknownAssociation:
-    """Per-particle association for observations without ids (as :class:`slamcore.mapping.MapPolicy`)."""
+    """Per-particle association for observations without ids (as :class:`slamcore.mapping.MapPolicy`;
+    the sensor's range and field of view have no default)."""
 
+    max_range: float
+    fov: float
     gate_prob: float = 0.999
     new_landmark_gate_prob: float = 0.9999999
     promote_after: int = 3
     delete_after: int = 3
-    max_range: float = 6.0
-    fov: float = math.pi
     max_landmarks: int = 5_000  # slots some particle holds: observations founding more are refused
 
 
@@ -507,11 +508,13 @@ class FastSlam2:
         return parents
 
     # -- unknown ids ------------------------------------------------------------------------------
-    def update_unknown(self, z, r_var: float, b_var: float) -> tuple[UpdateResult, list, int]:
-        """Fuse a scan of (range, bearing) pairs without ids; each particle associates on its
-        own. Returns the result, the landmark slot the best particle gave each observation (None:
-        not matched or a landmark not yet promoted) and how many it ignored (ambiguous)."""
+    def update_unknown(self, z, range_std: float, bearing_std: float) -> tuple[UpdateResult, list, int]:
+        """Fuse a scan of (range, bearing) pairs without ids, with these 1-sigma noises; each
+        particle associates on its own. Returns the result, the landmark slot the best particle
+        gave each observation (None: not matched or a landmark not yet promoted) and how many it
+        ignored (ambiguous)."""
         policy = self.unknown
+        r_var, b_var = range_std * range_std, bearing_std * bearing_std
         if policy is None:
             raise ValueError("this filter was built for known association")
         z = np.asarray(z, dtype=float).reshape(-1, 2)

@@ -16,16 +16,19 @@ from slamcore.association import IGNORED, NEW, jcbb, nearest_neighbour, predict_
 from slamcore.ekf import EkfSlam, Observation, UpdateResult
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class MapPolicy:
+    """The sensor's range and field of view (what it should see: misses count against
+    provisional landmarks) have no default: a wrong one would delete real landmarks silently."""
+
+    max_range: float
+    fov: float
     association: str = "jcbb"  # "nn" or "jcbb"
     gate_prob: float = 0.999
     new_landmark_gate_prob: float = 0.9999999
     promote_after: int = 3
     delete_after: int = 3
     provisional_lifetime: int = 10  # scans a provisional landmark has to get promoted
-    max_range: float = 6.0
-    fov: float = np.pi
     max_landmarks: int = 5_000  # in the state, provisional included: new ones beyond are refused
 
 
@@ -50,10 +53,12 @@ class ManagedMap:
         """Promoted (published) landmark ids in slot order."""
         return [i for i in self.ekf.landmark_ids if i in self.promoted]
 
-    def update(self, z, r_var: float, b_var: float) -> tuple[UpdateResult, list, int]:
-        """Fuse one scan of (range, bearing) pairs; returns the update result, the landmark id
-        given to each observation (None: ignored or rejected) and the number ignored."""
+    def update(self, z, range_std: float, bearing_std: float) -> tuple[UpdateResult, list, int]:
+        """Fuse one scan of (range, bearing) pairs with these 1-sigma noises (as
+        :meth:`EkfSlam.update`); returns the update result, the landmark id given to each
+        observation (None: ignored or rejected) and the number ignored."""
         p = self.policy
+        r_var, b_var = range_std * range_std, bearing_std * bearing_std
         z = np.asarray(z, dtype=float).reshape(-1, 2)
         pred = predict_all(self.ekf, r_var, b_var)
         if p.association == "nn":
@@ -79,7 +84,7 @@ class ManagedMap:
                 self.age[label] = 0
             obs.append(Observation(r, b, label))
             assoc.append(label)
-        res = self.ekf.update(obs, np.sqrt(r_var), np.sqrt(b_var))
+        res = self.ekf.update(obs, range_std, bearing_std)
         rejected = set(res.rejected)
         assoc = [None if a in rejected else a for a in assoc]
         self._manage(set(res.accepted) | set(res.new_landmarks))

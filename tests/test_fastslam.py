@@ -211,7 +211,8 @@ def test_resampling_waits_for_the_effective_sample_size_to_fall():
 def test_unknown_association_maps_each_landmark_once_and_drops_clutter():
     rng = np.random.default_rng(4)
     landmarks = np.array([[3.0, 1.0], [4.0, -2.0], [2.0, 3.0], [6.0, 0.5]])
-    f = FastSlam2(CFG, ParticleConfig(50, 1), unknown=UnknownAssociation(promote_after=3, delete_after=3))
+    f = FastSlam2(CFG, ParticleConfig(50, 1), unknown=UnknownAssociation(max_range=6.0, fov=math.pi, promote_after=3,
+                                                                              delete_after=3))
     truth = np.zeros(3)
     for k in range(80):
         f.predict(0.3, 0.05, 0.1)
@@ -219,7 +220,7 @@ def test_unknown_association_maps_each_landmark_once_and_drops_clutter():
         z = [observe(truth, m) + rng.normal(0, [0.1, 0.02]) for m in landmarks]
         if k % 10 == 0:  # a clutter return, never seen again
             z.append(np.array([rng.uniform(1, 5), rng.uniform(-1.5, 1.5)]))
-        f.update_unknown(z, 0.1 ** 2, 0.02 ** 2)
+        f.update_unknown(z, 0.1, 0.02)
     ids, means, _ = f.landmarks()
     assert len(ids) == len(landmarks)
     for m in landmarks:
