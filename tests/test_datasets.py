@@ -148,3 +148,40 @@ def test_eval_on_a_real_slice_matches_evo(tmp_path):
                              cwd=ROOT, capture_output=True, text=True)
     assert json.loads(res_cli.stdout)["ate_aligned_rmse_m"] == pytest.approx(rep["ate_aligned_rmse_m"])
     assert read_log(tmp_path / "est.mcap").complete
+
+
+@pytest.mark.parametrize("name, content, error", [
+    ("Robot1_Groundtruth.dat", "# header only\n", r"Robot1_Groundtruth.dat: fewer than two ground-truth rows"),
+    ("Landmark_Groundtruth.dat", "", r"Landmark_Groundtruth.dat: no landmark rows"),
+    ("Robot1_Measurement.dat", "1248444200.000 99 3.0 0.1\n1248444201.000 98 3.0 0.1\n",
+     r"Robot1_Measurement.dat: no usable measurement row \(2 rows, all dropped: measurements of an unknown "
+     r"barcode \(misread, dropped\) 2\)"),
+    ("Robot1_Odometry.dat", "1248444187.3 0.1 0.0\n1e30 0.1 0.0\n", r"Robot1_Odometry.dat:2: time 1e30 s out of range"),
+    ("Robot1_Odometry.dat", b"1248444187.3 0.1 0.0\n\xff\xfe 0.1 0.0\n", r"Robot1_Odometry.dat:2: not text"),
+])
+def test_bad_mrclam_files_are_one_line_errors_naming_file_and_line(tmp_path, name, content, error):
+    d = tmp_path / "m"
+    shutil.copytree(MRCLAM, d)
+    (d / name).write_bytes(content if isinstance(content, bytes) else content.encode())
+    with pytest.raises(DatasetError, match=error):
+        import_mrclam(d, 1)
+
+
+def test_bad_victoria_park_arguments_and_zero_covariances_are_refused_and_leave_no_log(tmp_path):
+    out = tmp_path / "vp.mcap"
+    for argv, error in ((["--step", "0"], "--step must be in"), (["--step", "-1"], "--step must be in"),
+                        (["--odometry-noise-scale", "-1"], "--odometry-noise-scale must be > 0")):
+        res = subprocess.run([sys.executable, "-m", "zslam", "import", "victoria-park",
+                              str(DATA / "victoria_park_slice.txt"), "--out", str(out), *argv], cwd=ROOT,
+                             capture_output=True, text=True, timeout=60)
+        assert res.returncode == 2 and res.stderr.strip().startswith(f"zslam: error: {error}"), res.stderr
+        assert not out.exists() and not list(tmp_path.glob("*.partial"))
+    text = open(DATA / "victoria_park_slice.txt").read().splitlines()
+    n = next(i for i, line in enumerate(text) if line.startswith("LANDMARK"))
+    parts = text[n].split()
+    parts[5] = parts[7] = "0"
+    text[n] = " ".join(parts)
+    bad = tmp_path / "zero.txt"
+    bad.write_text("\n".join(text) + "\n")
+    with pytest.raises(DatasetError, match=rf"zero.txt:{n + 1}: sighting variances must be finite and > 0"):
+        import_victoria_park(bad)

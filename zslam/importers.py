@@ -57,12 +57,8 @@ class ImportResult:
 
 def _rows(path: pathlib.Path, ncols: int, progress=None):
     """Numeric rows of a whitespace table (``#`` comments skipped): (line number, raw strings)."""
-    try:
-        f = open(path)
-    except OSError as exc:
-        raise DatasetError(f"cannot read {path}: {exc.strerror}") from None
-    with f:
-        for lineno, line in enumerate(f, 1):
+    with _open(path) as f:
+        for lineno, line in _lines(f, path):
             s = line.strip()
             if not s or s.startswith("#"):
                 continue
@@ -80,11 +76,33 @@ def _rows(path: pathlib.Path, ncols: int, progress=None):
             yield lineno, parts
 
 
+MAX_TIME_S = 2**62 / 1e9  # ~146 years: what an int64 nanosecond stamp holds with room to spare
+
+
+def _open(path: pathlib.Path):
+    try:
+        return open(path, "rb")
+    except OSError as exc:
+        raise DatasetError(f"cannot read {path}: {exc.strerror}") from None
+
+
+def _lines(f, path: pathlib.Path):
+    """(line number, text) of a file read as bytes: a line that is not UTF-8 is named."""
+    for lineno, raw in enumerate(f, 1):
+        try:
+            yield lineno, raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise DatasetError(f"{path.name}:{lineno}: not text (bytes that are not UTF-8)") from None
+
+
 def _ns(text: str, path, lineno) -> int:
     try:
-        return int(Decimal(text) * 1_000_000_000)
+        t = Decimal(text)
     except InvalidOperation:
         raise DatasetError(f"{path.name}:{lineno}: bad time {text!r}") from None
+    if not 0 <= t < MAX_TIME_S:
+        raise DatasetError(f"{path.name}:{lineno}: time {text} s out of range [0, {MAX_TIME_S:.0f})")
+    return int(t * 1_000_000_000)
 
 
 def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam")) -> ImportResult:
@@ -96,6 +114,8 @@ def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam
     landmarks = {}
     for _, (s, x, y, _sx, _sy) in _rows(d / "Landmark_Groundtruth.dat", 5):
         landmarks[int(float(s))] = (float(x), float(y))
+    if not landmarks:
+        raise DatasetError(f"{d / 'Landmark_Groundtruth.dat'}: no landmark rows")
     robot_subjects = set(barcode_to_subject.values()) - set(landmarks)
 
     def table(name, ncols):
@@ -115,6 +135,8 @@ def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam
             continue
         gt_t.append(ns)
         gt.append((float(x), float(y), wrap_angle(float(th))))
+    if len(gt_t) < 2:
+        raise DatasetError(f"{gt_path.name}: fewer than two ground-truth rows")
     gt_t, gt = np.array(gt_t), np.array(gt)
 
     # measurements grouped by time
@@ -136,6 +158,9 @@ def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam
             res.count("measurements with range <= 0 (dropped)")
             continue
         scans.setdefault(ns, []).append((rr, wrap_angle(bb), subject))
+    if not scans:
+        raise DatasetError(f"{ms_path.name}: no usable measurement row ({len(ms_rows)} rows, all dropped: "
+                           f"{', '.join(f'{k} {v}' for k, v in res.counts.items()) or 'none'})")
     latency_ns = camera_latency(gt_t, gt, scans, landmarks)
     scans = {t - latency_ns: obs for t, obs in scans.items()}  # stamped when the image was taken
     scan_times = sorted(scans)
@@ -218,16 +243,17 @@ def import_victoria_park(path, step_s: float = 0.1, progress=None, keys: Keys = 
     (0.01 m and 0.002 rad per step); with them as they are the EKF diverges after ~70 s and its gate
     then rejects 78% of all sightings; at 3x it keeps 99.7% and its NIS stays below 1."""
     path = pathlib.Path(path)
+    if not (math.isfinite(step_s) and 1e-6 <= step_s <= 3600):
+        raise DatasetError(f"--step must be in [1e-6, 3600] s, got {step_s}")
+    if not (math.isfinite(odometry_noise_scale) and odometry_noise_scale > 0):
+        raise DatasetError(f"--odometry-noise-scale must be > 0, got {odometry_noise_scale}")
     res = ImportResult()
-    try:
-        f = open(path)
-    except OSError as exc:
-        raise DatasetError(f"cannot read {path}: {exc.strerror}") from None
+    f = _open(path)
     step_ns = int(round(step_s * 1e9))
     odom_seq = scan_seq = at_pose = 0  # at_pose: sightings so far from the current pose
     last_pose = 0
     with f:
-        for lineno, line in enumerate(f, 1):
+        for lineno, line in _lines(f, path):
             parts = line.split()
             if not parts or parts[0].startswith("#"):
                 continue
@@ -242,6 +268,8 @@ def import_victoria_park(path, step_s: float = 0.1, progress=None, keys: Keys = 
                         raise ValueError(f"odometry {i}->{j} does not continue from pose {last_pose}")
                     if not all(map(math.isfinite, (dx, dy, dth, cxx, cyy, ctt))):
                         raise ValueError("non-finite number")
+                    if min(cxx, cyy, ctt) <= 0:
+                        raise ValueError("odometry variances must be > 0")
                     # exact arc with chord (dx, dy) at half the turn: v dt = |chord| / sinc(dth/2)
                     h = 0.5 * dth
                     sinc = 1.0 - h * h / 6.0 if abs(h) < 1e-4 else math.sin(h) / h
@@ -263,6 +291,8 @@ def import_victoria_park(path, step_s: float = 0.1, progress=None, keys: Keys = 
                     r = math.hypot(x, y)
                     if not (r > 0 and math.isfinite(r)):
                         raise ValueError("range must be > 0")
+                    if not (min(cxx, cyy) > 0 and math.isfinite(max(cxx, cyy))):
+                        raise ValueError("sighting variances must be finite and > 0")
                     # one observation per scan, 1 ns apart, so each carries its own sigmas
                     res.messages.append((keys.scan, RangeBearingScan(
                         stamp_ns=odom_seq * step_ns + 1 + at_pose, seq=scan_seq,
@@ -276,6 +306,8 @@ def import_victoria_park(path, step_s: float = 0.1, progress=None, keys: Keys = 
                 raise DatasetError(f"{path.name}:{lineno}: {exc}") from None
             if progress and lineno % 2000 == 0:
                 progress(lineno)
+    if odom_seq == 0 or scan_seq == 0:
+        raise DatasetError(f"{path.name}: no {'ODOMETRY' if odom_seq == 0 else 'LANDMARK'} records")
     res.count("odometry messages", odom_seq)
     res.count("scans", scan_seq)
     res.count("odometry noise scale", odometry_noise_scale)
@@ -290,14 +322,19 @@ map_period = 10.0
 
 
 def write_import(res: ImportResult, out, keys: Keys, source: str, command_line: str) -> None:
-    """Write an import as an MCAP log in the project's layout, streams in stamp order."""
+    """Write an import as an MCAP log in the project's layout, streams in stamp order. It is
+    written beside ``out`` and renamed into place once finished, so a failed import never leaves
+    a finished-looking file."""
     from schemas.scenario import parse_scenario
     from zslam.common import run_metadata
 
     meta = run_metadata(parse_scenario(res.scenario_toml), res.scenario_toml, command_line, keys.ns)
     meta["source"] = source
     meta["import_counts"] = ";".join(f"{k}={v}" for k, v in res.counts.items())
-    rec = McapRecorder(out, keys, meta, [("scenario.toml", "application/toml", res.scenario_toml.encode())])
+    out = pathlib.Path(out)
+    partial = out.with_name(out.name + ".partial")
+    rec = McapRecorder(partial, keys, meta, [("scenario.toml", "application/toml", res.scenario_toml.encode())])
+    done = False
     try:
         rank = {keys.truth_landmarks: 0, keys.truth_pose: 1, keys.odom: 2, keys.scan: 3}
         order = sorted(range(len(res.messages)),
@@ -307,8 +344,13 @@ def write_import(res: ImportResult, out, keys: Keys, source: str, command_line: 
             rec.write(key, encode(msg), msg.stamp_ns, msg.seq)
             if n % 5000 == 4999:
                 rec.flush()
+        done = True
     finally:
         rec.finish()
+        if done:
+            partial.replace(out)
+        else:
+            partial.unlink(missing_ok=True)
 
 
 def add_arguments(parser) -> None:
