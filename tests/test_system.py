@@ -456,3 +456,45 @@ def test_a_killed_launcher_leaves_no_node_running_and_the_log_readable(ns, tmp_p
     proc.wait()
     wait_for(lambda: still_running(nodes) == [], 60, "the orphaned nodes to stop")
     assert summarize(out)["complete"] is True
+
+
+def test_user_password_authentication_keeps_out_a_client_without_credentials_and_no_secret_is_logged(ns, tmp_path):
+    """The whole pipeline under Zenoh's user/password authentication (one config for the
+    launcher's router and every node): a client without the password cannot connect, one with
+    it gets estimates; neither the password nor an environment variable reaches the log."""
+    (tmp_path / "users.txt").write_text("zslam:pw-4f2a9c\n")
+    config = tmp_path / "auth.json5"
+    config.write_text(json.dumps({"scouting": {"multicast": {"enabled": False}},
+                                  "transport": {"auth": {"usrpwd": {"user": "zslam", "password": "pw-4f2a9c",
+                                                                    "dictionary_file": str(tmp_path / "users.txt")}}}}))
+    out = tmp_path / "run.mcap"
+    endpoint = free_tcp_endpoint()
+    argv = [*ZSLAM, "launch", "--ns", ns, "--out", str(out), "--listen", endpoint, "--zenoh-config", str(config),
+            "--rate", "0", "--duration", "3000"]
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "ZSLAM_TEST_SECRET": "env-7d1e"})
+    _STARTED.append(proc)
+    wait_for(lambda: proc.poll() is not None or out.exists() and out.stat().st_size > 50_000, 120, "a running pipeline")
+
+    def client(credentials: bool) -> zenoh.Session:
+        conf = zenoh_config("client", [endpoint], connect_timeout_ms=3000)
+        if credentials:
+            conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": "zslam", "password": "pw-4f2a9c"}))
+        return zenoh.open(conf)
+
+    with pytest.raises(zenoh.ZError):
+        client(False).close()
+    session = client(True)
+    try:
+        got = threading.Event()
+        sub = session.declare_subscriber(f"{ns}/estimate/pose", lambda s: got.set())
+        assert got.wait(30), "an authenticated client receives estimates"
+        sub.undeclare()
+    finally:
+        session.close()
+    proc.send_signal(signal.SIGINT)
+    rc, _, stderr = finish(proc)
+    assert rc == 130, stderr
+    contents = read_log(out)
+    blob = json.dumps(contents.metadata) + repr([d for *_, d in contents.messages]) + repr(contents.attachments)
+    assert contents.messages and "pw-4f2a9c" not in blob and "env-7d1e" not in blob
