@@ -498,3 +498,16 @@ def test_user_password_authentication_keeps_out_a_client_without_credentials_and
     contents = read_log(out)
     blob = json.dumps(contents.metadata) + repr([d for *_, d in contents.messages]) + repr(contents.attachments)
     assert contents.messages and "pw-4f2a9c" not in blob and "env-7d1e" not in blob
+
+
+def test_a_standalone_router_carries_a_launch_that_connects_to_it(ns, tmp_path):
+    """`zslam router` as another host would run it; `zslam launch --connect` puts every node on it."""
+    endpoint = free_tcp_endpoint()
+    router = start(["router", "--listen", endpoint])
+    assert router.stdout.readline().startswith("router ")  # it is listening
+    out = tmp_path / "run.mcap"
+    proc = start(["launch", "--ns", ns, "--out", str(out), "--connect", endpoint, "--rate", "0", "--duration", "20"])
+    rc, stdout, stderr = finish(proc)
+    assert rc == 0 and "complete: every stream" in stdout, stderr
+    router.send_signal(signal.SIGINT)
+    assert router.wait(timeout=30) == 0
