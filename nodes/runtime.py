@@ -10,6 +10,7 @@ import collections
 import contextlib
 import json
 import logging
+import pathlib
 import re
 import signal
 import socket
@@ -38,8 +39,11 @@ def zenoh_config(mode: str, connect=(), listen=(), config_file: str | None = Non
                  connect_timeout_ms: int = 10_000, low_latency: bool = False) -> zenoh.Config:
     """A Zenoh config: multicast scouting off, explicit endpoints, loopback only by default.
 
-    With ``config_file`` the user's JSON5 config is taken as is (TLS, auth, ACL...), only the
-    mode and the given endpoints are added.
+    With ``config_file`` the user's JSON5 config is the start (TLS, auth, ACL...); the mode and
+    the given endpoints are added, and the loopback hardening is kept for what the file leaves
+    out: multicast scouting stays off unless the file mentions ``multicast``, and a session
+    listens only where told unless the file mentions ``listen`` (Zenoh's defaults would scout
+    on 224.0.0.224:7446 and listen on every interface).
 
     ``low_latency`` offers Zenoh's low-latency transport (the sender writes to the socket itself,
     no hop to a transmit thread; no QoS). A link uses it only if both ends offer it, and it
@@ -49,8 +53,13 @@ def zenoh_config(mode: str, connect=(), listen=(), config_file: str | None = Non
     if config_file:
         try:
             conf = zenoh.Config.from_file(config_file)
+            text = pathlib.Path(config_file).read_text(errors="replace")
         except Exception as exc:  # zenoh raises its own ZError
             raise ZslamError(f"cannot load Zenoh config {config_file}: {exc}") from None
+        if "multicast" not in text:
+            conf.insert_json5("scouting/multicast/enabled", "false")
+        if "listen" not in text:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")

@@ -511,3 +511,18 @@ def test_a_standalone_router_carries_a_launch_that_connects_to_it(ns, tmp_path):
     assert rc == 0 and "complete: every stream" in stdout, stderr
     router.send_signal(signal.SIGINT)
     assert router.wait(timeout=30) == 0
+
+
+def test_a_zenoh_config_file_keeps_the_loopback_hardening_it_does_not_override(tmp_path):
+    """An auth-only config (nothing about scouting or listening) must not turn on Zenoh's
+    defaults: multicast scouting and listening on every interface. What the file sets, it keeps."""
+    bare = tmp_path / "auth.json5"
+    bare.write_text('{ transport: { auth: { usrpwd: { user: "u", password: "p" } } } }')
+    conf = zenoh_config("client", ["tcp/127.0.0.1:7447"], (), str(bare))
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("listen/endpoints")) == []
+    explicit = tmp_path / "open.json5"
+    explicit.write_text('{ scouting: { multicast: { enabled: true } }, listen: { endpoints: ["tcp/127.0.0.1:0"] } }')
+    conf = zenoh_config("peer", (), (), str(explicit))
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is True
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
