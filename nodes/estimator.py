@@ -59,7 +59,8 @@ def particle_filter(cfg: EstimatorConfig, initial_pose) -> FastSlam2:
     unknown = None
     if cfg.association != "known":
         unknown = UnknownAssociation(
-            max_range=cfg.max_range, fov=cfg.fov, gate_prob=cfg.gate_prob if cfg.gate_prob is not None else 0.999,
+            min_range=cfg.min_range, max_range=cfg.max_range, fov=cfg.fov,
+            gate_prob=cfg.gate_prob if cfg.gate_prob is not None else 0.999,
             new_landmark_gate_prob=cfg.new_landmark_gate_prob, promote_after=cfg.promote_after,
             delete_after=cfg.delete_after, max_landmarks=cfg.limits.max_landmarks)
     return FastSlam2(filter_config(cfg), ParticleConfig(cfg.particles, cfg.seed, cfg.resample_threshold),
@@ -82,7 +83,7 @@ class EstimatorLogic:
         self.particles = particle_filter(cfg, initial_pose) if self.method == "fastslam2" else None
         self.ekf = None if self.particles is not None else EkfSlam(filter_config(cfg), initial_pose)
         self.managed = None if cfg.association == "known" or self.ekf is None else ManagedMap(self.ekf, MapPolicy(
-            max_range=cfg.max_range, fov=cfg.fov, association=cfg.association,
+            min_range=cfg.min_range, max_range=cfg.max_range, fov=cfg.fov, association=cfg.association,
             gate_prob=cfg.gate_prob if cfg.gate_prob is not None else 0.999,
             new_landmark_gate_prob=cfg.new_landmark_gate_prob, promote_after=cfg.promote_after,
             delete_after=cfg.delete_after, provisional_lifetime=cfg.provisional_lifetime,

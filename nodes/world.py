@@ -37,7 +37,7 @@ def robot(scenario: Scenario) -> RobotSim:
 def sensor_model(scenario: Scenario) -> SensorModel:
     s = scenario.sensor
     return SensorModel(s.max_range, s.fov, s.range_std, s.bearing_std, s.detection_prob, s.clutter_rate,
-                       s.outlier_prob)
+                       s.outlier_prob, s.min_range)
 
 
 def sensor_rng(scenario: Scenario) -> np.random.Generator:

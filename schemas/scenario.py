@@ -58,6 +58,7 @@ class OdometryNoise(Strict):
 
 class Sensor(Strict):
     every_ticks: int = 1
+    min_range: float = 0.05  # m: nothing closer is detected
     max_range: float = 6.0
     fov: float = math.pi
     range_std: float = 0.1
@@ -117,7 +118,9 @@ class Estimator(Strict):
     promote_after: int = 3
     delete_after: int = 3
     provisional_lifetime: int = 10
-    max_range: float = 6.0  # the sensor's range and field of view, to predict what should be seen
+    # the sensor's range (min, max) and field of view, to predict what should be seen
+    min_range: float = 0.05
+    max_range: float = 6.0
     fov: float = math.pi
     limits: Limits = msgspec.field(default_factory=Limits)
 
@@ -148,6 +151,10 @@ class Scenario(Strict):
             problems.append("rate_hz must be > 0")
         if self.sensor.every_ticks < 1:
             problems.append("sensor.every_ticks must be >= 1")
+        if not 0.0 <= self.sensor.min_range < self.sensor.max_range:
+            problems.append("sensor needs 0 <= min_range < max_range")
+        if not 0.0 <= self.estimator.min_range < self.estimator.max_range:
+            problems.append("estimator needs 0 <= min_range < max_range")
         if not 0.0 <= self.sensor.detection_prob <= 1.0:
             problems.append("sensor.detection_prob must be in [0, 1]")
         if self.estimator.association not in ASSOCIATIONS:

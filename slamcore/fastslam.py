@@ -48,6 +48,7 @@ class UnknownAssociation:
     """Per-particle association for observations without ids (as :class:`slamcore.mapping.MapPolicy`;
     the sensor's range and field of view have no default)."""
 
+    min_range: float
     max_range: float
     fov: float
     gate_prob: float = 0.999
@@ -630,7 +631,8 @@ class FastSlam2:
         live = rec >= 0
         at = np.maximum(rec, 0)
         d = self.maps.mean[at] - self.poses[:, None, :2]
-        in_view = ((np.hypot(d[..., 0], d[..., 1]) <= policy.max_range)
+        dist = np.hypot(d[..., 0], d[..., 1])
+        in_view = ((policy.min_range <= dist) & (dist <= policy.max_range)
                    & (np.abs(wrap_angles(np.arctan2(d[..., 1], d[..., 0]) - self.poses[:, None, 2])) <= policy.fov / 2))
         seen_now = np.zeros((p, n), dtype=bool)
         pi, ji = np.nonzero(use)

@@ -18,9 +18,10 @@ from slamcore.ekf import EkfSlam, Observation, UpdateResult
 
 @dataclass(frozen=True, kw_only=True)
 class MapPolicy:
-    """The sensor's range and field of view (what it should see: misses count against
+    """The sensor's ranges and field of view (what it should see: misses count against
     provisional landmarks) have no default: a wrong one would delete real landmarks silently."""
 
+    min_range: float
     max_range: float
     fov: float
     association: str = "jcbb"  # "nn" or "jcbb"
@@ -105,7 +106,7 @@ class ManagedMap:
                 m, _ = self.ekf.landmark(lid)
                 d = m - pose[:2]
                 bearing = float(wrap_angles(np.arctan2(d[1], d[0]) - pose[2]))
-                if np.hypot(*d) < p.max_range and abs(bearing) <= 0.5 * p.fov:
+                if p.min_range <= np.hypot(*d) < p.max_range and abs(bearing) <= 0.5 * p.fov:
                     self.misses[lid] += 1
             if self.misses[lid] >= p.delete_after or self.age[lid] > p.provisional_lifetime:
                 self.ekf.remove_landmark(lid)

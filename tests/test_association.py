@@ -78,7 +78,8 @@ def test_clutter_only_scans_do_not_create_permanent_landmarks():
     rng = np.random.default_rng(8)
     ekf = EkfSlam(FilterConfig(v_std=0.02, omega_std=0.01))
     # the clutter scenario's policy: 4 sightings before 3 predicted misses, within 10 scans
-    mapped = ManagedMap(ekf, MapPolicy(association="jcbb", promote_after=4, delete_after=3, max_range=6.0, fov=math.pi))
+    policy = MapPolicy(association="jcbb", promote_after=4, delete_after=3, min_range=0.05, max_range=6.0, fov=math.pi)
+    mapped = ManagedMap(ekf, policy)
     for _ in range(300):
         ekf.predict(0.5, 0.2, 0.1)
         n = rng.poisson(1.5)
@@ -90,7 +91,7 @@ def test_clutter_only_scans_do_not_create_permanent_landmarks():
 
 def test_map_management_promotes_real_landmarks_and_removes_state_cleanly():
     ekf = EkfSlam(FilterConfig())
-    mapped = ManagedMap(ekf, MapPolicy(association="nn", promote_after=3, max_range=6.0, fov=math.pi))
+    mapped = ManagedMap(ekf, MapPolicy(association="nn", promote_after=3, min_range=0.05, max_range=6.0, fov=math.pi))
     z = np.array([observe(ekf.pose, [3.0, 1.0]), observe(ekf.pose, [4.0, -2.0])])
     for _ in range(3):
         _, assoc, ignored = mapped.update(z, math.sqrt(R_VAR), math.sqrt(B_VAR))

@@ -211,8 +211,8 @@ def test_resampling_waits_for_the_effective_sample_size_to_fall():
 def test_unknown_association_maps_each_landmark_once_and_drops_clutter():
     rng = np.random.default_rng(4)
     landmarks = np.array([[3.0, 1.0], [4.0, -2.0], [2.0, 3.0], [6.0, 0.5]])
-    f = FastSlam2(CFG, ParticleConfig(50, 1), unknown=UnknownAssociation(max_range=6.0, fov=math.pi, promote_after=3,
-                                                                              delete_after=3))
+    sensor = UnknownAssociation(min_range=0.05, max_range=6.0, fov=math.pi, promote_after=3, delete_after=3)
+    f = FastSlam2(CFG, ParticleConfig(50, 1), unknown=sensor)
     truth = np.zeros(3)
     for k in range(80):
         f.predict(0.3, 0.05, 0.1)

@@ -231,3 +231,9 @@ def test_the_scenario_loader_refuses_anything_it_cannot_take_with_a_scenario_err
             parse_scenario(candidate)
         except ScenarioError:
             pass
+
+
+def test_sensor_and_estimator_ranges_are_checked():
+    for section in ("sensor", "estimator"):
+        with pytest.raises(ScenarioError, match=f"{section} needs 0 <= min_range < max_range"):
+            parse_scenario(f"[{section}]\nmin_range = 7.0\nmax_range = 6.0\n")
