@@ -99,8 +99,9 @@ class UpdateResult:
     nis: float
     dof: int
     accepted: list[int] = field(default_factory=list)
-    rejected: list[int] = field(default_factory=list)
+    rejected: list[int] = field(default_factory=list)  # landmark ids of the sightings the gate refused
     new_landmarks: list[int] = field(default_factory=list)
+    rejected_observations: list[int] = field(default_factory=list)  # their indices in the scan given
 
 
 class _Covariance:
@@ -345,25 +346,30 @@ class EkfSlam:
         r_var = (cfg.range_std if range_std is None else range_std) ** 2
         b_var = (cfg.bearing_std if bearing_std is None else bearing_std) ** 2
         known, fresh, after = [], [], []
+        known_at, after_at = [], []
         fresh_ids = set()
-        for ob in observations:
+        for n, ob in enumerate(observations):
             if ob.landmark_id in self._slot:
                 known.append(ob)
+                known_at.append(n)
             elif ob.landmark_id in fresh_ids:
                 after.append(ob)
+                after_at.append(n)
             else:
                 fresh_ids.add(ob.landmark_id)
                 fresh.append(ob)
-        result = self._stacked_update(known, r_var, b_var)
+        result = self._stacked_update(known, r_var, b_var, known_at)
         for ob in fresh:
             self._add_landmark(ob, r_var, b_var)
             result.new_landmarks.append(ob.landmark_id)
         if after:
-            second = self._stacked_update(after, r_var, b_var)
+            second = self._stacked_update(after, r_var, b_var, after_at)
             result = merge_updates(result, second)
         return result
 
-    def _stacked_update(self, obs, r_var: float, b_var: float) -> UpdateResult:
+    def _stacked_update(self, obs, r_var: float, b_var: float, scan_index: list[int]) -> UpdateResult:
+        """One stacked, gated update with sightings ``obs`` of mapped landmarks (``scan_index``:
+        their indices in the scan)."""
         if not obs:
             return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0)
         n = self._n
@@ -397,8 +403,9 @@ class EkfSlam:
         ok = d2 <= self.config.gate_threshold
         accepted = [ob.landmark_id for ob, good in zip(obs, ok) if good]
         rejected = [ob.landmark_id for ob, good in zip(obs, ok) if not good]
+        refused = [n for n, good in zip(scan_index, ok) if not good]
         if not accepted:
-            return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0, [], rejected)
+            return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0, [], rejected, rejected_observations=refused)
         if rejected:
             keep = np.flatnonzero(np.repeat(ok, 2))
             Hc, nu, S = Hc[keep], nu[keep], S[np.ix_(keep, keep)]
@@ -419,7 +426,7 @@ class EkfSlam:
             self._P.add_symmetric_outer(n, W, K, 1.0)
         else:
             self._P.add_outer(n, L, -1.0)
-        return UpdateResult(nu, S, nis, len(nu), accepted, rejected)
+        return UpdateResult(nu, S, nis, len(nu), accepted, rejected, rejected_observations=refused)
 
     # -- augmentation -------------------------------------------------------------------------
     def _add_landmark(self, ob: Observation, r_var: float, b_var: float) -> None:
@@ -507,4 +514,5 @@ def merge_updates(a: UpdateResult, b: UpdateResult) -> UpdateResult:
         a.accepted + b.accepted,
         a.rejected + b.rejected,
         a.new_landmarks + b.new_landmarks,
+        a.rejected_observations + b.rejected_observations,
     )

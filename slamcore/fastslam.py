@@ -328,10 +328,12 @@ class FastSlam2:
         r_var = (cfg.range_std if range_std is None else range_std) ** 2
         b_var = (cfg.bearing_std if bearing_std is None else bearing_std) ** 2
         known, fresh, after = [], [], []
+        known_at = []
         fresh_ids = set()
-        for ob in observations:
+        for n, ob in enumerate(observations):
             if ob.landmark_id in self._slot:
                 known.append(ob)
+                known_at.append(n)
             elif ob.landmark_id in fresh_ids:
                 after.append(ob)
             else:
@@ -347,6 +349,7 @@ class FastSlam2:
             ok = self._gate(pred)
             result.accepted = [ob.landmark_id for ob, good in zip(known, ok) if good]
             result.rejected = [ob.landmark_id for ob, good in zip(known, ok) if not good]
+            result.rejected_observations = [n for n, good in zip(known_at, ok) if not good]
             if ok.any():
                 pred = pred if ok.all() else pred.subset(ok)
                 use = np.ones(pred.slots.shape, dtype=bool)

@@ -397,3 +397,15 @@ def test_first_estimates_follow_their_landmarks_through_growth_and_removal():
             f.update([Observation(*z[0], ids[0]), Observation(*z[1], ids[1]), Observation(3.0, 0.1 * k, 500 + k)])
     np.testing.assert_array_equal(a.mean, b.mean)
     np.testing.assert_array_equal(a.cov, b.cov)
+
+
+@pytest.mark.parametrize("filt", ["ekf", "fastslam2"])
+def test_rejected_sightings_are_named_by_landmark_and_by_their_index_in_the_scan(filt):
+    from slamcore.fastslam import FastSlam2, ParticleConfig
+
+    cfg = FilterConfig(gate_prob=0.99)
+    f = EkfSlam(cfg) if filt == "ekf" else FastSlam2(cfg, ParticleConfig(20, 0))
+    f.update([Observation(3.0, 0.2, 1), Observation(4.0, -0.5, 2)])
+    res = f.update([Observation(5.0, 1.0, 3), Observation(3.0, 0.2, 1), Observation(4.0, 0.9, 2)])
+    assert res.rejected == [2] and res.rejected_observations == [2]  # id 2, third in the scan
+    assert res.accepted == [1] and res.new_landmarks == [3]
