@@ -80,6 +80,36 @@ class Observation:
                 b_var if self.bearing_std is None else self.bearing_std ** 2)
 
 
+@dataclass
+class ScanSplit:
+    """A scan's observations by what a filter does with them: sightings of mapped landmarks
+    (``known``), first sightings of new ids (``fresh``, one per id) and further sightings of those
+    new ids in the same scan (``after``), with the indices of ``known`` and ``after`` in the scan."""
+
+    known: list = field(default_factory=list)
+    known_at: list[int] = field(default_factory=list)
+    fresh: list = field(default_factory=list)
+    after: list = field(default_factory=list)
+    after_at: list[int] = field(default_factory=list)
+
+
+def split_scan(observations, mapped) -> ScanSplit:
+    """Split a scan of :class:`Observation` by whether ``mapped`` (a container of ids) holds each id."""
+    out = ScanSplit()
+    fresh_ids = set()
+    for n, ob in enumerate(observations):
+        if ob.landmark_id in mapped:
+            out.known.append(ob)
+            out.known_at.append(n)
+        elif ob.landmark_id in fresh_ids:
+            out.after.append(ob)
+            out.after_at.append(n)
+        else:
+            fresh_ids.add(ob.landmark_id)
+            out.fresh.append(ob)
+    return out
+
+
 @dataclass(frozen=True)
 class PreparedPredict:
     """A predict step computed on one version of the state (see :meth:`EkfSlam.prepare_predict`)."""
@@ -345,25 +375,13 @@ class EkfSlam:
         self._version += 1
         r_var = (cfg.range_std if range_std is None else range_std) ** 2
         b_var = (cfg.bearing_std if bearing_std is None else bearing_std) ** 2
-        known, fresh, after = [], [], []
-        known_at, after_at = [], []
-        fresh_ids = set()
-        for n, ob in enumerate(observations):
-            if ob.landmark_id in self._slot:
-                known.append(ob)
-                known_at.append(n)
-            elif ob.landmark_id in fresh_ids:
-                after.append(ob)
-                after_at.append(n)
-            else:
-                fresh_ids.add(ob.landmark_id)
-                fresh.append(ob)
-        result = self._stacked_update(known, r_var, b_var, known_at)
-        for ob in fresh:
+        scan = split_scan(observations, self._slot)
+        result = self._stacked_update(scan.known, r_var, b_var, scan.known_at)
+        for ob in scan.fresh:
             self._add_landmark(ob, r_var, b_var)
             result.new_landmarks.append(ob.landmark_id)
-        if after:
-            second = self._stacked_update(after, r_var, b_var, after_at)
+        if scan.after:
+            second = self._stacked_update(scan.after, r_var, b_var, scan.after_at)
             result = merge_updates(result, second)
         return result
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from slamcore.angles import wrap_angles
 from slamcore.consistency import chi2_quantile
-from slamcore.ekf import FilterConfig, Observation, UpdateResult, merge_updates
+from slamcore.ekf import FilterConfig, Observation, UpdateResult, merge_updates, split_scan
 from slamcore.forest import LandmarkForest
 from slamcore.models import motion_increment, motion_jacobians, range_bearing_jacobian
 
@@ -327,18 +327,8 @@ class FastSlam2:
         cfg = self.config
         r_var = (cfg.range_std if range_std is None else range_std) ** 2
         b_var = (cfg.bearing_std if bearing_std is None else bearing_std) ** 2
-        known, fresh, after = [], [], []
-        known_at = []
-        fresh_ids = set()
-        for n, ob in enumerate(observations):
-            if ob.landmark_id in self._slot:
-                known.append(ob)
-                known_at.append(n)
-            elif ob.landmark_id in fresh_ids:
-                after.append(ob)
-            else:
-                fresh_ids.add(ob.landmark_id)
-                fresh.append(ob)
+        scan = split_scan(observations, self._slot)
+        known, fresh, after = scan.known, scan.fresh, scan.after
         self.resampled = False
         result = UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0)
         proposal = None
@@ -349,7 +339,7 @@ class FastSlam2:
             ok = self._gate(pred)
             result.accepted = [ob.landmark_id for ob, good in zip(known, ok) if good]
             result.rejected = [ob.landmark_id for ob, good in zip(known, ok) if not good]
-            result.rejected_observations = [n for n, good in zip(known_at, ok) if not good]
+            result.rejected_observations = [n for n, good in zip(scan.known_at, ok) if not good]
             if ok.any():
                 pred = pred if ok.all() else pred.subset(ok)
                 use = np.ones(pred.slots.shape, dtype=bool)
