@@ -131,6 +131,9 @@ class EstimatorLogic:
         if self.finished:
             self.drops.drop(key, "after end of stream")
             return []
+        if len(data) > self.cfg.limits.max_message_bytes:  # decoding it would cost its size many times over
+            self.drops.drop(key, "message too large", f"{len(data)} bytes > limits.max_message_bytes")
+            return []
         # only a valid message takes its seq: junk with a plausible header never displaces the
         # real message of that seq, whichever of the two arrives first
         msg = decode_or_drop(Odometry if stream == "odom" else RangeBearingScan, key, data, self.drops)

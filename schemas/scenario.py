@@ -82,6 +82,7 @@ class Limits(Strict):
     max_bearing: float = 2 * math.pi  # |bearing| [rad], and bearing_std
     landmark_ids: tuple[int, int] = (0, 2**31 - 1)  # the ids a sighting may carry, inclusive
     max_observations: int = 10_000  # per scan
+    max_message_bytes: int = 4 << 20  # an input larger than this is refused before it is decoded
     max_landmarks: int = 5_000  # in the state (known ids): sightings of new ids beyond are dropped
     max_stamp_lead: float = 3600.0  # [s] a stamp this far past its stream's last one is refused
 

@@ -416,3 +416,14 @@ def test_one_scan_of_ten_thousand_unknown_returns_grows_the_state_only_to_its_li
     held = len(logic.ekf.landmark_ids) if logic.ekf is not None else len(logic.particles._held)
     assert held == 50
     assert logic.drops.counts[f"{KEYS.scan}: landmark limit reached"] == 10_000 - 50
+
+
+def test_an_input_larger_than_the_limit_is_refused_before_it_is_decoded():
+    scenario = small_scenario()
+    scenario.estimator.limits.max_message_bytes = 1000
+    logic = EstimatorLogic(scenario.estimator, KEYS, scenario.robot.initial_pose)
+    big = encode(RangeBearingScan(stamp_ns=1, seq=0, observations=[RangeBearing(range=1.0, bearing=0.0)] * 100))
+    assert len(big) > 1000
+    logic.on_input(KEYS.scan, big)
+    assert logic.drops.counts == {f"{KEYS.scan}: message too large": 1}
+    assert logic.sequencers["scan"].next_seq == 0 and len(logic.sequencers["scan"]) == 0  # its seq is not taken
