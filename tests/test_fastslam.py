@@ -290,3 +290,24 @@ def test_a_removed_landmark_is_founded_afresh_from_its_next_sighting():
     ids, means, _ = f.landmarks()
     expected = np.array([5.0 * math.cos(0.3), 5.0 * math.sin(0.3)])
     assert np.linalg.norm(means[ids.index(7)] - expected) < 0.2
+
+
+@pytest.mark.parametrize("association", ["known", "nn"])
+def test_the_state_snapshot_is_the_mixture_of_pose_and_published_map(association):
+    scenario = _fastslam_scenario(particles=30)
+    scenario.estimator.association = association
+    if association != "known":
+        scenario.sensor.unknown_ids = True
+    inputs = generate_inputs(scenario, KEYS)
+    logic, out = run_estimator(scenario, KEYS, inputs)
+    snap = logic.snapshot()
+    n = len(snap.landmark_ids)
+    mean, cov = np.array(snap.mean), np.array(snap.covariance).reshape(3 + 2 * n, 3 + 2 * n)
+    assert n > 0 and mean.shape == (3 + 2 * n,)
+    np.testing.assert_allclose(cov, cov.T)
+    assert np.linalg.eigvalsh(cov).min() > -1e-12
+    np.testing.assert_allclose(mean[:3], logic.particles.pose)
+    if association == "known":
+        np.testing.assert_allclose(cov[:3, :3], logic.particles.pose_cov, atol=1e-15)
+    final = [decode(MapEstimate, d) for k, d in out if k == KEYS.estimate_map][-1]
+    assert sorted(lm.id for lm in final.landmarks) == sorted(snap.landmark_ids)
