@@ -427,3 +427,33 @@ def test_an_input_larger_than_the_limit_is_refused_before_it_is_decoded():
     logic.on_input(KEYS.scan, big)
     assert logic.drops.counts == {f"{KEYS.scan}: message too large": 1}
     assert logic.sequencers["scan"].next_seq == 0 and len(logic.sequencers["scan"]) == 0  # its seq is not taken
+
+
+@pytest.mark.slow
+def test_a_flood_of_a_hundred_thousand_hostile_inputs_leaves_memory_bounded():
+    """100,000 inputs an attacker might send (duplicates, impossible values, seqs out of reach,
+    10,000-observation scans): all counted drops, and the estimator's memory does not grow with them."""
+    import tracemalloc
+
+    scenario = small_scenario()
+    logic = EstimatorLogic(scenario.estimator, KEYS, scenario.robot.initial_pose)
+    real = Odometry(stamp_ns=100_000_000, seq=0, v=0.5, omega=0.0, dt=0.1)
+    logic.on_input(KEYS.odom, encode(real))
+    wide = encode(RangeBearingScan(stamp_ns=1, seq=0, observations=[RangeBearing(range=1.0, bearing=0.0)] * 10_001))
+    kinds = [encode(real), encode(msgspec.structs.replace(real, seq=1, v=1e200)), wide]
+    tracemalloc.start()
+    try:
+        for i in range(100_000):
+            if i % 3 == 2:
+                logic.on_input(KEYS.odom, encode(msgspec.structs.replace(real, seq=10**6 + i)))  # far ahead
+            else:
+                wide_scan = i % 300 == 1
+                logic.on_input(KEYS.scan if wide_scan else KEYS.odom, kinds[2] if wide_scan else kinds[i % 2])
+            if i == 1000:
+                tracemalloc.reset_peak()
+                base = tracemalloc.get_traced_memory()[0]
+        current, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert logic.drops.total == 100_000
+    assert current - base < 2 << 20 and peak - base < 16 << 20, (current - base, peak - base)
