@@ -19,6 +19,23 @@ commands = [{ duration = 5.0, v = 1.0, omega = 0.0 }, { duration = 2.0, v = 1.0,
 """
 
 
+def record_run(path, scenario, keys, metadata=None, flush_every: int = 0):
+    """A scenario's sim and sensor outputs and a fresh estimator's answers, written as a log at
+    ``path`` (a chunk flushed every ``flush_every`` messages, if given); returns (inputs, outputs)."""
+    from nodes.inprocess import generate_inputs, run_estimator
+    from nodes.mcapwriter import McapRecorder
+
+    inputs = generate_inputs(scenario, keys)
+    _, outputs = run_estimator(scenario, keys, inputs)
+    rec = McapRecorder(path, keys, metadata)
+    for i, (k, d) in enumerate(inputs + outputs):
+        rec.write(k, d)
+        if flush_every and i % flush_every == 0:
+            rec.flush()
+    rec.finish()
+    return inputs, outputs
+
+
 def small_scenario(**overrides) -> object:
     """A 12 s run of one 14 s loop past 15 landmarks (``SMALL_SCENARIO``), fields overridden."""
     scenario = parse_scenario(SMALL_SCENARIO)

@@ -4,13 +4,11 @@ import math
 
 import numpy as np
 
-from nodes.inprocess import generate_inputs, run_estimator
-from nodes.mcapwriter import McapRecorder
 from schemas import Keys
 from slamcore import EkfSlam, FilterConfig, observe
 from slamcore.association import IGNORED, NEW, jcbb, nearest_neighbour, predict_all
 from slamcore.mapping import ManagedMap, MapPolicy
-from tests.helpers import small_scenario
+from tests.helpers import record_run, small_scenario
 from zslam.evaluate import Evaluation
 
 R_VAR, B_VAR = 0.1**2, 0.02**2
@@ -51,13 +49,7 @@ def test_nn_and_jcbb_agree_on_an_easy_scan():
 
 
 def simulate(scenario, tmp_path, name):
-    keys = Keys("a")
-    inputs = generate_inputs(scenario, keys)
-    _, outputs = run_estimator(scenario, keys, inputs)
-    rec = McapRecorder(tmp_path / f"{name}.mcap", keys)
-    for k, d in inputs + outputs:
-        rec.write(k, d)
-    rec.finish()
+    _, outputs = record_run(tmp_path / f"{name}.mcap", scenario, Keys("a"))
     return Evaluation(tmp_path / f"{name}.mcap").report(), outputs
 
 

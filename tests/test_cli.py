@@ -7,10 +7,8 @@ import sys
 
 import pytest
 
-from nodes.inprocess import generate_inputs, run_estimator
-from nodes.mcapwriter import McapRecorder
 from schemas import Keys
-from tests.helpers import SMALL_SCENARIO, small_scenario
+from tests.helpers import SMALL_SCENARIO, record_run, small_scenario
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 KEYS = Keys("c")
@@ -51,16 +49,8 @@ def test_an_empty_file_says_it_is_empty(tmp_path):
 
 
 def test_eval_of_a_cut_short_log_says_so_and_scores_what_is_there(tmp_path):
-    scenario = small_scenario()
-    inputs = generate_inputs(scenario, KEYS)
-    _, outputs = run_estimator(scenario, KEYS, inputs)
     whole = tmp_path / "whole.mcap"
-    rec = McapRecorder(whole, KEYS)
-    for i, (k, d) in enumerate(inputs + outputs):
-        rec.write(k, d)
-        if i % 200 == 0:
-            rec.flush()
-    rec.finish()
+    record_run(whole, small_scenario(), KEYS, flush_every=200)
     cut = tmp_path / "cut.mcap"
     data = whole.read_bytes()
     cut.write_bytes(data[: len(data) * 2 // 3])
@@ -86,16 +76,8 @@ def _corpus(tmp_path) -> tuple[pathlib.Path, list[pathlib.Path]]:
     inside the summary, a bit flip inside each of three chunks, zero length, wrong magic."""
     from mcap.reader import make_reader
 
-    scenario = small_scenario()
-    inputs = generate_inputs(scenario, KEYS)
-    _, outputs = run_estimator(scenario, KEYS, inputs)
     whole = tmp_path / "whole.mcap"
-    rec = McapRecorder(whole, KEYS, {"scenario_toml": SMALL_SCENARIO})
-    for i, (k, d) in enumerate(inputs + outputs):
-        rec.write(k, d)
-        if i % 150 == 0:
-            rec.flush()
-    rec.finish()
+    record_run(whole, small_scenario(), KEYS, {"scenario_toml": SMALL_SCENARIO}, flush_every=150)
     data = whole.read_bytes()
     with open(whole, "rb") as f:
         chunks = make_reader(f).get_summary().chunk_indexes

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from nodes.inprocess import generate_inputs, run_estimator
+from nodes.inprocess import generate_inputs
 from nodes.mcapwriter import McapRecorder
 from schemas import Keys, MapEstimate, PoseEstimate, decode
 from slamcore import EkfSlam, FilterConfig, Observation, motion, motion_jacobians, observe
@@ -24,7 +24,7 @@ from slamcore.smoother import (
     smooth,
     solve_normal_equations,
 )
-from tests.helpers import SMALL_SCENARIO
+from tests.helpers import SMALL_SCENARIO, record_run
 from zslam.evaluate import Evaluation
 from zslam.logread import read_log
 from zslam.replay import ReplayInputs
@@ -237,13 +237,8 @@ def test_zslam_smooth_writes_one_smoothed_estimate_per_filter_estimate(tmp_path,
     from schemas.scenario import load_scenario
 
     scenario, text = load_scenario(scenario_file)
-    inputs = generate_inputs(scenario, keys)
-    _, outputs = run_estimator(scenario, keys, inputs)
     log = tmp_path / "run.mcap"
-    rec = McapRecorder(log, keys, {"scenario_toml": text})
-    for k, d in inputs + outputs:
-        rec.write(k, d)
-    rec.finish()
+    record_run(log, scenario, keys, {"scenario_toml": text})
     summaries = [smooth_log(ReplayInputs(log), tmp_path / f"s{i}.mcap") for i in range(2)]
     assert summaries[0]["poses"] > 400 and summaries[0]["landmarks"] == 15
 

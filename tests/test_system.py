@@ -21,7 +21,7 @@ from nodes.mcapwriter import McapRecorder
 from nodes.runtime import free_tcp_endpoint, zenoh_config
 from schemas import InputSeq, Keys, Pose2D, PoseEstimate, StateSnapshot, decode, encode
 from tests.conftest import descendants, kill_tree, snapshot, still_running
-from tests.helpers import SMALL_SCENARIO, small_scenario
+from tests.helpers import SMALL_SCENARIO, record_run, small_scenario
 from zslam.diff import compare
 from zslam.info import summarize
 from zslam.logread import read_log
@@ -417,15 +417,8 @@ def test_fastslam2_replays_identically_in_process_and_over_zenoh_and_eval_compar
     """``zslam replay LOG --method fastslam2``: the same bytes in-process and over Zenoh; the
     override is stored in the new log, so replaying that log again runs FastSLAM again; ``zslam
     eval`` scores both logs side by side."""
-    keys = Keys(ns)
-    scenario = small_scenario(duration=30.0)
-    inputs = generate_inputs(scenario, keys)
-    _, outputs = run_estimator(scenario, keys, inputs)
     src = tmp_path / "ekf.mcap"
-    rec = McapRecorder(src, keys, {"scenario_toml": SMALL_SCENARIO})
-    for k, d in inputs + outputs:
-        rec.write(k, d)
-    rec.finish()
+    record_run(src, small_scenario(duration=30.0), Keys(ns), {"scenario_toml": SMALL_SCENARIO})
     method = ("--method", "fastslam2", "--particles", "30")
     for out, extra in (("fs.mcap", ("--in-process",)), ("fs_zenoh.mcap", ())):
         res = _replay(src, tmp_path / out, *method, *extra)
