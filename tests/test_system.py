@@ -330,13 +330,20 @@ def test_an_estimator_paused_longer_than_the_stall_timeout_changes_nothing(ns, t
     assert proc.returncode == 0, stderr  # and with flow control, it is in fact complete
 
 
-def test_ctrl_c_stops_every_node_of_a_flat_out_run(ns, tmp_path):
-    out = tmp_path / "run.mcap"
+def _flat_out_pipeline(ns, out, logged: int):
+    """A 3000 s launch at full speed, once its nodes run and ``logged`` bytes are in its log:
+    (the launcher, its nodes by PID and start time)."""
     proc, _ = launch(ns, out, "--rate", "0", "--duration", "3000")
     wait_for(lambda: proc.poll() is not None or len(descendants(proc.pid)) >= 4 and out.exists()
-             and out.stat().st_size > 200_000, 120, "a running pipeline")
+             and out.stat().st_size > logged, 120, "a running pipeline")
     nodes = snapshot(proc)
     assert len(nodes) >= 4
+    return proc, nodes
+
+
+def test_ctrl_c_stops_every_node_of_a_flat_out_run(ns, tmp_path):
+    out = tmp_path / "run.mcap"
+    proc, nodes = _flat_out_pipeline(ns, out, logged=200_000)
     proc.send_signal(signal.SIGINT)
     rc, stdout, stderr = finish(proc, timeout=120)
     assert rc == 130, stderr
@@ -440,11 +447,7 @@ def test_a_killed_launcher_leaves_no_node_running_and_the_log_readable(ns, tmp_p
     """SIGKILL gives the launcher no chance to stop its nodes: they notice its death themselves
     (PR_SET_PDEATHSIG), stop in order, and the recorder finishes its file."""
     out = tmp_path / "run.mcap"
-    proc, _ = launch(ns, out, "--rate", "0", "--duration", "3000")
-    wait_for(lambda: proc.poll() is not None or len(descendants(proc.pid)) >= 4 and out.exists()
-             and out.stat().st_size > 100_000, 120, "a running pipeline")
-    nodes = snapshot(proc)
-    assert len(nodes) >= 4
+    proc, nodes = _flat_out_pipeline(ns, out, logged=100_000)
     proc.kill()
     proc.wait()
     wait_for(lambda: still_running(nodes) == [], 60, "the orphaned nodes to stop")
