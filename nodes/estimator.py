@@ -54,15 +54,18 @@ def filter_config(cfg: EstimatorConfig) -> FilterConfig:
     )
 
 
+def map_management(cfg: EstimatorConfig) -> dict:
+    """The settings of unknown-id association and map management that the EKF's MapPolicy and
+    FastSLAM's UnknownAssociation share, from a config."""
+    return dict(min_range=cfg.min_range, max_range=cfg.max_range, fov=cfg.fov,
+                gate_prob=cfg.gate_prob if cfg.gate_prob is not None else 0.999,
+                new_landmark_gate_prob=cfg.new_landmark_gate_prob, promote_after=cfg.promote_after,
+                delete_after=cfg.delete_after, max_landmarks=cfg.limits.max_landmarks)
+
+
 def particle_filter(cfg: EstimatorConfig, initial_pose) -> FastSlam2:
     """The FastSLAM 2.0 filter a config describes (``method = "fastslam2"``)."""
-    unknown = None
-    if cfg.association != "known":
-        unknown = UnknownAssociation(
-            min_range=cfg.min_range, max_range=cfg.max_range, fov=cfg.fov,
-            gate_prob=cfg.gate_prob if cfg.gate_prob is not None else 0.999,
-            new_landmark_gate_prob=cfg.new_landmark_gate_prob, promote_after=cfg.promote_after,
-            delete_after=cfg.delete_after, max_landmarks=cfg.limits.max_landmarks)
+    unknown = None if cfg.association == "known" else UnknownAssociation(**map_management(cfg))
     return FastSlam2(filter_config(cfg), ParticleConfig(cfg.particles, cfg.seed, cfg.resample_threshold),
                      initial_pose, unknown)
 
@@ -83,11 +86,7 @@ class EstimatorLogic:
         self.particles = particle_filter(cfg, initial_pose) if self.method == "fastslam2" else None
         self.ekf = None if self.particles is not None else EkfSlam(filter_config(cfg), initial_pose)
         self.managed = None if cfg.association == "known" or self.ekf is None else ManagedMap(self.ekf, MapPolicy(
-            min_range=cfg.min_range, max_range=cfg.max_range, fov=cfg.fov, association=cfg.association,
-            gate_prob=cfg.gate_prob if cfg.gate_prob is not None else 0.999,
-            new_landmark_gate_prob=cfg.new_landmark_gate_prob, promote_after=cfg.promote_after,
-            delete_after=cfg.delete_after, provisional_lifetime=cfg.provisional_lifetime,
-            max_landmarks=cfg.limits.max_landmarks))
+            association=cfg.association, provisional_lifetime=cfg.provisional_lifetime, **map_management(cfg)))
         self.streaks = (RejectionStreaks(cfg.remap_after_rejections)
                         if cfg.association == "known" and cfg.remap_after_rejections > 0 else None)
         self.remapped = 0
