@@ -1,8 +1,16 @@
-"""Real data end to end: import, in-process replay, smoothing and evaluation of every MRCLAM
-dataset-6 robot and of Victoria Park. One JSON line per run; each MRCLAM robot also with the
-standard EKF (no FEJ) and with the true map (localisation only), for comparison.
+"""Real data end to end, and the validation protocol for settings fitted on one run.
 
-Usage: python benchmarks/datasets.py --json [--datasets ../shared/datasets]
+For each robot K: calibrate on MRCLAM dataset 6 against its Vicon truth (``zslam calibrate``),
+then
+- dataset 6 (in-sample): the filter's aligned ATE beside iSAM2's causal estimate on the same
+  inputs (benchmarks/anchors.py, gtsam from the ``bench`` extra), the smoother, the standard
+  EKF, localisation on the true map, and the filter with the nominal values instead;
+- datasets 1, 4 and 9 (no robot truth), with the dataset-6 calibration: the filter's and the
+  smoother's map error against the landmark truth (rigid alignment), NIS per dof, rejections,
+  the filter-vs-smoother and iSAM2-causal-vs-smoother trajectory differences.
+Then Victoria Park. One JSON line per run and a summary line with the targets counted.
+
+Usage: python -m benchmarks.datasets --json [--robots 1 2] [--validation 1 4 9] [--datasets DIR]
 """
 
 import argparse
@@ -14,16 +22,17 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from benchmarks.anchors import isam2_causal
 from nodes.estimator import filter_config
 from schemas import FilterStats, Keys, MapEstimate, PoseEstimate, decode
 from schemas.errors import ZslamError
 from schemas.scenario import parse_scenario
 from slamcore import EkfSlam, Observation
-from zslam.evaluate import Evaluation, align_se2
-from zslam.importers import import_mrclam, import_victoria_park, write_import
+from zslam.evaluate import Evaluation, align_se2, rmse, truth_at
+from zslam.importers import fit_calibration, import_mrclam, import_victoria_park, read_mrclam, write_import
 from zslam.logread import read_log
-from zslam.replay import ReplayInputs, replay_in_process
-from zslam.smooth import smooth_log
+from zslam.replay import ReplayInputs, estimator_logic, feed, replay_in_process
+from zslam.smooth import SmoothingProblem, smooth_log
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -101,36 +110,106 @@ def known_map_localisation(res) -> dict:
             "time_over_5s_from_a_sighting": round(float(np.mean(since > 5.0)), 3)}
 
 
+def causal_anchor(log: pathlib.Path, truth: np.ndarray | None) -> tuple[dict, np.ndarray]:
+    """iSAM2's causal estimate on the log's inputs (benchmarks/anchors.py): its CPU time, its
+    aligned ATE where there is truth, and its positions at the filter's pose stamps."""
+    inputs = ReplayInputs(log)
+    steps = list(feed(estimator_logic(inputs), inputs, inputs.events, None))
+    problem = SmoothingProblem(inputs, [kd for *_, released in steps for kd in released])
+    t0 = time.process_time()
+    poses = isam2_causal(problem)
+    out = {"isam2_causal_cpu_s": round(time.process_time() - t0, 2)}
+    stamps = np.array([p.stamp_ns for p in problem.filter_poses], dtype=float)
+    xy = poses[np.array(problem.node_of_pose), :2]
+    last = np.r_[stamps[1:] != stamps[:-1], True]  # the last estimate at a stamp, as zslam eval takes it
+    stamps, xy = stamps[last], xy[last]
+    if truth is not None:
+        inside = (stamps >= truth[0, 0]) & (stamps <= truth[-1, 0])
+        gt = truth_at(stamps[inside], truth)[:, :2]
+        R, t = align_se2(xy[inside], gt)
+        out["isam2_causal_ate_aligned_rmse_m"] = round(rmse(xy[inside] @ R.T + t - gt), 4)
+    return out, xy
+
+
+def trajectory_difference(a: Evaluation, b_xy: np.ndarray) -> float:
+    """RMSE [m] between two estimates of one run at the same stamps, in their shared gauge."""
+    return round(float(np.sqrt(np.mean(np.sum((a.est[:, :2] - b_xy) ** 2, axis=1)))), 4)
+
+
+def without_truth(rep: dict, prefix: str) -> dict:
+    keep = ("map_aligned_rmse_m", "map_max_error_m", "nis_per_dof_mean", "nis_within_95_percent",
+            "sightings_rejected", "rejected_fraction")
+    return {f"{prefix}{k}": round(rep[k], 4) if isinstance(rep[k], float) else rep[k] for k in keep if k in rep}
+
+
+def validation_run(base: pathlib.Path, tmp: pathlib.Path, dataset: int, robot: int, cal) -> dict:
+    """One robot of a run without Vicon, imported with the dataset-6 calibration: filter, smoother
+    and iSAM2-causal, scored by the map against the landmark truth and by NIS."""
+    name = f"mrclam{dataset}_robot{robot}"
+    res = import_mrclam(base / "utias_mrclam" / f"MRCLAM_Dataset{dataset}", robot, calibration=cal)
+    timing, est = run(res, tmp, name)
+    smooth = smoothed(tmp, name)
+    filt = Evaluation(est, require_truth=False)
+    sm = Evaluation(tmp / f"{name}.smoothed.mcap", require_truth=False)
+    anchor, anchor_xy = causal_anchor(tmp / f"{name}.mcap", None)
+    frep, srep = filt.report(), sm.report()
+    return {"dataset": f"MRCLAM{dataset}", "robot": robot, "calibration": f"MRCLAM6 robot {robot}", **timing,
+            **without_truth(frep, "filter_"), **without_truth(srep, "smoother_"),
+            "smoother_iterations": smooth["smooth_iterations"],
+            "filter_vs_smoother_rmse_m": trajectory_difference(filt, sm.est[:, :2]),
+            "isam2_causal_vs_smoother_rmse_m": trajectory_difference(sm, anchor_xy),
+            "isam2_causal_cpu_s": anchor["isam2_causal_cpu_s"],
+            "filter_map_errors_m": frep.get("map_errors_m", {}),
+            "smoother_map_errors_m": srep.get("map_errors_m", {})}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print JSON lines (default)")
     ap.add_argument("--datasets", default=str(ROOT.parent / "shared" / "datasets"))
+    ap.add_argument("--robots", type=int, nargs="+", default=[1, 2, 3, 4, 5])
+    ap.add_argument("--validation", type=int, nargs="*", default=[1, 4, 9],
+                    help="MRCLAM runs without Vicon to apply the dataset-6 calibration to")
+    ap.add_argument("--no-victoria-park", action="store_true")
     args = ap.parse_args()
     base = pathlib.Path(args.datasets)
+    ds6 = base / "utias_mrclam" / "MRCLAM_Dataset6"
     threadpool_limits(1)
-    ates, known_ates, standard_ates, smoothed_ates = [], [], [], []
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
-        for robot in range(1, 6):
-            res = import_mrclam(base / "utias_mrclam" / "MRCLAM_Dataset6", robot)
-            timing, est = run(res, tmp, f"mrclam6_robot{robot}")
+        for robot in args.robots:
+            cal = fit_calibration(read_mrclam(ds6, robot))
+            res = import_mrclam(ds6, robot, calibration=cal)  # in-sample: fitted on this run's truth
+            name = f"mrclam6_robot{robot}"
+            timing, est = run(res, tmp, name)
             rep = Evaluation(est).report()
-            ates.append(rep["ate_aligned_rmse_m"])
             known = known_map_localisation(res)
-            known_ates.append(known["known_map_ate_aligned_rmse_m"])
-            standard = standard_ekf(tmp, f"mrclam6_robot{robot}")
-            standard_ates.append(standard["standard_ekf_ate_aligned_rmse_m"])
-            smooth = smoothed(tmp, f"mrclam6_robot{robot}")
-            smoothed_ates.append(smooth["smoothed_ate_aligned_rmse_m"])
-            print(json.dumps({"dataset": "MRCLAM6", "robot": robot, **timing,
-                              **{k: round(v, 4) if isinstance(v, float) else v for k, v in rep.items()}, **known,
-                              **standard, **smooth,
-                              "calibration": {k: v for k, v in res.counts.items() if k.startswith("calibrated")}}),
-                  flush=True)
-        print(json.dumps({"dataset": "MRCLAM6", "mean_ate_aligned_rmse_m": round(float(np.mean(ates)), 4),
-                          "mean_known_map_ate_aligned_rmse_m": round(float(np.mean(known_ates)), 4),
-                          "mean_standard_ekf_ate_aligned_rmse_m": round(float(np.mean(standard_ates)), 4),
-                          "mean_smoothed_ate_aligned_rmse_m": round(float(np.mean(smoothed_ates)), 4)}))
+            standard = standard_ekf(tmp, name)
+            smooth = smoothed(tmp, name)
+            truth = np.array([(m.stamp_ns, m.x, m.y, m.theta) for k, m in res.messages
+                              if k.endswith("truth/pose")], dtype=float)
+            anchor, _ = causal_anchor(tmp / f"{name}.mcap", truth)
+            nominal_res = import_mrclam(ds6, robot)
+            _, nominal_est = run(nominal_res, tmp, f"{name}_nominal")
+            nominal = Evaluation(nominal_est).report()
+            row = {"dataset": "MRCLAM6", "robot": robot, "calibration": "in-sample", **timing,
+                   **{k: round(v, 4) if isinstance(v, float) else v for k, v in rep.items()}, **known,
+                   **standard, **smooth, **anchor,
+                   "filter_over_isam2_causal": round(rep["ate_aligned_rmse_m"]
+                                                     / anchor["isam2_causal_ate_aligned_rmse_m"], 3),
+                   "nominal_ate_aligned_rmse_m": round(nominal["ate_aligned_rmse_m"], 4),
+                   "nominal_nees_mean": round(nominal["nees_mean"], 2),
+                   "nominal_map_aligned_rmse_m": round(nominal.get("map_aligned_rmse_m", float("nan")), 4)}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            for dataset in args.validation:
+                row = validation_run(base, tmp, dataset, robot, cal)
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+        print(json.dumps(summary(rows)), flush=True)
+        if args.no_victoria_park:
+            return
         res = import_victoria_park(base / "victoria_park_gtsam" / "victoria_park.txt")
         timing, est = run(res, tmp, "victoria_park")
         smooth = smoothed(tmp, "victoria_park")
@@ -139,6 +218,26 @@ def main():
                           **{f"smoothed_{k}": v for k, v in map_plausibility(smoothed_log).items()},
                           "smoothed_path_from_filtered_max_m": round(float(np.max(np.linalg.norm(
                               path(filtered) - path(smoothed_log), axis=1))), 2)}))
+
+
+def summary(rows: list[dict]) -> dict:
+    """Means per run and the issue's targets checked robot by robot."""
+    out: dict = {"summary": True}
+    six = [r for r in rows if r["dataset"] == "MRCLAM6"]
+    if six:
+        for k in ("ate_aligned_rmse_m", "isam2_causal_ate_aligned_rmse_m", "smoothed_ate_aligned_rmse_m",
+                  "standard_ekf_ate_aligned_rmse_m", "nominal_ate_aligned_rmse_m"):
+            out[f"MRCLAM6_mean_{k}"] = round(float(np.mean([r[k] for r in six])), 4)
+        out["MRCLAM6_robots_within_1.1x_isam2_causal"] = sum(r["filter_over_isam2_causal"] <= 1.1 for r in six)
+    for ds in sorted({r["dataset"] for r in rows} - {"MRCLAM6"}):
+        sel = [r for r in rows if r["dataset"] == ds]
+        out[f"{ds}_mean_filter_map_aligned_rmse_m"] = round(float(np.mean([r["filter_map_aligned_rmse_m"]
+                                                                              for r in sel])), 4)
+        out[f"{ds}_mean_smoother_map_aligned_rmse_m"] = round(float(np.mean([r["smoother_map_aligned_rmse_m"]
+                                                                                for r in sel])), 4)
+        out[f"{ds}_robots_filter_map_at_most_0.20m"] = sum(r["filter_map_aligned_rmse_m"] <= 0.20 for r in sel)
+        out[f"{ds}_robots_filter_nis_per_dof_in_0.5_2"] = sum(0.5 <= r["filter_nis_per_dof_mean"] <= 2 for r in sel)
+    return out
 
 
 def path(contents) -> np.ndarray:

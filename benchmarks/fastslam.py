@@ -129,7 +129,8 @@ def main():
         if args.mrclam_robots:
             logs = []
             for robot in range(1, args.mrclam_robots + 1):
-                res = import_mrclam(pathlib.Path(args.datasets) / "utias_mrclam" / "MRCLAM_Dataset6", robot)
+                ds6 = pathlib.Path(args.datasets) / "utias_mrclam" / "MRCLAM_Dataset6"
+                res = import_mrclam(ds6, robot, self_calibrate=True)
                 logs.append(tmp / f"mrclam6_{robot}.mcap")
                 write_import(res, logs[-1], Keys("zslam"), f"mrclam6-robot{robot}", "benchmarks/fastslam.py")
             report["mrclam6"] = compare(logs, tmp, PARTICLES, "mrclam")

@@ -22,3 +22,7 @@ class LogError(ZslamError):
 
 class DatasetError(ZslamError, ValueError):
     """Malformed dataset input: names the file, the line and the reason."""
+
+
+class CalibrationError(ZslamError, ValueError):
+    """A calibration file that cannot be read or is invalid, or a fit without the data it needs."""

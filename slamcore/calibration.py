@@ -153,7 +153,9 @@ def noise_sigmas(gt_t, gt, intervals, scans, landmarks, windows_s=(1.0, 4.0, 16.
 
     Sensor: robust spread of range and bearing residuals (of the corrected sightings).
     Odometry: residuals of travelled distance and turned angle accumulated over windows of
-    each length in ``windows_s`` (slip and command lag are correlated in time, so per-row
+    each length in ``windows_s``, separately for the windows in which the robot was commanded to
+    move and those in which every command was zero (a robot told to stand still stands still:
+    charging it the moving robot's noise makes the filter forget its heading while it waits) (slip and command lag are correlated in time, so per-row
     differences would understate them), scaled back to the per-message sigmas that give the
     same variance over the window when accumulated. The errors are correlated, so a white-noise
     model fitted over 1 s understates the heading error over 16 s by up to 1.5x, and some robots
@@ -163,17 +165,22 @@ def noise_sigmas(gt_t, gt, intervals, scans, landmarks, windows_s=(1.0, 4.0, 16.
     r, b_meas, true_r, true_b = sightings_against_truth(gt_t, gt, scans, landmarks)
     dr = r - true_r
     db = wrap_angles(b_meas - true_b)
-    v_std = omega_std = 0.0
+    sig = {"v_std": 0.0, "omega_std": 0.0, "v_std_still": 0.0, "omega_std_still": 0.0}
     for window_s in windows_s:
-        v, w = odometry_sigmas(gt_t, gt, intervals, window_s)
-        v_std, omega_std = max(v_std, v), max(omega_std, w)
+        for still, (kv, kw) in ((False, ("v_std", "omega_std")), (True, ("v_std_still", "omega_std_still"))):
+            v, w = odometry_sigmas(gt_t, gt, intervals, window_s, still)
+            sig[kv], sig[kw] = max(sig[kv], v), max(sig[kw], w)
+    if not sig["v_std_still"]:  # never stood still: no evidence that standing still is better
+        sig["v_std_still"], sig["omega_std_still"] = sig["v_std"], sig["omega_std"]
     r0, r1 = range_noise_model(np.array(true_r), np.array(dr) - np.median(dr))
-    return {"range_std": trimmed_std(dr), "bearing_std": trimmed_std(db),
-            "v_std": v_std, "omega_std": omega_std, "range_std_at_0m": r0, "range_std_per_m": r1}
+    return {"range_std": trimmed_std(dr), "bearing_std": trimmed_std(db), **sig,
+            "range_std_at_0m": r0, "range_std_per_m": r1}
 
 
-def odometry_sigmas(gt_t, gt, intervals, window_s: float) -> tuple[float, float]:
-    """Per-message (v_std, omega_std) matching the odometry's error over ``window_s`` windows."""
+def odometry_sigmas(gt_t, gt, intervals, window_s: float, still: bool = False) -> tuple[float, float]:
+    """Per-message (v_std, omega_std) matching the odometry's error over ``window_s`` windows:
+    those in which the robot was commanded to move, or with ``still`` those in which every command
+    was zero. (0, 0) where there is no such window."""
     a = np.array([iv[0] for iv in intervals])
     b = np.array([iv[1] for iv in intervals])
     u = np.array([iv[2] for iv in intervals])
@@ -184,6 +191,8 @@ def odometry_sigmas(gt_t, gt, intervals, window_s: float) -> tuple[float, float]
         t0, t1 = a[s0], b[e0 - 1]
         if t1 > gt_t[-1] or t0 < gt_t[0]:
             continue  # no ground truth to compare with
+        if still != (not np.any(u[s0:e0])):
+            continue
         p0, p1 = interpolate_poses(np.array([t0, t1]), gt_t, gt)
         pose = p0.copy()
         for k in range(s0, e0):
@@ -194,6 +203,8 @@ def odometry_sigmas(gt_t, gt, intervals, window_s: float) -> tuple[float, float]
         ds_res.append(c * ex + sn * ey)
         dth_res.append(wrap_angle(pose[2] - p1[2]))
         n_per.append(e0 - s0)
+    if not n_per:
+        return 0.0, 0.0
     mean_dt = float(np.mean(dt))
     n = float(np.mean(n_per))
     # accumulated over n messages of length dt: var = n * (sigma * dt)^2. Slips make these
@@ -218,3 +229,15 @@ def range_noise_model(true_range: np.ndarray, residual: np.ndarray, bin_m: float
     A = np.stack([np.ones_like(r2), r2], axis=1) * np.sqrt(w)[:, None]
     (a, b), *_ = np.linalg.lstsq(A, var * np.sqrt(w), rcond=None)
     return float(math.sqrt(max(a, 1e-6))), float(math.sqrt(max(b, 0.0)))
+
+
+def residual_figures(gt_t, gt, intervals, scans, landmarks, window_s: float = 1.0) -> dict:
+    """How well the odometry and the sightings agree with the ground truth, for review: robust
+    spread of the range and bearing residuals, the median range residual, and the spread of the
+    distance and heading residuals over ``window_s`` windows of odometry."""
+    r, b, true_r, true_b = sightings_against_truth(gt_t, gt, scans, landmarks)
+    cmd_s, cmd_th, true_s, true_th = window_motion(gt_t, gt, intervals, window_s)
+    return {"range_std": trimmed_std(r - true_r), "range_median": float(np.median(r - true_r)),
+            "bearing_std": trimmed_std(wrap_angles(b - true_b)),
+            "distance_std_1s": float(np.std(true_s - cmd_s)),
+            "heading_std_1s": float(np.std(wrap_angles(true_th - cmd_th)))}

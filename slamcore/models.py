@@ -161,3 +161,15 @@ def inverse_observation(pose, z) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     gx = np.array([[1.0, 0.0, -r * sa], [0.0, 1.0, r * ca]])
     gz = np.array([[ca, -r * sa], [sa, r * ca]])
     return m, gx, gz
+
+
+def compose_odometry(v, omega, dt, v_std, omega_std, pose_noise_std=None) -> tuple[np.ndarray, np.ndarray]:
+    """Consecutive controls (arrays) composed into one relative pose (dx, dy, dtheta) in the frame
+    of the pose they start from, with its covariance propagated exactly as the filter does step by
+    step (``F P F^T + F_u Q F_u^T``): what a keyframe factor between two scans carries."""
+    pose, cov = np.zeros(3), np.zeros((3, 3))
+    for k in range(len(v)):
+        fx, fu = motion_jacobians(pose, float(v[k]), float(omega[k]), float(dt[k]))
+        cov = fx @ cov @ fx.T + process_noise(fu, float(v_std[k]), float(omega_std[k]), pose_noise_std)
+        pose = motion(pose, float(v[k]), float(omega[k]), float(dt[k]))
+    return pose, cov

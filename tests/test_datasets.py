@@ -1,8 +1,10 @@
 """Importers on small slices of the real datasets, and the evaluator against evo."""
 
+import hashlib
 import json
 import math
 import pathlib
+import re
 import shutil
 import subprocess
 import sys
@@ -11,9 +13,17 @@ import zipfile
 import numpy as np
 import pytest
 
-from schemas import Keys, LandmarkLayout, Odometry, Pose2D, RangeBearingScan
+from schemas import Keys, LandmarkLayout, Odometry, Pose2D, RangeBearingScan, decode, encode
+from schemas.calibration import NOMINAL_MRCLAM, load_calibration
 from zslam.evaluate import Evaluation, align_se2
-from zslam.importers import DatasetError, import_mrclam, import_victoria_park, write_import
+from zslam.importers import (
+    DatasetError,
+    fit_calibration,
+    import_mrclam,
+    import_victoria_park,
+    read_mrclam,
+    write_import,
+)
 from zslam.logread import read_log
 from zslam.replay import ReplayInputs, replay_in_process
 
@@ -27,7 +37,7 @@ def table(path):
 
 
 def test_mrclam_import_counts_and_first_messages():
-    res = import_mrclam(MRCLAM, 1)
+    res = import_mrclam(MRCLAM, 1, self_calibrate=True)
     subject_of = {int(b): int(s) for s, b in table(MRCLAM / "Barcodes.dat")}
     rows = table(MRCLAM / "Robot1_Measurement.dat")
     robots = sum(1 for r in rows if subject_of.get(int(r[1]), 0) in range(1, 6))
@@ -130,7 +140,7 @@ def evo_rmse(tmp_path, ref, est, align):
 def test_eval_on_a_real_slice_matches_evo(tmp_path):
     pytest.importorskip("evo")
     src = tmp_path / "slice.mcap"
-    res = import_mrclam(MRCLAM, 1)
+    res = import_mrclam(MRCLAM, 1, self_calibrate=True)
     write_import(res, src, Keys("zslam"), "slice", "test")
     replay_in_process(ReplayInputs(src), tmp_path / "est.mcap")
     rep = Evaluation(tmp_path / "est.mcap").report()
@@ -185,3 +195,102 @@ def test_bad_victoria_park_arguments_and_zero_covariances_are_refused_and_leave_
     bad.write_text("\n".join(text) + "\n")
     with pytest.raises(DatasetError, match=rf"zero.txt:{n + 1}: sighting variances must be finite and > 0"):
         import_victoria_park(bad)
+
+
+def zslam(*argv, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "zslam", *map(str, argv)], cwd=cwd, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_calibrate_writes_a_reviewable_file_that_import_applies_exactly(tmp_path):
+    cal_file = tmp_path / "robot1.toml"
+    res = zslam("calibrate", "mrclam", MRCLAM, "--robot", 1, "--out", cal_file)
+    assert res.returncode == 0, res.stderr
+    cal = load_calibration(cal_file)
+    assert cal.format == "zslam-calibration/1"
+    assert cal.fitted_on.dataset == "mrclam_slice" and cal.fitted_on.robot == 1
+    truth = MRCLAM / "Robot1_Groundtruth.dat"
+    assert cal.fitted_on.ground_truth_sha256 == hashlib.sha256(truth.read_bytes()).hexdigest()
+    r = cal.residuals
+    # correcting the systematic errors shrinks the residuals it targets
+    assert r["heading_std_1s_corrected"] < r["heading_std_1s_raw"]
+    assert abs(r["range_median_corrected"]) < abs(r["range_median_raw"])
+    # the file applied to the run it was fitted on gives the in-sample import, message for message
+    applied = import_mrclam(MRCLAM, 1, calibration=cal)
+    in_sample = import_mrclam(MRCLAM, 1, self_calibrate=True)
+    assert [(k, encode(m)) for k, m in applied.messages] == [(k, encode(m)) for k, m in in_sample.messages]
+    assert applied.calibration_source == "mrclam_slice robot 1"
+
+
+def test_import_without_truth_or_calibration_starts_at_the_origin_with_nominal_values(tmp_path):
+    d = tmp_path / "MRCLAM_Dataset42"
+    shutil.copytree(MRCLAM, d)
+    (d / "Robot1_Groundtruth.dat").unlink()
+    out = tmp_path / "run.mcap"
+    res = zslam("import", "mrclam", d, "--robot", 1, "--out", out)
+    assert res.returncode == 0, res.stderr
+    assert "calibration: nominal" in res.stdout and "no Robot1_Groundtruth.dat" in res.stdout
+    assert "mrclam42-robot1" in res.stdout
+    contents = read_log(out)
+    topics = {t for t, *_ in contents.messages}
+    assert "zslam/truth/pose" not in topics and "zslam/truth/landmarks" in topics
+    scenario_text = contents.attachments["scenario.toml"].decode()
+    assert 'name = "mrclam42-robot1"' in scenario_text and "initial_pose = [0.0, 0.0, 0.0]" in scenario_text
+    # nominal: commands as logged, noise as documented
+    odom = [decode(Odometry, data) for t, _, _, data in contents.messages if t == "zslam/odom"]
+    first_row = table(MRCLAM / "Robot1_Odometry.dat")[0]
+    assert odom[0].v == float(first_row[1]) and odom[0].v_std == NOMINAL_MRCLAM.odometry.v_std
+    assert odom[0].stamp_ns == 1248444187186000000  # no command lag
+    # calibration needs truth: a one-line error naming the missing file
+    res = zslam("calibrate", "mrclam", d, "--robot", 1, "--out", tmp_path / "c.toml")
+    assert res.returncode == 2 and "Robot1_Groundtruth.dat" in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "c.toml").exists()
+
+
+@pytest.mark.parametrize("edit, error", [
+    (lambda s: s.replace("[camera]", "[camera]\nfocal = 3.0"), "Object contains unknown field `focal`"),
+    (lambda s: s.replace("format = \"zslam-calibration/1\"", "format = \"zslam-calibration/9\""), "format"),
+    (lambda s: re.sub(r"v_scale = .*", "v_scale = -1.0", s), "v_scale"),
+    (lambda s: re.sub(r"omega_std = .*", "omega_std = nan", s), "omega_std"),
+    (lambda s: s[: len(s) // 2] + "\x00[[", "calibration"),
+])
+def test_bad_calibration_files_are_one_line_errors(tmp_path, edit, error):
+    good = tmp_path / "good.toml"
+    assert zslam("calibrate", "mrclam", MRCLAM, "--out", good).returncode == 0
+    bad = tmp_path / "bad.toml"
+    bad.write_text(edit(good.read_text()))
+    res = zslam("import", "mrclam", MRCLAM, "--calibration", bad, "--out", tmp_path / "x.mcap")
+    assert res.returncode == 2 and error in res.stderr and "Traceback" not in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.mcap").exists()
+
+
+@pytest.mark.slow
+def test_eval_without_pose_truth_scores_the_map_and_the_nis(tmp_path):
+    d = tmp_path / "MRCLAM_Dataset7"
+    shutil.copytree(MRCLAM, d)
+    cal = fit_calibration(read_mrclam(MRCLAM, 1))
+    (d / "Robot1_Groundtruth.dat").unlink()
+    write_import(import_mrclam(d, 1, calibration=cal), tmp_path / "in.mcap", Keys("zslam"), "t", "test")
+    replay_in_process(ReplayInputs(tmp_path / "in.mcap"), tmp_path / "est.mcap")
+    res = zslam("eval", tmp_path / "est.mcap", "--json")
+    assert res.returncode == 0, res.stderr
+    rep = json.loads(res.stdout)
+    assert rep["pose_truth"] is False and "ate_aligned_rmse_m" not in rep
+    assert 0 < rep["map_aligned_rmse_m"] < 0.5 and rep["landmarks_mapped"] == len(rep["map_errors_m"])
+    assert 0 < rep["nis_per_dof_mean"] < 3 and 0 <= rep["nis_within_95_percent"] <= 1
+    assert rep["sightings_accepted"] > 0
+    # the map error is the same against the dataset's own file, and moves with a moved landmark
+    lm_file = d / "Landmark_Groundtruth.dat"
+    same = json.loads(zslam("eval", tmp_path / "est.mcap", "--json", "--landmarks", lm_file).stdout)
+    assert same["map_errors_m"] == rep["map_errors_m"]
+    rows = lm_file.read_text().splitlines()
+    i = next(k for k, line in enumerate(rows) if line.split() and line.split()[0] == next(iter(rep["map_errors_m"])))
+    parts = rows[i].split()
+    parts[1] = repr(float(parts[1]) + 3.0)
+    rows[i] = " ".join(parts)
+    moved = tmp_path / "moved.dat"
+    moved.write_text("\n".join(rows) + "\n")
+    worse = json.loads(zslam("eval", tmp_path / "est.mcap", "--json", "--landmarks", moved).stdout)
+    assert worse["map_max_error_m"] > 1.0 > rep["map_max_error_m"]
+    table_out = zslam("eval", tmp_path / "est.mcap")
+    assert table_out.returncode == 0 and "map_error_m[" in table_out.stdout

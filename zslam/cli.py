@@ -41,6 +41,7 @@ COMMANDS = {
     "replay": ("zslam.replay", "feed a log's inputs to a fresh estimator and record the result"),
     "smooth": ("zslam.smooth", "re-estimate a whole logged run at once (offline smoother)"),
     "diff": ("zslam.diff", "compare the estimates of two logs byte for byte (exit 0 same, 1 different, 2 trouble)"),
+    "calibrate": ("zslam.calibrate", "fit a robot's calibration against ground truth, as a file for import"),
     "import": ("zslam.importers", "convert a real dataset to a zslam log"),
     "eval": ("zslam.evaluate", "score a log against its ground truth (ATE, landmarks, NEES)"),
     "export-tum": ("zslam.export_tum", "write TUM trajectory files (for evo_ape)"),

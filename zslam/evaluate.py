@@ -4,6 +4,10 @@ Trajectory error (ATE, RMSE of position) of the estimates against ``truth/pose``
 each estimate's stamp, raw and after the best-fit SE(2) alignment (rotation + translation, no
 scale, as ``evo_ape -a``); the same for dead reckoning (the log's odometry integrated from the
 estimator's initial pose); landmark error of the final map against ``truth/landmarks``; pose NEES.
+Without pose truth (a real run with no motion capture): the map against the landmark truth after
+its own rigid alignment, per landmark and as RMSE, and the filter's innovation consistency (NIS
+per dof, the fraction of scans inside the two-sided 95% band, the sightings the gate rejected),
+which need no truth at all.
 """
 
 import json
@@ -55,11 +59,11 @@ def align_se2(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return R, md - R @ ms
 
 
-def _rmse(err: np.ndarray) -> float:
+def rmse(err: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(err * err, axis=1)))) if len(err) else float("nan")
 
 
-def _truth_at(t: np.ndarray, truth: np.ndarray) -> np.ndarray:
+def truth_at(t: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """The truth (rows stamp, x, y, theta) at times ``t``."""
     return interpolate_poses(t, truth[:, 0], truth[:, 1:])
 
@@ -67,9 +71,9 @@ def _truth_at(t: np.ndarray, truth: np.ndarray) -> np.ndarray:
 class Evaluation:
     """Everything eval and export-tum need, extracted from one log."""
 
-    def __init__(self, path, require_truth: bool = True):
-        """Without ``require_truth`` a log with no truth/pose is taken too (``has_truth`` False):
-        the estimate and map only, for pictures."""
+    def __init__(self, path, require_truth: bool = True, landmarks: dict | None = None):
+        """Without ``require_truth`` a log with no truth/pose is taken too (``has_truth`` False).
+        ``landmarks`` (id -> (x, y)) replaces the log's truth/landmarks."""
         contents = read_log(path)
         self.complete = contents.complete
         if not contents.complete:
@@ -90,7 +94,7 @@ class Evaluation:
         self.est_t = np.array([e.stamp_ns for e in ests], dtype=float)
         self.est = np.array([(e.x, e.y, e.theta) for e in ests])
         self.est_cov = np.array([e.covariance for e in ests]).reshape(-1, 3, 3)
-        self.est_truth = _truth_at(self.est_t, self.truth) if self.has_truth else np.full_like(self.est, np.nan)
+        self.est_truth = truth_at(self.est_t, self.truth) if self.has_truth else np.full_like(self.est, np.nan)
         scenario, _ = scenario_of(contents)
         method = estimator_method(scenario.estimator)
         self.estimator = f"{method} ({scenario.estimator.particles} particles)" if method == "fastslam2" else method
@@ -102,12 +106,18 @@ class Evaluation:
             if lo <= m.stamp_ns <= hi:
                 dr.append((m.stamp_ns, *pose))
         self.dr = np.array(dr, dtype=float).reshape(-1, 4)
-        self.dr_truth = (_truth_at(self.dr[:, 0], self.truth) if len(self.dr) and self.has_truth
+        self.dr_truth = (truth_at(self.dr[:, 0], self.truth) if len(self.dr) and self.has_truth
                          else np.zeros((0, 3)))
         stats = sorted(_decoded(contents, "estimate/stats", FilterStats), key=lambda m: m.stamp_ns)
         self.nis = np.array([(st.stamp_ns, st.nis / st.dof) for st in stats if st.dof > 0]).reshape(-1, 2)
+        nis_dof = np.array([(st.nis, st.dof) for st in stats if st.dof > 0], dtype=float).reshape(-1, 2)
+        self.nis_inside_band = ((chi2.ppf(0.025, nis_dof[:, 1]) <= nis_dof[:, 0])
+                                & (nis_dof[:, 0] <= chi2.ppf(0.975, nis_dof[:, 1])))
+        self.sightings = (sum(st.accepted for st in stats), sum(st.rejected for st in stats))
         layouts = _decoded(contents, "truth/landmarks", LandmarkLayout)
         self.true_landmarks = {lm.id: (lm.x, lm.y) for lm in layouts[-1].landmarks} if layouts else {}
+        if landmarks is not None:
+            self.true_landmarks = dict(landmarks)
         maps = _decoded(contents, "estimate/map", MapEstimate)
         self.final_map = maps[-1].landmarks if maps else []
         self.map = {lm.id: (lm.x, lm.y) for lm in self.final_map}
@@ -180,58 +190,109 @@ class Evaluation:
     def position_errors(self) -> np.ndarray:
         return np.hypot(*(self.est[:, :2] - self.est_truth[:, :2]).T)
 
+    def consistency_report(self) -> dict:
+        """Innovation consistency, which needs no truth: NIS per dof (1 for a consistent filter)
+        averaged over the scans, the fraction of scans whose NIS is inside its chi-square 95% band,
+        and the sightings the gate accepted and rejected."""
+        accepted, rejected = self.sightings
+        return {"nis_per_dof_mean": float(self.nis[:, 1].mean()) if len(self.nis) else float("nan"),
+                "nis_within_95_percent": float(self.nis_inside_band.mean()) if len(self.nis) else float("nan"),
+                "sightings_accepted": accepted, "sightings_rejected": rejected,
+                "rejected_fraction": rejected / (accepted + rejected) if accepted + rejected else float("nan")}
+
+    def map_report(self) -> dict:
+        """The final map against the landmark truth after the map's own best rigid alignment (no
+        pose truth needed): RMSE, the largest error, and each landmark's error."""
+        pairs = sorted((i, self.identity[i]) for i in self.map if self.identity.get(i) in self.true_landmarks)
+        out = {"landmarks_mapped": len(self.map), "landmarks_true": len(self.true_landmarks)}
+        if len(pairs) < 2:
+            return out
+        m = np.array([self.map[i] for i, _ in pairs])
+        g = np.array([self.true_landmarks[t] for _, t in pairs])
+        R, t = align_se2(m, g)
+        err = np.hypot(*(m @ R.T + t - g).T)
+        out["map_aligned_rmse_m"] = float(np.sqrt(np.mean(err * err)))
+        out["map_max_error_m"] = float(err.max())
+        out["map_errors_m"] = {str(true_id): round(float(e), 4) for (_, true_id), e in zip(pairs, err)}
+        return out
+
     def report(self) -> dict:
+        if not self.has_truth:
+            return {"estimator": self.estimator, "estimates": len(self.est), "pose_truth": False,
+                    **self.consistency_report(), **self.association_report(), **self.map_report()}
         est_xy, gt_xy = self.est[:, :2], self.est_truth[:, :2]
         R, t = align_se2(est_xy, gt_xy)
         aligned = est_xy @ R.T + t
         out = {
             "estimator": self.estimator,
             "estimates": len(self.est),
-            "ate_rmse_m": _rmse(est_xy - gt_xy),
-            "ate_aligned_rmse_m": _rmse(aligned - gt_xy),
+            "ate_rmse_m": rmse(est_xy - gt_xy),
+            "ate_aligned_rmse_m": rmse(aligned - gt_xy),
             "final_position_error_m": float(np.hypot(*(est_xy[-1] - gt_xy[-1]))),
         }
         if len(self.dr):
             dxy, dgt = self.dr[:, 1:3], self.dr_truth[:, :2]
             Rd, td = align_se2(dxy, dgt)
-            out["dead_reckoning_ate_rmse_m"] = _rmse(dxy - dgt)
-            out["dead_reckoning_ate_aligned_rmse_m"] = _rmse(dxy @ Rd.T + td - dgt)
+            out["dead_reckoning_ate_rmse_m"] = rmse(dxy - dgt)
+            out["dead_reckoning_ate_aligned_rmse_m"] = rmse(dxy @ Rd.T + td - dgt)
             dead_reckoning = out["dead_reckoning_ate_aligned_rmse_m"]
             out["improvement_over_dead_reckoning"] = dead_reckoning / out["ate_aligned_rmse_m"]
         nees = self.nees()
         out["nees_mean"] = float(nees.mean())
         out["nees_median"] = float(np.median(nees))
         out["nees_within_95_percent"] = float(np.mean(nees <= chi2.ppf(0.95, 3)))
-        out["landmarks_mapped"] = len(self.map)
-        out["landmarks_true"] = len(self.true_landmarks)
+        out.update(self.consistency_report())
         out.update(self.association_report())
         pairs = sorted((i, self.identity[i]) for i in self.map if self.identity.get(i) in self.true_landmarks)
         if pairs:
             m = np.array([self.map[i] for i, _ in pairs])
             g = np.array([self.true_landmarks[t] for _, t in pairs])
-            out["landmark_rmse_m"] = _rmse(m - g)
-            out["landmark_aligned_rmse_m"] = _rmse(m @ R.T + t - g)
+            out["landmark_rmse_m"] = rmse(m - g)
+            out["landmark_aligned_rmse_m"] = rmse(m @ R.T + t - g)
+        out.update(self.map_report())
         return out
 
 
 def add_arguments(parser) -> None:
     parser.description = ("ATE raw and SE(2)-aligned against truth/pose, dead reckoning, landmark error against "
-                          "truth/landmarks, NEES; a table, or --json.")
+                          "truth/landmarks, NEES, NIS; a table, or --json. A log without truth/pose (a run with no "
+                          "motion capture) is scored by its map against the landmark truth (its own rigid "
+                          "alignment, per landmark) and by its NIS.")
     parser.add_argument("log", nargs="+", help="one log, or several to compare side by side (e.g. replays of "
                                                "one log with --method ekf, fej and fastslam2)")
     parser.add_argument("--json", action="store_true", help="one JSON object (several logs: one per line)")
+    parser.add_argument("--landmarks", metavar="FILE",
+                        help="landmark truth to score the map against, instead of the log's truth/landmarks: an "
+                             "MRCLAM Landmark_Groundtruth.dat (subject, x, y, x std, y std)")
 
 
 def _cell(v) -> str:
     return f"{v:.4f}" if isinstance(v, float) else str(v)
 
 
+def _flat(rep: dict) -> dict:
+    """A report with its per-landmark dict spread into rows, for the table."""
+    out = {}
+    for k, v in rep.items():
+        if isinstance(v, dict):
+            out.update({f"{k.removesuffix('s_m')}_m[{i}]": e for i, e in v.items()})
+        else:
+            out[k] = v
+    return out
+
+
 def run(args) -> int:
-    reports = [Evaluation(path).report() for path in args.log]
+    truth = None
+    if args.landmarks:
+        from zslam.importers import read_landmark_truth
+
+        truth = read_landmark_truth(args.landmarks)
+    reports = [Evaluation(path, require_truth=False, landmarks=truth).report() for path in args.log]
     if args.json:
         for path, rep in zip(args.log, reports):
             print(json.dumps(rep if len(args.log) == 1 else {"log": path, **rep}, allow_nan=True))
         return 0
+    reports = [_flat(rep) for rep in reports]
     keys = list(dict.fromkeys(k for rep in reports for k in rep))
     if len(reports) == 1:
         for k in keys:

@@ -4,22 +4,26 @@
   the next row, split at measurement times so every scan sees the odometry up to its stamp;
   measurement rows at one time become one RangeBearingScan (barcodes mapped to subjects through
   Barcodes.dat; other robots and unknown barcodes dropped and counted); Vicon ground truth goes to
-  ``truth/pose`` and the landmark ground truth to ``truth/landmarks``. Stamps are the dataset's
-  times in ns. The robot's systematic errors (command lag, odometry scales and curvature, the
-  camera's depth-for-distance range and its bearing offset and scale) and the declared noise are
-  calibrated from the data itself against its ground truth, as a lab calibrates a robot, and
-  recorded in the metadata (``zslam info`` shows them).
+  ``truth/pose`` where the run has it, and the landmark ground truth to ``truth/landmarks``.
+  Stamps are the dataset's times in ns. The robot's systematic errors (command lag, odometry
+  scales and curvature, the camera's latency, depth-for-distance range, bearing offset and scale)
+  and the declared noise come from a calibration file (``zslam calibrate``, fitted against Vicon
+  on another run), from an explicit in-sample fit, or from documented nominal values; which one
+  is recorded in the metadata and the file itself attached to the log.
 - Victoria Park (GTSAM text format): pose increments become unicycle Odometry (one pose step =
   ``step`` seconds of logical time), each landmark sighting a one-observation scan whose range and
   bearing sigmas come from the sighting's own covariance.
 """
 
+import hashlib
 import math
 import pathlib
+import re
 import sys
 from dataclasses import dataclass, field
 from decimal import Decimal, InvalidOperation
 
+import msgspec
 import numpy as np
 
 from nodes.mcapwriter import McapRecorder
@@ -33,7 +37,16 @@ from schemas import (
     RangeBearingScan,
     encode,
 )
-from schemas.errors import DatasetError, ZslamError
+from schemas.calibration import (
+    NOMINAL_MRCLAM,
+    Calibration,
+    CameraCalibration,
+    FittedOn,
+    OdometryCalibration,
+    calibration_toml,
+    load_calibration,
+)
+from schemas.errors import CalibrationError, DatasetError, ZslamError
 from slamcore.angles import interpolate_poses, wrap_angle
 from slamcore.calibration import (
     camera_calibration,
@@ -42,6 +55,8 @@ from slamcore.calibration import (
     corrected_sighting,
     noise_sigmas,
     odometry_scales,
+    residual_figures,
+    windows,
 )
 
 
@@ -50,6 +65,9 @@ class ImportResult:
     messages: list = field(default_factory=list)  # (key, message), in stamp order per stream
     counts: dict = field(default_factory=dict)
     scenario_toml: str = ""
+    name: str = ""
+    calibration_source: str = ""  # which calibration was applied, for the user and the metadata
+    attachments: list = field(default_factory=list)  # (name, media type, bytes) written with the log
 
     def count(self, what: str, n: int = 1) -> None:
         self.counts[what] = self.counts.get(what, 0) + n
@@ -105,79 +123,105 @@ def _ns(text: str, path, lineno) -> int:
     return int(t * 1_000_000_000)
 
 
-def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam")) -> ImportResult:
+@dataclass
+class MrclamRun:
+    """One robot's tables of an MRCLAM run, as logged (stamps in ns, nothing corrected yet)."""
+
+    name: str  # e.g. mrclam9-robot1, from the dataset directory
+    directory: pathlib.Path
+    robot: int
+    landmarks: dict  # subject -> (x, y), the landmarks' Vicon positions
+    truth_path: pathlib.Path | None  # RobotK_Groundtruth.dat, None where the run has none
+    gt_t: np.ndarray | None
+    gt: np.ndarray | None
+    scans: dict  # logged stamp -> [(range, bearing, subject)]
+    od_t: list
+    od_u: list
+    counts: dict
+
+
+def read_landmark_truth(path) -> dict:
+    """An MRCLAM Landmark_Groundtruth.dat: subject -> (x, y)."""
+    path = pathlib.Path(path)
+    landmarks = {int(float(s)): (float(x), float(y)) for _, (s, x, y, _sx, _sy) in _rows(path, 5)}
+    if not landmarks:
+        raise DatasetError(f"{path}: no landmark rows")
+    return landmarks
+
+
+def run_name(directory: pathlib.Path, robot: int) -> str:
+    """mrclamN-robotK for a directory named like MRCLAM_DatasetN, else the directory's name."""
+    m = re.search(r"dataset_?(\d+)$", directory.resolve().name, re.IGNORECASE)
+    base = f"mrclam{m.group(1)}" if m else re.sub(r"[^a-z0-9_.-]+", "-", directory.resolve().name.lower())
+    return f"{base}-robot{robot}"
+
+
+def read_mrclam(directory, robot: int, progress=None) -> MrclamRun:
+    """The tables of robot ``robot``; its Vicon truth only where RobotK_Groundtruth.dat exists."""
     d = pathlib.Path(directory)
     if not d.is_dir():
         raise DatasetError(f"not a directory: {d}")
-    res = ImportResult()
+    counts: dict = {}
+    count = lambda what: counts.__setitem__(what, counts.get(what, 0) + 1)
     barcode_to_subject = {int(float(b)): int(float(s)) for _, (s, b) in _rows(d / "Barcodes.dat", 2)}
-    landmarks = {}
-    for _, (s, x, y, _sx, _sy) in _rows(d / "Landmark_Groundtruth.dat", 5):
-        landmarks[int(float(s))] = (float(x), float(y))
-    if not landmarks:
-        raise DatasetError(f"{d / 'Landmark_Groundtruth.dat'}: no landmark rows")
+    landmarks = read_landmark_truth(d / "Landmark_Groundtruth.dat")
     robot_subjects = set(barcode_to_subject.values()) - set(landmarks)
 
     def table(name, ncols):
         path = d / f"Robot{robot}_{name}.dat"
         return path, list(_rows(path, ncols, progress))
 
-    gt_path, gt_rows = table("Groundtruth", 4)
+    gt_path = d / f"Robot{robot}_Groundtruth.dat"
+    gt_t = gt = None
+    if gt_path.exists():
+        gt_t, gt = [], []
+        for lineno, (t, x, y, th) in table("Groundtruth", 4)[1]:
+            ns = _ns(t, gt_path, lineno)
+            if gt_t and ns <= gt_t[-1]:
+                count("ground truth rows with a repeated time (dropped)")
+                continue
+            gt_t.append(ns)
+            gt.append((float(x), float(y), wrap_angle(float(th))))
+        if len(gt_t) < 2:
+            raise DatasetError(f"{gt_path.name}: fewer than two ground-truth rows")
+        gt_t, gt = np.array(gt_t), np.array(gt)
     od_path, od_rows = table("Odometry", 3)
     ms_path, ms_rows = table("Measurement", 4)
 
-    # ground truth, strictly increasing stamps
-    gt_t, gt = [], []
-    for lineno, (t, x, y, th) in gt_rows:
-        ns = _ns(t, gt_path, lineno)
-        if gt_t and ns <= gt_t[-1]:
-            res.count("ground truth rows with a repeated time (dropped)")
-            continue
-        gt_t.append(ns)
-        gt.append((float(x), float(y), wrap_angle(float(th))))
-    if len(gt_t) < 2:
-        raise DatasetError(f"{gt_path.name}: fewer than two ground-truth rows")
-    gt_t, gt = np.array(gt_t), np.array(gt)
-
-    # measurements grouped by time
     scans: dict[int, list[tuple[float, float, int]]] = {}
     for lineno, (t, code, r, b) in ms_rows:
         ns = _ns(t, ms_path, lineno)
         subject = barcode_to_subject.get(int(float(code)))
         if subject is None:
-            res.count("measurements of an unknown barcode (misread, dropped)")
-            continue
-        if subject in robot_subjects:
-            res.count("measurements of another robot (dropped)")
-            continue
-        if subject not in landmarks:
-            res.count("measurements of a subject with no ground truth (dropped)")
-            continue
-        rr, bb = float(r), float(b)
-        if rr <= 0:
-            res.count("measurements with range <= 0 (dropped)")
-            continue
-        scans.setdefault(ns, []).append((rr, wrap_angle(bb), subject))
+            count("measurements of an unknown barcode (misread, dropped)")
+        elif subject in robot_subjects:
+            count("measurements of another robot (dropped)")
+        elif subject not in landmarks:
+            count("measurements of a subject with no ground truth (dropped)")
+        elif float(r) <= 0:
+            count("measurements with range <= 0 (dropped)")
+        else:
+            scans.setdefault(ns, []).append((float(r), wrap_angle(float(b)), subject))
     if not scans:
         raise DatasetError(f"{ms_path.name}: no usable measurement row ({len(ms_rows)} rows, all dropped: "
-                           f"{', '.join(f'{k} {v}' for k, v in res.counts.items()) or 'none'})")
-    latency_ns = camera_latency(gt_t, gt, scans, landmarks)
-    scans = {t - latency_ns: obs for t, obs in scans.items()}  # stamped when the image was taken
-    scan_times = sorted(scans)
-
-    # odometry rows -> intervals (a, b] split at scan times
+                           f"{', '.join(f'{k} {v}' for k, v in counts.items()) or 'none'})")
     od_t, od_u = [], []
     for lineno, (t, v, w) in od_rows:
         ns = _ns(t, od_path, lineno)
         if od_t and ns <= od_t[-1]:
-            res.count("odometry rows with a repeated time (dropped)")
+            count("odometry rows with a repeated time (dropped)")
             continue
         od_t.append(ns)
         od_u.append((float(v), float(w)))
     if len(od_t) < 2:
         raise DatasetError(f"{od_path.name}: fewer than two odometry rows")
-    lag_ns = command_lag(gt_t, gt, od_t, od_u)
-    od_t = [t + lag_ns for t in od_t]  # a command moves the robot lag_ns after it was logged
+    return MrclamRun(run_name(d, robot), d, robot, landmarks, gt_path if gt_t is not None else None, gt_t, gt,
+                     scans, od_t, od_u, counts)
+
+
+def _intervals(od_t, od_u, scan_times) -> list:
+    """Odometry rows as intervals (a, b, (v, omega)), each row held until the next, split at the
+    scan times inside the span so that every scan sees the odometry up to its stamp."""
     bounds = sorted(set(od_t) | {t for t in scan_times if od_t[0] < t < od_t[-1]})
     intervals = []
     j = 0
@@ -185,38 +229,136 @@ def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam
         while j + 1 < len(od_t) and od_t[j + 1] <= a:
             j += 1
         intervals.append((a, b, od_u[j]))
+    return intervals
 
-    v_scale, omega_scale, curvature = odometry_scales(gt_t, gt, intervals)
-    intervals = [(a, b, (v * v_scale, w * omega_scale + curvature * v)) for a, b, (v, w) in intervals]
-    sensor = camera_calibration(gt_t, gt, scans, landmarks)
-    scans = {t: [(*corrected_sighting(r, b, sensor), s) for r, b, s in obs] for t, obs in scans.items()}
-    cal = noise_sigmas(gt_t, gt, intervals, scans, landmarks)
-    cal.update(sensor, v_scale=v_scale, omega_scale=omega_scale, curvature_per_m=curvature,
-               command_lag_s=lag_ns / 1e9, camera_latency_s=latency_ns / 1e9)
-    res.counts.update({f"calibrated {k}": round(v, 5) for k, v in cal.items()})
 
-    start = interpolate_poses(np.array([od_t[0]]), gt_t, gt)[0]
+def corrected_streams(run: MrclamRun, cal: Calibration) -> tuple[list, dict]:
+    """(odometry intervals, scans) with the calibration applied: scans stamped when the image was
+    taken, commands when they move the robot, scales, curvature and the camera's errors removed.
+    Each interval is (start, end, (v, omega), (v_std, omega_std))."""
+    o, c = cal.odometry, cal.camera
+    latency_ns, lag_ns = round(c.latency_s * 1e9), round(o.command_lag_s * 1e9)
+    camera = {"range_scale": c.range_scale, "bearing_offset": c.bearing_offset,
+              "bearing_scale_error": c.bearing_scale_error}
+    scans = {t - latency_ns: [(*corrected_sighting(r, b, camera), s) for r, b, s in obs]
+             for t, obs in run.scans.items()}
+    intervals = _intervals([t + lag_ns for t in run.od_t], run.od_u, sorted(scans))
+    return [(a, b, (v * o.v_scale, w * o.omega_scale + o.curvature_per_m * v), command_sigmas(v, w, o))
+            for a, b, (v, w) in intervals], scans
+
+
+def command_sigmas(v: float, w: float, o: OdometryCalibration) -> tuple[float, float]:
+    """(v_std, omega_std) of one logged command under the calibration ``o``."""
+    if v == 0.0 and w == 0.0:
+        return o.v_std_still, o.omega_std_still
+    k = o.beyond_fitted_std_ratio
+    return (math.hypot(o.v_std, k * max(0.0, abs(v) - o.fitted_v_max)),
+            math.hypot(o.omega_std, k * max(0.0, abs(w) - o.fitted_omega_max)))
+
+
+def fit_calibration(run: MrclamRun, command: str = "") -> Calibration:
+    """The robot's calibration fitted against this run's Vicon truth (``zslam calibrate``)."""
+    if run.gt_t is None:
+        raise CalibrationError(f"calibration needs ground truth: {run.directory} has no "
+                               f"Robot{run.robot}_Groundtruth.dat (calibrate on a run with Vicon, e.g. dataset 6)")
+    gt_t, gt, lms = run.gt_t, run.gt, run.landmarks
+    latency_ns = camera_latency(gt_t, gt, run.scans, lms)
+    shifted = {t - latency_ns: obs for t, obs in run.scans.items()}
+    lag_ns = command_lag(gt_t, gt, run.od_t, run.od_u)
+    lagged = _intervals([t + lag_ns for t in run.od_t], run.od_u, sorted(shifted))
+    v_scale, omega_scale, curvature = odometry_scales(gt_t, gt, lagged)
+    camera = camera_calibration(gt_t, gt, shifted, lms)
+    seen = [u for t, u in zip(run.od_t, run.od_u) if gt_t[0] <= t <= gt_t[-1]] or run.od_u
+    partial = Calibration(
+        fitted_on=FittedOn(dataset="partial"),
+        odometry=OdometryCalibration(v_scale=v_scale, omega_scale=omega_scale, curvature_per_m=curvature,
+                                     command_lag_s=lag_ns / 1e9, v_std=1.0, omega_std=1.0, v_std_still=1.0,
+                                     omega_std_still=1.0, fitted_v_max=max(abs(v) for v, _ in seen) or 1e-3,
+                                     fitted_omega_max=max(abs(w) for _, w in seen) or 1e-3),
+        camera=CameraCalibration(latency_s=latency_ns / 1e9, **camera, range_std=1.0, bearing_std=1.0,
+                                 range_std_at_0m=1.0))
+    intervals, scans = corrected_streams(run, partial)
+    noise = noise_sigmas(gt_t, gt, intervals, scans, lms)
+    raw = residual_figures(gt_t, gt, _intervals(run.od_t, run.od_u, sorted(run.scans)), run.scans, lms)
+    corrected = residual_figures(gt_t, gt, intervals, scans, lms)
+    residuals = {f"{k}_raw": round(v, 6) for k, v in raw.items()}
+    residuals.update({f"{k}_corrected": round(v, 6) for k, v in corrected.items()})
+    sha = hashlib.sha256(run.truth_path.read_bytes()).hexdigest()
+    return msgspec.structs.replace(
+        partial,
+        fitted_on=FittedOn(dataset=run.directory.resolve().name, robot=run.robot, ground_truth=run.truth_path.name,
+                           ground_truth_sha256=sha, sightings=sum(map(len, run.scans.values())),
+                           odometry_windows=len(windows(intervals, 1.0)[0]), command=command),
+        odometry=msgspec.structs.replace(partial.odometry, v_std=noise["v_std"], omega_std=noise["omega_std"],
+                                         v_std_still=noise["v_std_still"], omega_std_still=noise["omega_std_still"]),
+        camera=msgspec.structs.replace(partial.camera, range_std=noise["range_std"], bearing_std=noise["bearing_std"],
+                                       range_std_at_0m=noise["range_std_at_0m"],
+                                       range_std_per_m=noise["range_std_per_m"]),
+        residuals=residuals)
+
+
+def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam"),
+                  calibration: Calibration | None = None, self_calibrate: bool = False) -> ImportResult:
+    """One robot's run as messages. The calibration applied is ``calibration`` if given, else,
+    with ``self_calibrate``, one fitted on this run's own truth (in-sample: for studying the
+    calibration, not for judging the filter), else the documented nominal values. With Vicon
+    truth it starts at the true first pose and writes truth/pose; without, it starts at the
+    origin (the gauge) and the evaluation aligns."""
+    run = read_mrclam(directory, robot, progress)
+    res = ImportResult(counts=dict(run.counts))
+    if calibration is not None and self_calibrate:
+        raise CalibrationError("give either a calibration file or self-calibration, not both")
+    if self_calibrate:
+        calibration = fit_calibration(run, "in-sample (zslam import --self-calibrate)")
+        res.calibration_source = f"fitted in-sample on {run.truth_path.name}"
+    elif calibration is None:
+        calibration = NOMINAL_MRCLAM
+        res.calibration_source = "nominal (no --calibration given)"
+    else:
+        f = calibration.fitted_on
+        res.calibration_source = f"{f.dataset} robot {f.robot}"
+    res.attachments.append(("calibration.toml", "application/toml", calibration_toml(calibration).encode()))
+    intervals, scans = corrected_streams(run, calibration)
+    scan_times = sorted(scans)
+    o, c = calibration.odometry, calibration.camera
+    for k, v in (("v_scale", o.v_scale), ("omega_scale", o.omega_scale), ("curvature_per_m", o.curvature_per_m),
+                 ("command_lag_s", o.command_lag_s), ("v_std", o.v_std), ("omega_std", o.omega_std),
+                 ("v_std_still", o.v_std_still), ("omega_std_still", o.omega_std_still),
+                 ("camera_latency_s", c.latency_s), ("range_scale", c.range_scale),
+                 ("bearing_offset", c.bearing_offset), ("bearing_scale_error", c.bearing_scale_error),
+                 ("range_std", c.range_std), ("bearing_std", c.bearing_std), ("range_std_at_0m", c.range_std_at_0m),
+                 ("range_std_per_m", c.range_std_per_m)):
+        res.counts[f"calibrated {k}"] = round(v, 5)
+    start = np.zeros(3)
+    if run.gt_t is not None:
+        start = interpolate_poses(np.array([intervals[0][0]]), run.gt_t, run.gt)[0]
+        for i, (t, p) in enumerate(zip(run.gt_t, run.gt)):
+            res.messages.append((keys.truth_pose, Pose2D(stamp_ns=int(t), seq=i, x=float(p[0]), y=float(p[1]),
+                                                          theta=float(p[2]))))
+    first = int(run.gt_t[0]) if run.gt_t is not None else min(intervals[0][0], scan_times[0])
     res.messages.append((keys.truth_landmarks, LandmarkLayout(
-        stamp_ns=int(gt_t[0]), seq=0,
-        landmarks=[LandmarkPoint(id=s, x=x, y=y) for s, (x, y) in sorted(landmarks.items())])))
-    for i, (t, p) in enumerate(zip(gt_t, gt)):
-        res.messages.append((keys.truth_pose, Pose2D(stamp_ns=int(t), seq=i, x=float(p[0]), y=float(p[1]),
-                                                      theta=float(p[2]))))
-    for i, (a, b, (v, w)) in enumerate(intervals):
+        stamp_ns=first, seq=0,
+        landmarks=[LandmarkPoint(id=s, x=x, y=y) for s, (x, y) in sorted(run.landmarks.items())])))
+    for i, (a, b, (v, w), (v_std, w_std)) in enumerate(intervals):
         res.messages.append((keys.odom, Odometry(stamp_ns=b, seq=i, v=v, omega=w, dt=(b - a) / 1e9,
-                                                 v_std=cal["v_std"], omega_std=cal["omega_std"])))
+                                                 v_std=v_std, omega_std=w_std)))
     for i, t in enumerate(scan_times):
         res.messages.append((keys.scan, RangeBearingScan(
             stamp_ns=t, seq=i, observations=[
                 RangeBearing(range=r, bearing=b, landmark_id=s,
-                             range_std=math.hypot(cal["range_std_at_0m"], cal["range_std_per_m"] * r))
+                             range_std=math.hypot(c.range_std_at_0m, c.range_std_per_m * r))
                 for r, b, s in scans[t]],
-            range_std=cal["range_std"], bearing_std=cal["bearing_std"])))
+            range_std=c.range_std, bearing_std=c.bearing_std)))
     res.count("odometry messages", len(intervals))
+    beyond = sum(1 for v, w in run.od_u if abs(v) > o.fitted_v_max or abs(w) > o.fitted_omega_max)
+    if beyond:
+        res.count("odometry rows beyond the calibrated range (noise widened)", beyond)
     res.count("scans", len(scan_times))
     res.count("observations", sum(len(v) for v in scans.values()))
-    res.count("ground truth poses", len(gt_t))
-    res.scenario_toml = _scenario_toml(f"mrclam6-robot{robot}", start, cal)
+    res.count("ground truth poses", 0 if run.gt_t is None else len(run.gt_t))
+    res.name = run.name
+    res.scenario_toml = _scenario_toml(run.name, start, {"v_std": o.v_std, "omega_std": o.omega_std,
+                                                         "range_std": c.range_std, "bearing_std": c.bearing_std})
     return res
 
 
@@ -331,9 +473,12 @@ def write_import(res: ImportResult, out, keys: Keys, source: str, command_line: 
     meta = run_metadata(parse_scenario(res.scenario_toml), res.scenario_toml, command_line, keys.ns)
     meta["source"] = source
     meta["import_counts"] = ";".join(f"{k}={v}" for k, v in res.counts.items())
+    if res.calibration_source:
+        meta["calibration"] = res.calibration_source
     out = pathlib.Path(out)
     partial = out.with_name(out.name + ".partial")
-    rec = McapRecorder(partial, keys, meta, [("scenario.toml", "application/toml", res.scenario_toml.encode())])
+    rec = McapRecorder(partial, keys, meta,
+                       [("scenario.toml", "application/toml", res.scenario_toml.encode()), *res.attachments])
     done = False
     try:
         rank = {keys.truth_landmarks: 0, keys.truth_pose: 1, keys.odom: 2, keys.scan: 3}
@@ -359,6 +504,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("dataset", choices=["mrclam", "victoria-park"])
     parser.add_argument("path", help="MRCLAM dataset directory, or the Victoria Park text file")
     parser.add_argument("--robot", type=int, default=1, help="mrclam: robot number 1..5")
+    cal = parser.add_mutually_exclusive_group()
+    cal.add_argument("--calibration", metavar="FILE",
+                     help="mrclam: apply this calibration (from 'zslam calibrate'); without it, and without "
+                          "--self-calibrate, the documented nominal values (schemas/calibration.py) are used")
+    cal.add_argument("--self-calibrate", action="store_true",
+                     help="mrclam: fit the calibration on this run's own Vicon truth (in-sample: scores made "
+                          "with it are optimistic)")
     parser.add_argument("--step", type=float, default=0.1, help="victoria-park: seconds of logical time per pose")
     parser.add_argument("--odometry-noise-scale", type=float, default=3.0,
                         help="victoria-park: factor on the file's odometry sigmas (default 3)")
@@ -376,7 +528,8 @@ def run(args) -> int:
         if args.dataset == "mrclam":
             if not 1 <= args.robot <= 5:
                 raise ZslamError("--robot must be 1..5")
-            res = import_mrclam(args.path, args.robot, tick, keys)
+            calibration = load_calibration(args.calibration) if args.calibration else None
+            res = import_mrclam(args.path, args.robot, tick, keys, calibration, args.self_calibrate)
         else:
             res = import_victoria_park(args.path, args.step, tick, keys, args.odometry_noise_scale)
     finally:
@@ -384,5 +537,10 @@ def run(args) -> int:
     write_import(res, args.out, keys, f"{args.dataset}:{args.path}", " ".join(["zslam", *sys.argv[1:]]))
     for k, v in res.counts.items():
         print(f"  {k}: {v}")
-    print(f"wrote {args.out}")
+    if args.dataset == "mrclam":
+        print(f"calibration: {res.calibration_source}")
+        if not res.counts.get("ground truth poses"):
+            print(f"no Robot{args.robot}_Groundtruth.dat: no truth/pose written; the run starts at the origin "
+                  "(the gauge), so score it with 'zslam eval' on the map and NIS")
+    print(f"wrote {args.out} ({res.name})" if res.name else f"wrote {args.out}")
     return 0
