@@ -153,10 +153,11 @@ def noise_sigmas(gt_t, gt, intervals, scans, landmarks, windows_s=(1.0, 4.0, 16.
 
     Sensor: robust spread of range and bearing residuals (of the corrected sightings).
     Odometry: residuals of travelled distance and turned angle accumulated over windows of
-    each length in ``windows_s``, separately for the windows in which the robot was commanded to
-    move and those in which every command was zero (a robot told to stand still stands still:
-    charging it the moving robot's noise makes the filter forget its heading while it waits) (slip and command lag are correlated in time, so per-row
-    differences would understate them), scaled back to the per-message sigmas that give the
+    each length in ``windows_s`` (slip and command lag are correlated in time, so per-row
+    differences would understate them), separately for the windows in which the robot was
+    commanded to move and those in which every command was zero (a robot told to stand still
+    stands still: charging it the moving robot's noise makes the filter forget its heading while
+    it waits), scaled back to the per-message sigmas that give the
     same variance over the window when accumulated. The errors are correlated, so a white-noise
     model fitted over 1 s understates the heading error over 16 s by up to 1.5x, and some robots
     go that long without a sighting: each sigma is the largest over the window lengths, so the
