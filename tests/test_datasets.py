@@ -15,7 +15,7 @@ import pytest
 
 from schemas import Keys, LandmarkLayout, Odometry, Pose2D, RangeBearingScan, decode, encode
 from schemas.calibration import NOMINAL_MRCLAM, load_calibration
-from zslam.evaluate import Evaluation, align_se2
+from zslam.evaluate import Evaluation, align_se2, map_score
 from zslam.importers import (
     DatasetError,
     fit_calibration,
@@ -294,3 +294,21 @@ def test_eval_without_pose_truth_scores_the_map_and_the_nis(tmp_path):
     assert worse["map_max_error_m"] > 1.0 > rep["map_max_error_m"]
     table_out = zslam("eval", tmp_path / "est.mcap")
     assert table_out.returncode == 0 and "map_error_m[" in table_out.stdout
+
+
+def test_map_score_is_invariant_to_the_gauge_and_names_swapped_labels():
+    rng = np.random.default_rng(3)
+    truth = {i: tuple(rng.uniform(-5, 5, 2)) for i in range(6, 21)}
+    a = 1.1
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    noise = {i: rng.normal(0, 0.05, 2) for i in truth}
+    est = {i: tuple(R @ (np.array(xy) + noise[i]) + [4.0, -7.0]) for i, xy in truth.items()}
+    score = map_score(est, truth)
+    expected = np.sqrt(np.mean([np.sum((n - np.mean(list(noise.values()), axis=0)) ** 2) for n in noise.values()]))
+    assert score["map_aligned_rmse_m"] == pytest.approx(expected, rel=0.1)
+    assert set(score["map_errors_m"]) == {str(i) for i in truth} and "map_labels_at_another_landmark" not in score
+    est[11], est[17] = est[17], est[11]  # two labels exchanged
+    swapped = map_score(est, truth)
+    assert swapped["map_labels_at_another_landmark"] == {"11": 17, "17": 11}
+    assert swapped["map_max_error_m"] > 1.0
+    assert map_score({6: (0.0, 0.0)}, truth) == {}

@@ -63,6 +63,34 @@ def rmse(err: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(err * err, axis=1)))) if len(err) else float("nan")
 
 
+def map_score(estimated: dict, truth: dict) -> dict:
+    """A map (id -> (x, y)) against the landmark truth after the map's own best rigid alignment
+    (no pose truth needed): RMSE, the largest error, each landmark's error, and the labels whose
+    estimate lies at another true landmark (swapped ids: in the association or in the truth file,
+    not a mapping error; named so a reader can tell). Empty with fewer than two common ids."""
+    ids = sorted(set(estimated) & set(truth))
+    if len(ids) < 2:
+        return {}
+    m = np.array([estimated[i] for i in ids], dtype=float)
+    g = np.array([truth[i] for i in ids], dtype=float)
+    R, t = align_se2(m, g)
+    aligned = m @ R.T + t
+    err = np.hypot(*(aligned - g).T)
+    out = {"map_aligned_rmse_m": float(np.sqrt(np.mean(err * err))), "map_max_error_m": float(err.max()),
+           "map_errors_m": {str(i): round(float(e), 4) for i, e in zip(ids, err)}}
+    all_ids = list(truth)
+    all_xy = np.array([truth[i] for i in all_ids], dtype=float)
+    swapped = {}
+    for i, e, xy in zip(ids, err, aligned):
+        d = np.hypot(*(all_xy - xy).T)
+        k = int(np.argmin(d))
+        if all_ids[k] != i and d[k] < e / 3:
+            swapped[str(i)] = all_ids[k]
+    if swapped:
+        out["map_labels_at_another_landmark"] = swapped
+    return out
+
+
 def truth_at(t: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """The truth (rows stamp, x, y, theta) at times ``t``."""
     return interpolate_poses(t, truth[:, 0], truth[:, 1:])
@@ -201,20 +229,10 @@ class Evaluation:
                 "rejected_fraction": rejected / (accepted + rejected) if accepted + rejected else float("nan")}
 
     def map_report(self) -> dict:
-        """The final map against the landmark truth after the map's own best rigid alignment (no
-        pose truth needed): RMSE, the largest error, and each landmark's error."""
-        pairs = sorted((i, self.identity[i]) for i in self.map if self.identity.get(i) in self.true_landmarks)
-        out = {"landmarks_mapped": len(self.map), "landmarks_true": len(self.true_landmarks)}
-        if len(pairs) < 2:
-            return out
-        m = np.array([self.map[i] for i, _ in pairs])
-        g = np.array([self.true_landmarks[t] for _, t in pairs])
-        R, t = align_se2(m, g)
-        err = np.hypot(*(m @ R.T + t - g).T)
-        out["map_aligned_rmse_m"] = float(np.sqrt(np.mean(err * err)))
-        out["map_max_error_m"] = float(err.max())
-        out["map_errors_m"] = {str(true_id): round(float(e), 4) for (_, true_id), e in zip(pairs, err)}
-        return out
+        """:func:`map_score` of the final map (estimated ids through the association identity)."""
+        est = {self.identity[i]: xy for i, xy in self.map.items() if self.identity.get(i) in self.true_landmarks}
+        return {"landmarks_mapped": len(self.map), "landmarks_true": len(self.true_landmarks),
+                **map_score(est, self.true_landmarks)}
 
     def report(self) -> dict:
         if not self.has_truth:
@@ -275,7 +293,8 @@ def _flat(rep: dict) -> dict:
     out = {}
     for k, v in rep.items():
         if isinstance(v, dict):
-            out.update({f"{k.removesuffix('s_m')}_m[{i}]": e for i, e in v.items()})
+            name = k.removesuffix("s_m") + "_m" if k.endswith("s_m") else k  # map_errors_m -> map_error_m[id]
+            out.update({f"{name}[{i}]": e for i, e in v.items()})
         else:
             out[k] = v
     return out
