@@ -50,7 +50,9 @@ def filter_config(cfg: EstimatorConfig) -> FilterConfig:
         gate_prob=cfg.gate_prob,
         joseph=cfg.joseph,
         initial_pose_std=cfg.initial_pose_std,
-        first_estimate_jacobians=estimator_method(cfg) == "fej",
+        first_estimate_jacobians=estimator_method(cfg) in ("fej", "oc"),
+        observability_constrained=estimator_method(cfg) == "oc",
+        constrain_when_first_estimate_off=cfg.constrain_when_first_estimate_off,
     )
 
 

@@ -14,8 +14,8 @@ from schemas.errors import ScenarioError
 from schemas.messages import LandmarkPoint
 
 ASSOCIATIONS = ("known", "nn", "jcbb")  # data association policies of the estimator
-# estimators: the seed's EKF-SLAM, the FEJ-EKF, FastSLAM 2.0 (slamcore.fastslam)
-METHODS = ("ekf", "fej", "fastslam2")
+# estimators: the seed's EKF-SLAM, the FEJ-EKF, the OC-EKF, FastSLAM 2.0 (slamcore.fastslam)
+METHODS = ("ekf", "fej", "oc", "fastslam2")
 
 
 class Strict(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -98,10 +98,13 @@ class Estimator(Strict):
     initial_pose_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
     gate_prob: float | None = 0.999
     joseph: bool = False
-    # the estimator: "ekf", "fej" or "fastslam2"; unset: "fej" if first_estimate_jacobians, else "ekf"
+    # the estimator: "ekf", "fej", "oc" or "fastslam2"; unset: "fej" if first_estimate_jacobians, else "ekf"
     method: str | None = None
     # FEJ-EKF linearisation (slamcore.FilterConfig): consistent over long runs; false: the seed's filter
     first_estimate_jacobians: bool = True
+    # FEJ: observations of a landmark whose current estimate is further from its first than this
+    # fraction of the robot's distance to it take the OC-EKF's Jacobian (slamcore.FilterConfig); 0: never
+    constrain_when_first_estimate_off: float = 0.5
     # fastslam2: particle count, the seed of its random generator, and the effective sample size
     # (a fraction of the particles) under which it resamples
     particles: int = 100

@@ -45,3 +45,36 @@ def covariance_ellipse(mean, cov2, sigma: float = 2.0, points: int = 36) -> np.n
     t = np.linspace(0.0, 2.0 * math.pi, points + 1)
     circle = np.stack([np.cos(t), np.sin(t)], axis=1)
     return np.asarray(mean, dtype=float) + sigma * (circle * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T
+
+
+def ring_run(seed: int, steps: int, configs: dict, dt: float = 0.1) -> dict:
+    """One seeded Monte-Carlo run: a robot on a 5 m circle (1 m/s, 0.2 rad/s) among
+    :func:`~slamcore.simulation.ring_world` landmarks, seen by a 6 m, 180-degree sensor, known
+    association, through one EKF per config (name -> FilterConfig) on the same data, noise as the
+    configs declare (the first's). Per config: pose NEES and position error at every step, and the
+    final joint map NEES with its dof."""
+    from slamcore.ekf import EkfSlam, Observation
+    from slamcore.simulation import Command, RobotSim, SensorModel, ring_world, simulate_scan
+
+    rng = np.random.default_rng(seed)
+    lms = ring_world(rng)
+    c0 = next(iter(configs.values()))
+    start = (0.0, -5.0, 0.0)
+    robot = RobotSim(start, [Command(1e9, 1.0, 0.2)], False, c0.v_std, c0.omega_std, rng)
+    sensor = SensorModel(max_range=6.0, fov=math.pi, range_std=c0.range_std, bearing_std=c0.bearing_std)
+    filters = {name: EkfSlam(cfg, start) for name, cfg in configs.items()}
+    out = {name: {"nees": np.empty(steps), "err": np.empty(steps)} for name in configs}
+    for k in range(steps):
+        v, w = robot.step(k * dt, dt)
+        obs = [Observation(r, b, lid) for r, b, lid, _ in simulate_scan(sensor, robot.pose, lms, range(len(lms)), rng)]
+        for name, f in filters.items():
+            f.predict(v, w, dt)
+            f.update(obs)
+            e = pose_error(f.pose, robot.pose)
+            out[name]["nees"][k] = nees(e, f.pose_cov)
+            out[name]["err"][k] = math.hypot(e[0], e[1])
+    for name, f in filters.items():
+        e = f.mean[3:] - lms[f.landmark_ids].ravel()
+        out[name]["map_nees"] = float(e @ np.linalg.solve(f.cov[3:, 3:], e))
+        out[name]["map_dof"] = len(e)
+    return out

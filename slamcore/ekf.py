@@ -46,6 +46,12 @@ class FilterConfig:
     estimates make the global position and heading look observable, so its heading variance
     shrinks without information and the filter grows overconfident over long runs; FEJ keeps
     them unobservable, as they are. Off is the seed's filter.
+    ``observability_constrained`` (with ``first_estimate_jacobians``) is the OC-EKF (Huang,
+    Mourikis and Roumeliotis, 2010): the propagation and landmark initialisation as FEJ's, but the
+    observation Jacobian taken at the current estimates and projected onto the nearest (Frobenius)
+    Jacobian that keeps the unobservable directions unobservable. FEJ's Jacobian at a landmark's
+    first estimate is wrong in direction and scale when the robot passes close to a landmark that
+    was first seen poorly; the OC-EKF's is not.
     """
 
     v_std: float = 0.1
@@ -57,6 +63,8 @@ class FilterConfig:
     joseph: bool = False
     initial_pose_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
     first_estimate_jacobians: bool = False
+    observability_constrained: bool = False
+    constrain_when_first_estimate_off: float = 0.0
 
     @property
     def gate_threshold(self) -> float:
@@ -401,11 +409,26 @@ class EkfSlam:
         z = table[:, 1:3]
         oc = np.array([col_of[s] for s in obs_slots])
         cols_arr = np.array([0, 1, 2, *(x for s in slots for x in (s, s + 1))])
-        at = None
-        if self.config.first_estimate_jacobians:
-            at = self._first[cols_arr]
+        cfg = self.config
+        first = self._first[cols_arr]
+        if cfg.observability_constrained:
+            Hc, nu = _linearize(mean[cols_arr], oc, z)
+            _constrain_observability(Hc, oc, self._predicted_xy, first[oc], first[oc + 1])
+        elif cfg.first_estimate_jacobians:
+            at = first.copy()
             at[:2] = self._predicted_xy
-        Hc, nu = _linearize(mean[cols_arr], oc, z, at)
+            Hc, nu = _linearize(mean[cols_arr], oc, z, at)
+            if cfg.constrain_when_first_estimate_off:
+                x = mean[cols_arr]
+                off = np.hypot(x[oc] - first[oc], x[oc + 1] - first[oc + 1])
+                near = off > cfg.constrain_when_first_estimate_off * np.hypot(x[oc] - x[0], x[oc + 1] - x[1])
+                if near.any():
+                    Hoc, _ = _linearize(x, oc, z)
+                    _constrain_observability(Hoc, oc, self._predicted_xy, first[oc], first[oc + 1])
+                    rows = np.repeat(near, 2)
+                    Hc[rows] = Hoc[rows]
+        else:
+            Hc, nu = _linearize(mean[cols_arr], oc, z)
         Pc = self._columns(slots)  # n x c, columns in the order of cols_arr
         Pcc = Pc[cols_arr]
         S = Hc @ Pcc @ Hc.T
@@ -505,6 +528,32 @@ def _linearize(x: np.ndarray, oc: np.ndarray, z: np.ndarray, at: np.ndarray | No
     err[:, 0] = z[:, 0] - r_x
     err[:, 1] = wrap_angles(z[:, 1] - wrap_angles(bearing - x[2]))
     return H.reshape(2 * k, len(x)), err.reshape(2 * k)
+
+
+def _constrain_observability(H: np.ndarray, oc: np.ndarray, robot_xy, lx: np.ndarray, ly: np.ndarray) -> None:
+    """The OC-EKF's observation Jacobian, in place: each observation's 2x5 block (robot x, y,
+    theta and its landmark's x, y) replaced by its nearest block ``B (I - N (N^T N)^-1 N^T)`` that
+    annihilates the unobservable directions ``N``: the two translations and the rotation about the
+    origin, with the robot at ``robot_xy`` (where the propagation was linearised) and the landmark
+    at its first estimate (lx, ly), as FEJ's propagation and initialisation keep them."""
+    k = len(oc)
+    rows = 2 * np.arange(k)
+    N = np.zeros((k, 5, 3))
+    N[:, 0, 0] = N[:, 1, 1] = N[:, 3, 0] = N[:, 4, 1] = N[:, 2, 2] = 1.0
+    N[:, 0, 2], N[:, 1, 2] = -robot_xy[1], robot_xy[0]
+    N[:, 3, 2], N[:, 4, 2] = -ly, lx
+    B = np.empty((k, 2, 5))
+    for r in range(2):
+        B[:, r, :3] = H[rows + r, :3]
+        B[:, r, 3] = H[rows + r, oc]
+        B[:, r, 4] = H[rows + r, oc + 1]
+    Nt = N.transpose(0, 2, 1)
+    BN = B @ N  # (k, 2, 3)
+    B -= BN @ np.linalg.solve(Nt @ N, Nt)
+    for r in range(2):
+        H[rows + r, :3] = B[:, r, :3]
+        H[rows + r, oc] = B[:, r, 3]
+        H[rows + r, oc + 1] = B[:, r, 4]
 
 
 def _inverse_cholesky(S: np.ndarray) -> np.ndarray:

@@ -140,6 +140,15 @@ def simulated_run(rng: np.random.Generator, steps: int, dt: float, v_std: float,
     return controls, rows, np.array(truth), LANDMARK_GRID
 
 
+def ring_world(rng: np.random.Generator, count: int = 20, radius: float = 5.0) -> np.ndarray:
+    """``count`` landmarks around a circle of ``radius`` (a robot's path): every 4th on it (within
+    0.15 m), the others 2-8 m from the centre. Passing within centimetres of a landmark is where a
+    linearisation at a poor first estimate fails."""
+    angles = np.linspace(0, 2 * np.pi, count, endpoint=False)
+    r = np.where(np.arange(count) % 4 == 0, radius + rng.uniform(-0.15, 0.15, count), rng.uniform(2.0, 8.0, count))
+    return np.stack([r * np.cos(angles), r * np.sin(angles)], axis=1)
+
+
 def sightings_of(rows, r_std: float, b_std: float) -> Sightings:
     """(node, id, range, bearing) rows as smoother Sightings with these sigmas."""
     s = np.array(rows, dtype=float).reshape(-1, 4)

@@ -5,9 +5,12 @@ import math
 import numpy as np
 import pytest
 
+from nodes.estimator import filter_config
+from schemas.scenario import Estimator
 from slamcore import EkfSlam, FilterConfig, Observation, motion, observe
 from slamcore.angles import wrap_angle
-from slamcore.consistency import chi2_bounds, nees, pose_error
+from slamcore.consistency import chi2_bounds, nees, pose_error, ring_run
+from slamcore.ekf import _constrain_observability, _linearize
 from tests import seed_reference as seed
 
 SEED_Q_POSE = np.diag([0.02**2, 0.02**2, np.deg2rad(1.0) ** 2])
@@ -327,18 +330,26 @@ def test_first_estimate_jacobians_equal_the_standard_ones_until_an_update_moves_
     np.testing.assert_allclose(a.cov, b.cov, rtol=0, atol=1e-15)
 
 
+LINEARISATIONS = {
+    "standard": {},
+    "fej": {"first_estimate_jacobians": True},
+    "oc": {"first_estimate_jacobians": True, "observability_constrained": True},
+    "fej+oc": {"first_estimate_jacobians": True, "constrain_when_first_estimate_off": 0.05},
+}
+
+
 def test_first_estimate_jacobians_gain_no_heading_information_without_a_prior_map():
     """With every landmark mapped from the robot, the global heading is unobservable: no
-    sighting can make it more certain than its prior. FEJ's heading variance never falls below
-    the prior's; the standard EKF's does (spurious information, the root of its overconfidence)."""
+    sighting can make it more certain than its prior. FEJ's, the OC-EKF's and the hybrid's
+    heading variance never falls below the prior's; the standard EKF's does (spurious
+    information, the root of its overconfidence)."""
     prior = (0.3, 0.3, 0.2)
     lowest = {}
-    for fej in (False, True):
+    for name, linearisation in LINEARISATIONS.items():
         ratios = []
         for seed_ in range(4):
             world = World(np.random.default_rng(seed_), v_std=0.2, omega_std=0.1)
-            cfg = FilterConfig(v_std=0.2, omega_std=0.1, gate_prob=None, initial_pose_std=prior,
-                               first_estimate_jacobians=fej)
+            cfg = FilterConfig(v_std=0.2, omega_std=0.1, gate_prob=None, initial_pose_std=prior, **linearisation)
             ekf = EkfSlam(cfg, world.pose)
             low = math.inf
             for _ in range(150):
@@ -347,9 +358,59 @@ def test_first_estimate_jacobians_gain_no_heading_information_without_a_prior_ma
                 ekf.update(obs)
                 low = min(low, ekf.pose_cov[2, 2] / prior[2] ** 2)
             ratios.append(low)
-        lowest[fej] = min(ratios)
-    assert lowest[True] >= 1.0 - 1e-9, lowest
-    assert lowest[False] < 0.1, lowest
+        lowest[name] = min(ratios)
+    for name in ("fej", "oc", "fej+oc"):
+        assert lowest[name] >= 1.0 - 1e-9, lowest
+    assert lowest["standard"] < 0.1, lowest
+
+
+def test_the_observability_constrained_jacobian_is_the_nearest_that_keeps_the_gauge_unobservable():
+    rng = np.random.default_rng(5)
+    x = np.r_[rng.uniform(-3, 3, 2), 0.4, rng.uniform(-6, 6, 6)]  # robot and three landmarks
+    first = x + np.r_[0, 0, 0, rng.normal(0, 0.5, 6)]  # the landmarks' first estimates, off
+    robot_xy = x[:2] + rng.normal(0, 0.3, 2)  # where the propagation was linearised
+    oc = np.array([3, 5, 7, 3])
+    z = rng.uniform(1, 3, (4, 2))
+    H, _ = _linearize(x, oc, z)
+    Hoc = H.copy()
+    _constrain_observability(Hoc, oc, robot_xy, first[oc], first[oc + 1])
+    N = np.zeros((len(x), 3))  # translations, and the rotation about the origin
+    N[[0, 3, 5, 7], 0] = N[[1, 4, 6, 8], 1] = 1.0
+    N[2, 2] = 1.0
+    pts = np.r_[robot_xy, first[3:]].reshape(-1, 2)
+    N[[0, 3, 5, 7], 2], N[[1, 4, 6, 8], 2] = -pts[:, 1], pts[:, 0]
+    np.testing.assert_allclose(Hoc @ N, 0.0, atol=1e-12)
+    assert np.abs(H @ N).max() > 0.1  # the current-estimate Jacobian violates it
+    # a projection: applied again it changes nothing; the change is orthogonal to the result
+    again = Hoc.copy()
+    _constrain_observability(again, oc, robot_xy, first[oc], first[oc + 1])
+    np.testing.assert_allclose(again, Hoc, atol=1e-12)
+    np.testing.assert_allclose(np.sum((H - Hoc) * Hoc), 0.0, atol=1e-12)
+    # at first estimates consistent with the robot's, FEJ's Jacobian already satisfies it: unchanged
+    at = np.r_[robot_xy, x[2], first[3:]]
+    Hfej, _ = _linearize(x, oc, z, at)
+    same = Hfej.copy()
+    _constrain_observability(same, oc, robot_xy, first[oc], first[oc + 1])
+    np.testing.assert_allclose(same, Hfej, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_the_default_estimator_stays_consistent_with_landmarks_on_the_path():
+    """Seeded Monte-Carlo runs past landmarks on the robot's path (slamcore.simulation.ring_world):
+    the default estimator's time-averaged pose NEES lies in the 95% band of the run mean and its
+    map NEES near its dof; plain FEJ, whose Jacobian at a landmark's poor first estimate is wrong
+    when the robot passes within centimetres of it, does not."""
+    runs, steps = 8, 2000
+    default = filter_config(Estimator(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02, gate_prob=None))
+    plain = FilterConfig(**{**default.__dict__, "constrain_when_first_estimate_off": 0.0})
+    out = [ring_run(seed_, steps, {"default": default, "fej": plain}) for seed_ in range(runs)]
+    lo, hi = chi2_bounds(3, runs)
+    mean_nees = {name: np.mean([r[name]["nees"] for r in out], axis=0) for name in ("default", "fej")}
+    assert lo <= mean_nees["default"].mean() <= hi, mean_nees["default"].mean()
+    assert np.mean((mean_nees["default"] >= lo) & (mean_nees["default"] <= hi)) >= 0.9
+    assert mean_nees["fej"].mean() > 3 * hi
+    dof = out[0]["default"]["map_dof"]
+    assert np.mean([r["default"]["map_nees"] for r in out]) < 1.25 * dof
 
 
 @pytest.mark.slow

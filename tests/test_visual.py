@@ -165,9 +165,11 @@ def test_plot_draws_a_log_without_pose_truth(run_log, tmp_path):
                           "--height", "500"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert png_size(out) == (800, 500) and out.stat().st_size > 20_000
-    ev = subprocess.run([sys.executable, "-m", "zslam", "eval", str(no_truth)], cwd=ROOT, capture_output=True,
-                        text=True, timeout=120)
-    assert ev.returncode == 2 and "no truth/pose channel" in ev.stderr  # scoring still needs the truth
+    ev = subprocess.run([sys.executable, "-m", "zslam", "eval", str(no_truth), "--json"], cwd=ROOT,
+                        capture_output=True, text=True, timeout=120)
+    assert ev.returncode == 0, ev.stderr  # without any truth: the filter's own consistency, no map score
+    rep = json.loads(ev.stdout)
+    assert rep["pose_truth"] is False and 0 < rep["nis_per_dof_mean"] < 3 and "map_aligned_rmse_m" not in rep
 
 
 def test_the_foxglove_histories_stay_bounded_however_long_the_run():

@@ -1,0 +1,58 @@
+"""Monte-Carlo consistency of the EKF variants (standard, FEJ, OC) on seeded worlds, known
+association, no gate: the robot drives a 5 m circle among 20 landmarks, every 4th of them on
+the path (radius 5 +- 0.15 m), the others at 2-8 m; a 6 m, 180-degree range-bearing sensor.
+Per variant: time-averaged pose NEES (3 dof) with the 95% band of the mean over the runs, the
+fraction of steps inside it, position RMSE, and the final joint map NEES (2 dof per landmark).
+``--noise-scale`` multiplies the odometry (and ``--sensor-scale`` the sensor) noise.
+
+Usage: python -m benchmarks.consistency --json [--runs 50] [--steps 2000]
+"""
+
+import argparse
+import json
+
+import numpy as np
+from scipy.stats import chi2
+
+from slamcore import FilterConfig
+from slamcore.consistency import ring_run
+
+VARIANTS = {"ekf": {}, "fej": {"first_estimate_jacobians": True},
+            "oc": {"first_estimate_jacobians": True, "observability_constrained": True},
+            "fej+oc": {"first_estimate_jacobians": True, "constrain_when_first_estimate_off": 0.5}}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--noise-scale", type=float, default=1.0)
+    ap.add_argument("--sensor-scale", type=float, default=1.0)
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    args = ap.parse_args()
+    noise = dict(v_std=0.05 * args.noise_scale, omega_std=0.02 * args.noise_scale,
+                 range_std=0.1 * args.sensor_scale, bearing_std=0.02 * args.sensor_scale, gate_prob=None)
+    configs = {name: FilterConfig(**noise, **VARIANTS[name]) for name in args.variants}
+    runs = [ring_run(args.seed + i, args.steps, configs) for i in range(args.runs)]
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * args.runs) / args.runs
+    for name in args.variants:
+        mean_nees = np.mean([r[name]["nees"] for r in runs], axis=0)  # per step, over the runs
+        map_nees = np.array([r[name]["map_nees"] for r in runs])
+        dof = runs[0][name]["map_dof"]
+        mlo, mhi = chi2.ppf([0.025, 0.975], dof * args.runs) / args.runs
+        print(json.dumps({
+            "variant": name, "runs": args.runs, "steps": args.steps, "noise_scale": args.noise_scale,
+            "sensor_scale": args.sensor_scale,
+            "pose_nees_time_average": round(float(mean_nees.mean()), 3),
+            "pose_nees_band": [round(float(lo), 3), round(float(hi), 3)],
+            "steps_in_band": round(float(np.mean((mean_nees >= lo) & (mean_nees <= hi))), 3),
+            "runs_with_nees_over_10": int(sum(np.mean(r[name]["nees"]) > 10 for r in runs)),
+            "position_rmse_m": round(float(np.sqrt(np.mean([r[name]["err"] ** 2 for r in runs]))), 4),
+            "map_nees_mean": round(float(map_nees.mean()), 2), "map_dof": dof,
+            "map_nees_band": [round(float(mlo), 2), round(float(mhi), 2)]}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
