@@ -20,65 +20,128 @@ COVARIANCE_FLOOR = 1e-6  # m^2, rad^2 on the diagonal: a robot standing still ha
 # position, which iSAM2's Cholesky refuses as indeterminate; 1 mm / 1 mrad per keyframe changes no figure
 
 
+class KeyframeGraph:
+    """The factors of a :class:`zslam.smooth.SmoothingProblem` on keyframes: the first pose and
+    every pose with a sighting, consecutive keyframes joined by their composed odometry."""
+
+    def __init__(self, problem, huber: bool = True):
+        import gtsam
+
+        self.gtsam, self.problem, self.huber = gtsam, problem, huber
+        c, s = problem.controls, problem.sightings
+        self.n_nodes = len(c.v) + 1
+        self.order = np.argsort(s.node, kind="stable")
+        self.nodes = s.node[self.order]
+        self.keyframes = [0, *sorted(set(self.nodes.tolist()) - {0})]
+
+    @staticmethod
+    def X(i):
+        import gtsam
+
+        return gtsam.symbol("x", int(i))
+
+    @staticmethod
+    def L(j):
+        import gtsam
+
+        return gtsam.symbol("l", int(j))
+
+    def prior(self, graph) -> None:
+        g, p = self.gtsam, self.problem
+        graph.add(g.PriorFactorPose2(self.X(0), g.Pose2(*p.initial_pose),
+                                     g.noiseModel.Diagonal.Sigmas(np.array(p.cfg.initial_pose_std))))
+
+    def odometry(self, graph, prev: int, kf: int) -> None:
+        """The between factor from keyframe ``prev`` to ``kf``."""
+        g, c = self.gtsam, self.problem.controls
+        sl = slice(prev, kf)
+        inc, cov = compose_odometry(c.v[sl], c.omega[sl], c.dt[sl], c.v_std[sl], c.omega_std[sl],
+                                    self.problem.cfg.pose_noise_std)
+        graph.add(g.BetweenFactorPose2(self.X(prev), self.X(kf), g.Pose2(*inc),
+                                       g.noiseModel.Gaussian.Covariance(cov + COVARIANCE_FLOOR * np.eye(3))))
+
+    def sightings_at(self, kf: int):
+        """Indices of the sightings from keyframe ``kf``."""
+        lo, hi = np.searchsorted(self.nodes, kf, "left"), np.searchsorted(self.nodes, kf, "right")
+        return self.order[lo:hi]
+
+    def sighting(self, graph, kf: int, i: int) -> None:
+        g, s = self.gtsam, self.problem.sightings
+        base = g.noiseModel.Diagonal.Sigmas(np.array([s.bearing_std[i], s.range_std[i]]))
+        noise = g.noiseModel.Robust.Create(g.noiseModel.mEstimator.Huber.Create(HUBER_K), base) if self.huber else base
+        graph.add(g.BearingRangeFactor2D(self.X(kf), self.L(s.landmark_id[i]), g.Rot2(float(s.bearing[i])),
+                                         float(s.range[i]), noise))
+
+
 def isam2_causal(problem, huber: bool = True) -> np.ndarray:
     """Poses (nodes x 3) of a :class:`zslam.smooth.SmoothingProblem` as iSAM2 estimated each
     at its own time."""
-    import gtsam
-
-    c, s = problem.controls, problem.sightings
-    n_nodes = len(c.v) + 1
-    X = lambda i: gtsam.symbol("x", int(i))
-    L = lambda j: gtsam.symbol("l", int(j))
-    params = gtsam.ISAM2Params()
+    kg = KeyframeGraph(problem, huber)
+    g, c, s = kg.gtsam, problem.controls, problem.sightings
+    params = g.ISAM2Params()
     params.setRelinearizeThreshold(0.01)
     params.relinearizeSkip = 1
-    isam = gtsam.ISAM2(params)
-    order = np.argsort(s.node, kind="stable")
-    nodes = s.node[order]
-    keyframes = [0, *sorted(set(nodes.tolist()) - {0})]
-    pose_noise = problem.cfg.pose_noise_std
-    out = np.empty((n_nodes, 3))
+    isam = g.ISAM2(params)
+    out = np.empty((kg.n_nodes, 3))
     est = np.array(problem.initial_pose, dtype=float)
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    graph.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*est),
-                                     gtsam.noiseModel.Diagonal.Sigmas(np.array(problem.cfg.initial_pose_std))))
-    values.insert(X(0), gtsam.Pose2(*est))
+    graph, values = g.NonlinearFactorGraph(), g.Values()
+    kg.prior(graph)
+    values.insert(kg.X(0), g.Pose2(*est))
     known: set[int] = set()
     prev = 0
-    for kf in keyframes:
+    for kf in kg.keyframes:
         if kf > 0:
-            sl = slice(prev, kf)
-            inc, cov = compose_odometry(c.v[sl], c.omega[sl], c.dt[sl], c.v_std[sl], c.omega_std[sl], pose_noise)
-            cov = cov + COVARIANCE_FLOOR * np.eye(3)
-            graph.add(gtsam.BetweenFactorPose2(X(prev), X(kf), gtsam.Pose2(*inc),
-                                               gtsam.noiseModel.Gaussian.Covariance(cov)))
+            kg.odometry(graph, prev, kf)
             p = est.copy()
             for k in range(prev, kf):  # causal: what is published before the keyframe's update
                 out[k] = p
                 p = motion(p, c.v[k], c.omega[k], c.dt[k])
-            values.insert(X(kf), gtsam.Pose2(*p))
+            values.insert(kg.X(kf), g.Pose2(*p))
             est = p
-        lo, hi = np.searchsorted(nodes, kf, "left"), np.searchsorted(nodes, kf, "right")
-        for i in order[lo:hi]:
+        for i in kg.sightings_at(kf):
+            kg.sighting(graph, kf, i)
             lid = int(s.landmark_id[i])
-            base = gtsam.noiseModel.Diagonal.Sigmas(np.array([s.bearing_std[i], s.range_std[i]]))
-            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K), base) \
-                if huber else base
-            graph.add(gtsam.BearingRangeFactor2D(X(kf), L(lid), gtsam.Rot2(float(s.bearing[i])),
-                                                 float(s.range[i]), noise))
             if lid not in known:
                 known.add(lid)
                 m, _, _ = inverse_observation(est, (s.range[i], s.bearing[i]))
-                values.insert(L(lid), gtsam.Point2(*m))
+                values.insert(kg.L(lid), g.Point2(*m))
         isam.update(graph, values)
-        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        p2 = isam.calculateEstimatePose2(X(kf))
+        graph, values = g.NonlinearFactorGraph(), g.Values()
+        p2 = isam.calculateEstimatePose2(kg.X(kf))
         est = np.array([p2.x(), p2.y(), p2.theta()])
         out[kf] = est
         prev = kf
     p = est.copy()
-    for k in range(prev, n_nodes - 1):
+    for k in range(prev, kg.n_nodes - 1):
         out[k] = p
         p = motion(p, c.v[k], c.omega[k], c.dt[k])
-    out[n_nodes - 1] = p
+    out[kg.n_nodes - 1] = p
     return out
+
+
+def batch_lm(problem, init_poses: np.ndarray, init_landmarks: dict, huber: bool = True):
+    """GTSAM's Levenberg-Marquardt on the whole keyframe graph from the given start (poses per
+    node, landmarks by id): (keyframe nodes, their poses, landmarks by id, iterations)."""
+    kg = KeyframeGraph(problem, huber)
+    g = kg.gtsam
+    graph, values = g.NonlinearFactorGraph(), g.Values()
+    kg.prior(graph)
+    prev = 0
+    for kf in kg.keyframes:
+        if kf > 0:
+            kg.odometry(graph, prev, kf)
+        values.insert(kg.X(kf), g.Pose2(*init_poses[kf]))
+        for i in kg.sightings_at(kf):
+            kg.sighting(graph, kf, i)
+        prev = kf
+    for lid, xy in init_landmarks.items():
+        values.insert(kg.L(lid), g.Point2(*xy))
+    params = g.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    params.setRelativeErrorTol(1e-9)  # run to convergence: the anchor must not stop early
+    params.setAbsoluteErrorTol(1e-9)
+    opt = g.LevenbergMarquardtOptimizer(graph, values, params)
+    result = opt.optimize()
+    poses = np.array([[(p := result.atPose2(kg.X(kf))).x(), p.y(), p.theta()] for kf in kg.keyframes])
+    return (np.array(kg.keyframes), poses, {lid: tuple(result.atPoint2(kg.L(lid))) for lid in init_landmarks},
+            opt.iterations())

@@ -22,13 +22,13 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from benchmarks.anchors import isam2_causal
+from benchmarks.anchors import batch_lm, isam2_causal
 from nodes.estimator import filter_config
-from schemas import FilterStats, Keys, MapEstimate, PoseEstimate, decode
+from schemas import FilterStats, Keys, LandmarkLayout, MapEstimate, PoseEstimate, decode
 from schemas.errors import ZslamError
 from schemas.scenario import parse_scenario
 from slamcore import EkfSlam, Observation
-from zslam.evaluate import Evaluation, align_se2, rmse, truth_at
+from zslam.evaluate import Evaluation, align_se2, map_score, rmse, truth_at
 from zslam.importers import fit_calibration, import_mrclam, import_victoria_park, read_mrclam, write_import
 from zslam.logread import read_log
 from zslam.replay import ReplayInputs, estimator_logic, feed, replay_in_process
@@ -131,6 +131,46 @@ def causal_anchor(log: pathlib.Path, truth: np.ndarray | None) -> tuple[dict, np
     return out, xy
 
 
+def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
+    """``zslam smooth``'s solution beside GTSAM's Levenberg-Marquardt on the same keyframe graph,
+    both from the filter's estimates: on the sightings the smoother kept (plain least squares, the
+    smoother's own final problem), and on all of them under a Huber kernel (k = 1.345). Scored at
+    the keyframes (aligned ATE where there is truth) and by the map against the landmark truth."""
+    import copy
+
+    from slamcore.smoother import Sightings
+
+    inputs = ReplayInputs(log)
+    steps = list(feed(estimator_logic(inputs), inputs, inputs.events, None))
+    problem = SmoothingProblem(inputs, [kd for *_, released in steps for kd in released])
+    t0 = time.process_time()
+    ours = problem.solve()
+    out = {"smoother_cpu_s": round(time.process_time() - t0, 2)}
+    layout = next(decode(LandmarkLayout, data) for suffix, _, _, data in inputs.truth if suffix == "truth/landmarks")
+    true_lms = {lm.id: (lm.x, lm.y) for lm in layout.landmarks}
+    inliers = copy.copy(problem)
+    keep = ~ours.outliers
+    inliers.sightings = Sightings(*(getattr(problem.sightings, f)[keep] for f in Sightings.__dataclass_fields__))
+    stamps = np.array([p.stamp_ns for p in problem.filter_poses], dtype=float)
+    stamp_of_node = dict(zip(problem.node_of_pose, stamps))  # the last filter estimate at each node
+    for label, prob, huber in (("gtsam_lm", inliers, False), ("gtsam_lm_huber", problem, True)):
+        t0 = time.process_time()
+        kfs, poses, lms, iterations = batch_lm(prob, problem.init_poses, problem.mapped, huber)
+        out[f"{label}_cpu_s"] = round(time.process_time() - t0, 2)
+        out[f"{label}_iterations"] = iterations
+        out[f"{label}_map_aligned_rmse_m"] = round(map_score(lms, true_lms)["map_aligned_rmse_m"], 4)
+        if truth is not None:
+            t = np.array([stamp_of_node.get(k, -1.0) for k in kfs])  # node 0, the prior, has no stamp
+            inside = (t >= truth[0, 0]) & (t <= truth[-1, 0])
+            for name, xy in ((label, poses[:, :2]), (f"smoother_at_{label}_keyframes", ours.poses[kfs, :2])):
+                gt = truth_at(t[inside], truth)[:, :2]
+                R, tr = align_se2(xy[inside], gt)
+                out[f"{name}_ate_aligned_rmse_m"] = round(rmse(xy[inside] @ R.T + tr - gt), 4)
+    out["smoother_map_aligned_rmse_m"] = round(map_score(dict(zip(ours.landmark_ids, map(tuple, ours.landmarks))),
+                                                         true_lms)["map_aligned_rmse_m"], 4)
+    return out
+
+
 def trajectory_difference(a: Evaluation, b_xy: np.ndarray) -> float:
     """RMSE [m] between two estimates of one run at the same stamps, in their shared gauge."""
     return round(float(np.sqrt(np.mean(np.sum((a.est[:, :2] - b_xy) ** 2, axis=1)))), 4)
@@ -152,13 +192,14 @@ def validation_run(base: pathlib.Path, tmp: pathlib.Path, dataset: int, robot: i
     filt = Evaluation(est, require_truth=False)
     sm = Evaluation(tmp / f"{name}.smoothed.mcap", require_truth=False)
     anchor, anchor_xy = causal_anchor(tmp / f"{name}.mcap", None)
+    gtsam_lm = smoother_against_gtsam(tmp / f"{name}.mcap", None)
     frep, srep = filt.report(), sm.report()
     return {"dataset": f"MRCLAM{dataset}", "robot": robot, "calibration": f"MRCLAM6 robot {robot}", **timing,
             **without_truth(frep, "filter_"), **without_truth(srep, "smoother_"),
             "smoother_iterations": smooth["smooth_iterations"],
             "filter_vs_smoother_rmse_m": trajectory_difference(filt, sm.est[:, :2]),
             "isam2_causal_vs_smoother_rmse_m": trajectory_difference(sm, anchor_xy),
-            "isam2_causal_cpu_s": anchor["isam2_causal_cpu_s"],
+            "isam2_causal_cpu_s": anchor["isam2_causal_cpu_s"], **gtsam_lm,
             "filter_map_errors_m": frep.get("map_errors_m", {}),
             "smoother_map_errors_m": srep.get("map_errors_m", {})}
 
@@ -190,6 +231,7 @@ def main():
             truth = np.array([(m.stamp_ns, m.x, m.y, m.theta) for k, m in res.messages
                               if k.endswith("truth/pose")], dtype=float)
             anchor, _ = causal_anchor(tmp / f"{name}.mcap", truth)
+            anchor.update(smoother_against_gtsam(tmp / f"{name}.mcap", truth))
             nominal_res = import_mrclam(ds6, robot)
             _, nominal_est = run(nominal_res, tmp, f"{name}_nominal")
             nominal = Evaluation(nominal_est).report()

@@ -1,6 +1,7 @@
 """The command line as a newcomer meets it, offline (no Zenoh): listing scenarios, messages on bad
 files, warnings on cut-short and damaged logs, the version."""
 
+import json
 import pathlib
 import subprocess
 import sys
@@ -126,3 +127,26 @@ def test_a_bit_flip_in_one_chunk_costs_that_chunk_only(tmp_path):
     assert set(hurt.messages) < set(full.messages)  # and nothing else changed
     res = zslam("info", str(flip))
     assert res.returncode == 0 and "damaged (1 chunk(s) unreadable" in res.stdout
+
+
+def test_certs_writes_a_ca_signed_router_and_node_identity_with_private_keys_kept_private(tmp_path):
+    from cryptography import x509
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    res = subprocess.run([sys.executable, "-m", "zslam", "certs", "--out", str(tmp_path), "--name", "10.0.0.7",
+                          "--name", "robot.lab"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    ca = x509.load_pem_x509_certificate((tmp_path / "ca.pem").read_bytes())
+    router = x509.load_pem_x509_certificate((tmp_path / "router.pem").read_bytes())
+    router.verify_directly_issued_by(ca)
+    x509.load_pem_x509_certificate((tmp_path / "node.pem").read_bytes()).verify_directly_issued_by(ca)
+    san = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert set(san.get_values_for_type(x509.DNSName)) == {"localhost", "robot.lab"}
+    assert {str(a) for a in san.get_values_for_type(x509.IPAddress)} == {"127.0.0.1", "10.0.0.7"}
+    assert not router.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+    for key in ("router-key.pem", "node-key.pem"):
+        assert (tmp_path / key).stat().st_mode & 0o077 == 0
+    assert not list(tmp_path.glob("ca-key*"))  # nothing more can be signed
+    config = json.loads((tmp_path / "zenoh-tls.json5").read_text())["transport"]["link"]["tls"]
+    assert config["enable_mtls"] is True and pathlib.Path(config["root_ca_certificate"]).is_absolute()
+    assert isinstance(ca.public_key(), ec.EllipticCurvePublicKey)

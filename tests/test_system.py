@@ -496,6 +496,42 @@ def test_user_password_authentication_keeps_out_a_client_without_credentials_and
     assert contents.messages and "pw-4f2a9c" not in blob and "env-7d1e" not in blob
 
 
+def test_mutual_tls_carries_the_pipeline_and_refuses_plain_tcp_and_strangers(ns, tmp_path):
+    """`zslam certs` as the README runs it: a router on a TLS endpoint carries a whole launch;
+    a plain-tcp client on the same port, a TLS client without a certificate and one whose
+    certificate another CA signed are all refused."""
+    certs, other = tmp_path / "certs", tmp_path / "other"
+    for d in (certs, other):
+        res = subprocess.run([*ZSLAM, "certs", "--out", str(d)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert res.returncode == 0, res.stderr
+    config = str(certs / "zenoh-tls.json5")
+    port = free_tcp_endpoint().rsplit(":", 1)[1]
+    endpoint = f"tls/localhost:{port}"
+    router = start(["router", "--listen", endpoint, "--zenoh-config", config])
+    assert router.stdout.readline().startswith("router ")
+    out = tmp_path / "run.mcap"
+    proc = start(["launch", "--ns", ns, "--out", str(out), "--connect", endpoint, "--zenoh-config", config,
+                  "--rate", "0", "--duration", "20"])
+    rc, stdout, stderr = finish(proc)
+    assert rc == 0 and "complete: every stream" in stdout, stderr
+
+    def refused(conf) -> bool:
+        try:
+            zenoh.open(conf).close()
+        except zenoh.ZError:
+            return True
+        return False
+
+    assert refused(zenoh_config("client", [f"tcp/127.0.0.1:{port}"], connect_timeout_ms=2000))
+    no_cert = zenoh_config("client", [endpoint], connect_timeout_ms=2000)
+    no_cert.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(certs / "ca.pem")))
+    assert refused(no_cert)
+    assert refused(zenoh_config("client", [endpoint], (), str(other / "zenoh-tls.json5"), connect_timeout_ms=2000))
+    assert not refused(zenoh_config("client", [endpoint], (), config, connect_timeout_ms=5000))
+    router.send_signal(signal.SIGINT)
+    assert router.wait(timeout=30) == 0
+
+
 def test_a_standalone_router_carries_a_launch_that_connects_to_it(ns, tmp_path):
     """`zslam router` as another host would run it; `zslam launch --connect` puts every node on it."""
     endpoint = free_tcp_endpoint()

@@ -370,10 +370,10 @@ name = "{name}"
 initial_pose = [{float(start[0])!r}, {float(start[1])!r}, {float(start[2])!r}]
 
 [estimator]
-v_std = {cal['v_std']!r}
-omega_std = {cal['omega_std']!r}
-range_std = {cal['range_std']!r}
-bearing_std = {cal['bearing_std']!r}
+v_std = {float(cal['v_std'])!r}
+omega_std = {float(cal['omega_std'])!r}
+range_std = {float(cal['range_std'])!r}
+bearing_std = {float(cal['bearing_std'])!r}
 initial_pose_std = [0.01, 0.01, 0.01]
 gate_prob = {gate_prob!r}
 """
