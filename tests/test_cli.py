@@ -150,3 +150,27 @@ def test_certs_writes_a_ca_signed_router_and_node_identity_with_private_keys_kep
     config = json.loads((tmp_path / "zenoh-tls.json5").read_text())["transport"]["link"]["tls"]
     assert config["enable_mtls"] is True and pathlib.Path(config["root_ca_certificate"]).is_absolute()
     assert isinstance(ca.public_key(), ec.EllipticCurvePublicKey)
+
+
+def test_acl_configs_are_private_per_node_and_a_directory_missing_one_is_a_one_line_error(tmp_path):
+    acl = tmp_path / "acl"
+    res = subprocess.run([sys.executable, "-m", "zslam", "acl", "--out", str(acl), "--ns", "lab/robot1"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    users = dict(line.split(":", 1) for line in (acl / "users.txt").read_text().split())
+    for name in ("sim", "sensor", "estimator", "recorder", "viewer", "launcher", "client"):
+        conf = json.loads((acl / f"{name}.json5").read_text())["transport"]["auth"]["usrpwd"]
+        assert conf["user"] == name and conf["password"] == users[name]
+    assert len(set(users.values())) == len(users)  # a password per identity
+    assert all(p.stat().st_mode & 0o077 == 0 for p in acl.iterdir())
+    rules = json.loads((acl / "router.json5").read_text())["access_control"]
+    assert rules["default_permission"] == "deny"
+    sim_puts = next(r for r in rules["rules"] if r["id"] == "sim puts")["key_exprs"]
+    assert "lab/robot1/odom" in sim_puts and not any("estimate" in k for k in sim_puts)
+    (acl / "sensor.json5").unlink()
+    res = subprocess.run([sys.executable, "-m", "zslam", "launch", "--zenoh-config", str(acl), "--duration", "1"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "without sensor.json5" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    res = subprocess.run([sys.executable, "-m", "zslam", "acl", "--out", str(tmp_path / "x"), "--ns", "bad/**"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "invalid namespace" in res.stderr

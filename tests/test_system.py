@@ -19,7 +19,7 @@ import zenoh
 from nodes.inprocess import generate_inputs, run_estimator
 from nodes.mcapwriter import McapRecorder
 from nodes.runtime import free_tcp_endpoint, zenoh_config
-from schemas import InputSeq, Keys, Pose2D, PoseEstimate, StateSnapshot, decode, encode
+from schemas import InputSeq, Keys, Odometry, Pose2D, PoseEstimate, StateSnapshot, decode, encode
 from tests.conftest import descendants, kill_tree, snapshot, still_running
 from tests.helpers import SMALL_SCENARIO, record_run, small_scenario
 from zslam.diff import compare
@@ -530,6 +530,68 @@ def test_mutual_tls_carries_the_pipeline_and_refuses_plain_tcp_and_strangers(ns,
     assert not refused(zenoh_config("client", [endpoint], (), config, connect_timeout_ms=5000))
     router.send_signal(signal.SIGINT)
     assert router.wait(timeout=30) == 0
+
+
+def test_access_control_gives_each_node_its_rights_and_forged_inputs_change_nothing(ns, tmp_path):
+    """`zslam acl` configs on a standalone router: the launch completes; an outside viewer gets
+    estimates and the state but its forged odometry, and a sim identity's forged estimates, never
+    reach anyone (the log equals a clean run's); a client without credentials cannot connect."""
+    acl = tmp_path / "acl"
+    res = subprocess.run([*ZSLAM, "acl", "--out", str(acl), "--ns", ns], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 0, res.stderr
+    endpoint = free_tcp_endpoint()
+    router = start(["router", "--listen", endpoint, "--zenoh-config", str(acl)])
+    assert router.stdout.readline().startswith("router ")
+    run = lambda out: finish(start(["launch", "--ns", ns, "--out", str(out), "--connect", endpoint, "--zenoh-config",
+                                    str(acl), "--rate", "0", "--duration", "20"]))
+    clean = tmp_path / "clean.mcap"
+    rc, stdout, stderr = run(clean)
+    assert rc == 0 and "complete: every stream" in stdout, stderr
+
+    def session(who: str | None) -> zenoh.Session:
+        config = str(acl / f"{who}.json5") if who else None
+        return zenoh.open(zenoh_config("client", [endpoint], (), config, connect_timeout_ms=3000))
+
+    with pytest.raises(zenoh.ZError):
+        session(None).close()
+    # separate sessions: Zenoh hands a session's own puts to its own subscribers, past any router
+    viewer, forger_viewer, sim = session("client"), session("client"), session("sim")
+    estimates, odom_seen, stop = [], [], threading.Event()
+    subs = [viewer.declare_subscriber(f"{ns}/estimate/pose", lambda s: estimates.append(1)),
+            viewer.declare_subscriber(f"{ns}/odom", lambda s: odom_seen.append(1))]
+
+    def forge():
+        k = 0
+        while not stop.is_set():
+            forger_viewer.put(f"{ns}/odom", encode(Odometry(stamp_ns=k, seq=k, v=5.0, omega=1.0, dt=0.1)))
+            sim.put(f"{ns}/estimate/pose", b'{"forged": true}')
+            k += 1
+            time.sleep(0.002)
+
+    forger = threading.Thread(target=forge)
+    forger.start()
+    try:
+        attacked = tmp_path / "attacked.mcap"
+        rc, stdout, stderr = run(attacked)
+    finally:
+        stop.set()
+        forger.join()
+        for sub in subs:
+            sub.undeclare()
+        for s_ in (viewer, forger_viewer, sim):
+            s_.close()
+    assert rc == 0 and "complete: every stream" in stdout, stderr
+    assert estimates and not odom_seen  # it may watch the estimate, not the inputs
+    assert compare(clean, attacked) is None
+    assert counts(clean) == counts(attacked)
+    router.send_signal(signal.SIGINT)
+    assert router.wait(timeout=30) == 0
+    # the same directory with the launcher's embedded router
+    embedded = tmp_path / "embedded.mcap"
+    rc, stdout, stderr = finish(launch(ns, embedded, "--zenoh-config", str(acl), "--rate", "0", "--duration", "20")[0])
+    assert rc == 0 and "complete: every stream" in stdout, stderr
+    assert compare(clean, embedded) is None
 
 
 def test_a_standalone_router_carries_a_launch_that_connects_to_it(ns, tmp_path):

@@ -35,6 +35,7 @@ COMMANDS = {
     "node": ("zslam.node", "run one node process (what launch starts)"),
     "router": ("zslam.router", "run a standalone Zenoh router for nodes on several hosts"),
     "certs": ("zslam.certs", "create a test CA, certificates and a Zenoh config for mutual TLS"),
+    "acl": ("zslam.acl", "write Zenoh configs in which each node has exactly the rights it needs"),
     "scenarios": ("zslam.scenarios", "list the scenarios that launch can run by name"),
     "schema": ("zslam.schema", "print the JSON Schema of a message type"),
     "echo": ("zslam.echo", "print live messages on a key as JSON lines"),

@@ -126,3 +126,15 @@ def require_viz(module: str, package: str, command: str) -> None:
         importlib.import_module(module)
     except ImportError:
         raise ZslamError(f"zslam {command} needs {package}: pip install 'zslam[viz]'") from None
+
+
+def zenoh_config_of(given: str, who: str) -> str:
+    """The Zenoh config file of one process: ``given`` itself, or with a directory of per-process
+    configs (``zslam acl``), ``<who>.json5`` in it (``router`` for the embedded router)."""
+    path = pathlib.Path(given)
+    if not path.is_dir():
+        return given
+    mine = path / f"{who}.json5"
+    if not mine.is_file():
+        raise ZslamError(f"--zenoh-config {given} is a directory without {mine.name} (zslam acl writes one per node)")
+    return str(mine)

@@ -117,7 +117,8 @@ class Watcher:
 
 
 def node_argv(name: str, args, endpoint_args: list[str], extra: list[str]) -> list[str]:
-    return [sys.executable, "-m", "zslam", "node", name, "--ns", args.ns, *endpoint_args, *extra]
+    config = ["--zenoh-config", common.zenoh_config_of(args.zenoh_config, name)] if args.zenoh_config else []
+    return [sys.executable, "-m", "zslam", "node", name, "--ns", args.ns, *endpoint_args, *config, *extra]
 
 
 async def launch(args) -> int:
@@ -133,13 +134,16 @@ async def launch(args) -> int:
     out = pathlib.Path(args.out) if args.out else default_log_path()
     if args.connect:
         endpoint_args = sum((["--connect", e] for e in args.connect), [])
-        conf = zenoh_config("client", args.connect, (), args.zenoh_config)
+        own = common.zenoh_config_of(args.zenoh_config, "launcher") if args.zenoh_config else None
+        conf = zenoh_config("client", args.connect, (), own)
     else:
         listen = args.listen or [DEFAULT_ENDPOINT]
         endpoint_args = sum((["--connect", e] for e in listen), [])
-        conf = zenoh_config("router", (), listen, args.zenoh_config, low_latency=not args.zenoh_config)
-    if args.zenoh_config:
-        endpoint_args += ["--zenoh-config", args.zenoh_config]
+        own = common.zenoh_config_of(args.zenoh_config, "router") if args.zenoh_config else None
+        conf = zenoh_config("router", (), listen, own, low_latency=not args.zenoh_config)
+    for name in ("sim", "sensor", "estimator", "recorder", *(["viewer"] if args.view else [])):
+        if args.zenoh_config:
+            common.zenoh_config_of(args.zenoh_config, name)  # every node's file exists before anything starts
     session = await asyncio.to_thread(open_session, conf)
     watcher = Watcher(session, keys)
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())}

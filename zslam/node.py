@@ -39,6 +39,8 @@ def run(args) -> int:
     from nodes.runtime import run_node
     from nodes.support import parse_flow
 
+    if args.zenoh_config:  # a directory of per-process configs (zslam acl): this node's own
+        args.zenoh_config = common.zenoh_config_of(args.zenoh_config, args.name)
     path, scenario, text = common.load(args.scenario)
     overrides = common.estimator_overrides(args)
     scenario = with_estimator(scenario, overrides)

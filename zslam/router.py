@@ -7,6 +7,7 @@ import threading
 
 from nodes.runtime import open_session, zenoh_config
 from nodes.support import DEFAULT_ENDPOINT, log
+from zslam import common
 
 
 def add_arguments(parser) -> None:
@@ -20,7 +21,8 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     listen = args.listen or [DEFAULT_ENDPOINT]
-    session = open_session(zenoh_config("router", (), listen, args.zenoh_config))
+    own = common.zenoh_config_of(args.zenoh_config, "router") if args.zenoh_config else None
+    session = open_session(zenoh_config("router", (), listen, own))
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
