@@ -594,6 +594,62 @@ def test_access_control_gives_each_node_its_rights_and_forged_inputs_change_noth
     assert compare(clean, embedded) is None
 
 
+def _ip(*argv) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *argv], capture_output=True, text=True, timeout=30)
+
+
+def test_router_estimator_and_the_other_nodes_in_separate_network_namespaces_give_the_local_log(ns, tmp_path):
+    """Three hosts as Linux network namespaces joined by veth links: the router in one (two
+    subnets), the estimator alone in another, the launcher with the other nodes in a third. No
+    address outside the namespaces is used. The log equals a local run's."""
+    tag = uuid.uuid4().hex[:6]
+    router_ns, est_ns, rest_ns = f"zr{tag}", f"ze{tag}", f"zo{tag}"
+    if os.geteuid() != 0 or _ip("netns", "add", router_ns).returncode != 0:
+        pytest.skip("creating network namespaces needs root and a kernel that allows it (ip netns add failed)")
+    procs = []
+    try:
+        for name in (est_ns, rest_ns):
+            assert _ip("netns", "add", name).returncode == 0
+        links = ((f"vre{tag}", f"ver{tag}", est_ns, "10.201.1"), (f"vro{tag}", f"vor{tag}", rest_ns, "10.201.2"))
+        for near, far, other, net in links:
+            for argv in (("link", "add", near, "type", "veth", "peer", "name", far),
+                         ("link", "set", near, "netns", router_ns), ("link", "set", far, "netns", other),
+                         ("-n", router_ns, "addr", "add", f"{net}.1/24", "dev", near),
+                         ("-n", other, "addr", "add", f"{net}.2/24", "dev", far),
+                         ("-n", router_ns, "link", "set", near, "up"), ("-n", other, "link", "set", far, "up")):
+                res = _ip(*argv)
+                assert res.returncode == 0, (argv, res.stderr)
+        for name in (router_ns, est_ns, rest_ns):
+            _ip("-n", name, "link", "set", "lo", "up")
+
+        def inside(netns, *argv):
+            proc = subprocess.Popen(["ip", "netns", "exec", netns, *ZSLAM, *argv], cwd=ROOT, stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True)
+            procs.append(proc)
+            _STARTED.append(proc)
+            return proc
+
+        router = inside(router_ns, "router", "--listen", "tcp/10.201.1.1:7447", "--listen", "tcp/10.201.2.1:7447")
+        assert router.stdout.readline().startswith("router ")
+        estimator = inside(est_ns, "node", "estimator", "--ns", ns, "--connect", "tcp/10.201.1.1:7447")
+        out = tmp_path / "three_hosts.mcap"
+        run = inside(rest_ns, "launch", "--ns", ns, "--connect", "tcp/10.201.2.1:7447", "--elsewhere", "estimator",
+                     "--rate", "0", "--duration", "20", "--out", str(out))
+        rc, stdout, stderr = finish(run)
+        assert rc == 0 and "complete: every stream" in stdout, stderr
+        assert estimator.wait(timeout=30) == 0  # it ends by itself once its inputs have ended
+        local = tmp_path / "local.mcap"
+        rc, _, stderr = finish(launch(ns, local, "--rate", "0", "--duration", "20")[0])
+        assert rc == 0, stderr
+        assert compare(local, out) is None
+        assert counts(local) == counts(out)
+    finally:
+        for proc in procs:
+            kill_tree(proc)
+        for name in (router_ns, est_ns, rest_ns):
+            _ip("netns", "del", name)
+
+
 def test_a_standalone_router_carries_a_launch_that_connects_to_it(ns, tmp_path):
     """`zslam router` as another host would run it; `zslam launch --connect` puts every node on it."""
     endpoint = free_tcp_endpoint()

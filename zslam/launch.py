@@ -141,8 +141,10 @@ async def launch(args) -> int:
         endpoint_args = sum((["--connect", e] for e in listen), [])
         own = common.zenoh_config_of(args.zenoh_config, "router") if args.zenoh_config else None
         conf = zenoh_config("router", (), listen, own, low_latency=not args.zenoh_config)
+    if not (args.wait > 0 and math.isfinite(args.wait)):
+        raise ZslamError("--wait must be > 0")
     for name in ("sim", "sensor", "estimator", "recorder", *(["viewer"] if args.view else [])):
-        if args.zenoh_config:
+        if args.zenoh_config and name not in args.elsewhere:
             common.zenoh_config_of(args.zenoh_config, name)  # every node's file exists before anything starts
     session = await asyncio.to_thread(open_session, conf)
     watcher = Watcher(session, keys)
@@ -177,16 +179,19 @@ async def launch(args) -> int:
                                **{v: ["truth/pose", "odom"] for v in viewing}})
         sensor_flow = _flow_args({"estimator": ["scan"], "recorder": ["scan", "truth/associations"],
                                   **{v: ["scan", "truth/associations"] for v in viewing}})
-        nodes["estimator"] = Node("estimator", node_argv("estimator", args, endpoint_args, scen + estimator_args), env)
-        nodes["sensor"] = Node("sensor", node_argv("sensor", args, endpoint_args, scen + sensor_flow), env)
+        if "estimator" not in args.elsewhere:
+            nodes["estimator"] = Node("estimator", node_argv("estimator", args, endpoint_args,
+                                                             scen + estimator_args), env)
+        if "sensor" not in args.elsewhere:
+            nodes["sensor"] = Node("sensor", node_argv("sensor", args, endpoint_args, scen + sensor_flow), env)
         if args.view:
             rrd = ["--rrd", args.rrd or str(out.with_suffix(".rrd"))] if (args.rrd or not _display()) else []
             nodes["viewer"] = Node("viewer", node_argv("viewer", args, endpoint_args, scen + rrd), env)
         # the sim starts up alongside the others and publishes once they are all alive
-        waits = sum((["--wait-for", n] for n in nodes), [])
+        waits = sum((["--wait-for", n] for n in (*nodes, *args.elsewhere)), [])
         nodes["sim"] = Node("sim", node_argv("sim", args, endpoint_args, scen + [
             "--rate", str(args.rate), "--duration", str(scenario.duration), *waits, *sim_flow]), env)
-        failure = await _wait_alive(nodes, watcher, tuple(n for n in nodes), stop, timeout=60.0)
+        failure = await _wait_alive(nodes, watcher, (*nodes, *args.elsewhere), stop, timeout=args.wait)
         if failure is None and not stop.is_set():
             failure = await _monitor(nodes, watcher, stop, progress, scenario, args.rate)
     finally:
@@ -225,7 +230,7 @@ async def _wait_alive(nodes, watcher, names, stop, timeout) -> str | None:
     deadline = time.monotonic() + timeout
     while not all(n in watcher.alive for n in names):
         for n in names:
-            rc = nodes[n].returncode
+            rc = nodes[n].returncode if n in nodes else None  # a node elsewhere: only its liveliness
             if rc is not None:
                 return f"node {n} exited during start-up (exit code {rc})"
         if stop.is_set():
@@ -320,6 +325,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--rrd", help="with --view: save the live recording here instead of spawning the viewer")
     parser.add_argument("--no-foxglove", action="store_true",
                         help="do not add the trajectory/map channels in Foxglove's schemas to the log")
+    parser.add_argument("--elsewhere", action="append", default=[], choices=["estimator", "sensor"],
+                        help="a node started on another host (zslam node NAME --connect EP --scenario S): not "
+                             "started here; the run waits for it to come up (repeatable)")
+    parser.add_argument("--wait", type=float, default=60.0,
+                        help="seconds to wait for every node to come up (default 60)")
     common.add_estimator_arguments(parser)
     add_zenoh_arguments(parser)
 
