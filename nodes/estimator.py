@@ -6,6 +6,7 @@ the tests all drive this same class, so their outputs are the same bytes.
 """
 
 import asyncio
+import contextlib
 import logging
 import threading
 import time
@@ -484,7 +485,6 @@ def implausible(msg, limits) -> str | None:
     return None
 
 
-INPUT_QUEUE = 4096  # inputs waiting per stream before Zenoh is back-pressured
 
 
 POLL_PERIOD = 0.2  # seconds between the event loop's checks for dead producers
@@ -510,13 +510,14 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     eos_key = keys.eos("estimator")
     step_us: list[float] = []
     final_diag_sent = False
+    query_counts = {"answered": 0, "refused_queue_full": 0, "refused_rate": 0}  # of estimate/state
     lock = threading.Lock()
     failure: list[BaseException] = []
 
     def publish(key: str, data: bytes) -> None:
         nonlocal final_diag_sent
         if key == eos_key and not final_diag_sent:  # diagnostics go out before the end markers
-            ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, step_us, final=True))
+            ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, step_us, final=True, queries=query_counts))
             final_diag_sent = True
         (pose_pubs if key == keys.estimate_pose else ctx.pubs).put_bytes(key, data)
 
@@ -577,23 +578,46 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
                 out[s] = now - since
         return out
 
+    limits = cfg.limits
     queries: asyncio.Queue = asyncio.Queue()
     loop = asyncio.get_running_loop()
 
+    def refuse(query, why: str) -> None:
+        query_counts[why] += 1
+        if query_counts[why] in (1, 10, 100, 1000) or query_counts[why] % 10000 == 0:
+            log.warning("estimate/state query refused (%s), %d so far", why.replace("_", " "), query_counts[why])
+        with contextlib.suppress(Exception):
+            query.reply_err(why.encode())
+        query.drop()
+
+    def enqueue(query) -> None:
+        if queries.qsize() >= limits.max_pending_queries:
+            refuse(query, "refused_queue_full")
+        else:
+            queries.put_nowait(query)
+
     def on_query(query) -> None:
         try:
-            loop.call_soon_threadsafe(queries.put_nowait, query)
+            loop.call_soon_threadsafe(enqueue, query)
         except RuntimeError:  # loop closed during shutdown
             query.drop()
 
     async def answer_queries() -> None:
+        spacing = 1.0 / limits.max_queries_per_s
+        next_ok = 0.0
         while True:
             query = await queries.get()
+            now = time.monotonic()
+            if now < next_ok:
+                refuse(query, "refused_rate")
+                continue
+            next_ok = max(next_ok, now - 1.0) + spacing  # a bucket one second deep
             try:
                 with lock:
                     data = encode(logic.snapshot())
                 query.reply(keys.estimate_state, data,
                             encoding=zenoh.Encoding.APPLICATION_JSON.with_schema("StateSnapshot"))
+                query_counts["answered"] += 1
             finally:
                 query.drop()
 
@@ -602,7 +626,7 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     pose_pubs.get(keys.estimate_pose, "PoseEstimate")
     others = ctx.pubs.declare({keys.estimate_map: "MapEstimate", keys.estimate_stats: "FilterStats",
                                eos_key: "EndOfStream", keys.diag("estimator"): None})
-    inputs = [(ctx.session.declare_subscriber(k, zenoh.handlers.FifoChannel(INPUT_QUEUE)), k)
+    inputs = [(ctx.session.declare_subscriber(k, zenoh.handlers.FifoChannel(limits.input_queue)), k)
               for k in (keys.odom, keys.scan)]
     readers = [threading.Thread(target=read_inputs, args=(sub, k), name=f"estimator {keys.suffix(k)}", daemon=True)
                for sub, k in inputs]
@@ -631,7 +655,7 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
                 logic.poll(silences(now))
                 if now >= next_diag:
                     next_diag = now + diag_period
-                    ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, step_us))
+                    ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, step_us, queries=query_counts))
                     step_us.clear()
         # no more inputs: undeclaring ends the readers (it waits for one in progress: not on the loop)
         for sub, _ in inputs:
@@ -653,7 +677,7 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
         acker.undeclare()
 
 
-def _diag(logic: EstimatorLogic, step_us: list[float], final: bool = False) -> bytes:
+def _diag(logic: EstimatorLogic, step_us: list[float], final: bool = False, queries: dict | None = None) -> bytes:
     """Non-deterministic figures for ``diag/estimator`` (never compared). The ``final`` one, sent
     with the end markers, has the estimator's last account of its inputs: consumers wait for it
     (messages on different keys are not ordered with each other)."""
@@ -672,4 +696,5 @@ def _diag(logic: EstimatorLogic, step_us: list[float], final: bool = False) -> b
         "prepared_steps_used": logic.prepared_used,
         "prepared_steps_discarded": logic.prepared_discarded,
         "landmarks_remapped": logic.remapped,
+        "state_queries": queries or {},
     })

@@ -85,6 +85,9 @@ class Limits(Strict):
     max_message_bytes: int = 4 << 20  # an input larger than this is refused before it is decoded
     max_landmarks: int = 5_000  # in the state (known ids): sightings of new ids beyond are dropped
     max_stamp_lead: float = 3600.0  # [s] a stamp this far past its stream's last one is refused
+    input_queue: int = 4096  # inputs waiting per stream before Zenoh is back-pressured
+    max_pending_queries: int = 64  # estimate/state queries waiting; more are refused
+    max_queries_per_s: float = 100.0  # estimate/state answers per second; faster ones are refused
 
 
 class Estimator(Strict):
@@ -166,13 +169,20 @@ class Scenario(Strict):
         if self.estimator.gate_prob is not None and not 0.0 < self.estimator.gate_prob < 1.0:
             problems.append("estimator.gate_prob must be in (0, 1)")
         if self.estimator.method is not None and self.estimator.method not in METHODS:
-            problems.append("estimator.method must be ekf, fej or fastslam2")
+            problems.append(f"estimator.method must be one of {', '.join(METHODS)}")
         if not 1 <= self.estimator.particles <= 1_000_000:
             problems.append("estimator.particles must be in [1, 1000000]")
         if not 0.0 <= self.estimator.resample_threshold <= 1.0:
             problems.append("estimator.resample_threshold must be in [0, 1]")
         if self.estimator.remap_after_rejections < 0:
             problems.append("estimator.remap_after_rejections must be >= 0")
+        if not 0.0 <= self.estimator.constrain_when_first_estimate_off < math.inf:
+            problems.append("estimator.constrain_when_first_estimate_off must be >= 0")
+        lim = self.estimator.limits
+        if lim.input_queue < 1 or lim.max_pending_queries < 1:
+            problems.append("estimator.limits.input_queue and max_pending_queries must be >= 1")
+        if not 0.0 < lim.max_queries_per_s < math.inf:
+            problems.append("estimator.limits.max_queries_per_s must be > 0")
         if problems:
             raise ValueError("; ".join(problems))
 

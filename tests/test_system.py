@@ -19,7 +19,18 @@ import zenoh
 from nodes.inprocess import generate_inputs, run_estimator
 from nodes.mcapwriter import McapRecorder
 from nodes.runtime import free_tcp_endpoint, zenoh_config
-from schemas import InputSeq, Keys, Odometry, Pose2D, PoseEstimate, StateSnapshot, decode, encode
+from schemas import (
+    InputSeq,
+    Keys,
+    Odometry,
+    Pose2D,
+    PoseEstimate,
+    RangeBearing,
+    RangeBearingScan,
+    StateSnapshot,
+    decode,
+    encode,
+)
 from tests.conftest import descendants, kill_tree, snapshot, still_running
 from tests.helpers import SMALL_SCENARIO, record_run, small_scenario
 from zslam.diff import compare
@@ -592,6 +603,89 @@ def test_access_control_gives_each_node_its_rights_and_forged_inputs_change_noth
     rc, stdout, stderr = finish(launch(ns, embedded, "--zenoh-config", str(acl), "--rate", "0", "--duration", "20")[0])
     assert rc == 0 and "complete: every stream" in stdout, stderr
     assert compare(clean, embedded) is None
+
+
+def test_a_flood_of_state_queries_is_refused_past_the_rate_limit_and_changes_no_estimate(ns, tmp_path):
+    """`estimate/state` answers at most `limits.max_queries_per_s` (100/s, a bucket one second
+    deep) and holds at most `max_pending_queries`: a client firing 600 queries at once gets some
+    answers, the rest an error reply (never a hang), the estimator's diagnostics count them, and
+    the estimates equal a run nobody queried."""
+    out = tmp_path / "queried.mcap"
+    proc, endpoint = launch(ns, out, "--rate", "2", "--duration", "16")
+    session = zenoh.open(zenoh_config("client", [endpoint]))
+    try:
+        got = threading.Event()
+        sub = session.declare_subscriber(f"{ns}/estimate/pose", lambda s: got.set())
+        assert got.wait(60), "the run is producing estimates"
+        sub.undeclare()
+        pending = [session.get(f"{ns}/estimate/state", timeout=20.0) for _ in range(600)]
+        replies = [r for handler in pending for r in handler]
+    finally:
+        session.close()
+    answered = sum(1 for r in replies if r.ok is not None)
+    refused = sum(1 for r in replies if r.err is not None)
+    assert answered >= 1 and refused >= 1 and answered + refused == 600, (answered, refused)
+    rc, _, stderr = finish(proc)
+    assert rc == 0, stderr
+    diags = [json.loads(d) for k, _, _, d in read_log(out).messages if k == f"{ns}/diag/estimator"]
+    final = next(d for d in diags if d["final"])["state_queries"]
+    assert final["answered"] == answered and final["refused_queue_full"] + final["refused_rate"] == refused
+    clean = tmp_path / "clean.mcap"
+    rc, _, stderr = finish(launch(ns, clean, "--rate", "0", "--duration", "16")[0])
+    assert rc == 0, stderr
+    assert compare(clean, out) is None
+
+
+def _rss_bytes(pid: int) -> int:
+    for line in pathlib.Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise AssertionError("no VmRSS")
+
+
+def test_a_flood_of_a_hundred_thousand_hostile_messages_over_zenoh_leaves_the_estimator_rss_flat(ns, tmp_path):
+    """The estimator process on a router, fed 100,000 hostile inputs over Zenoh (duplicates,
+    impossible values, seqs out of reach, 10,000-observation scans, 5 MiB payloads) with
+    blocking congestion control so every one arrives: each is a counted drop, and its resident
+    memory after the flood is within 64 MiB of what it was after the first 10,000."""
+    endpoint = free_tcp_endpoint()
+    router = start(["router", "--listen", endpoint])
+    assert router.stdout.readline().startswith("router ")
+    estimator = start(["node", "estimator", "--ns", ns, "--connect", endpoint])
+    session = zenoh.open(zenoh_config("client", [endpoint]))
+    diag = []
+    try:
+        sub = session.declare_subscriber(f"{ns}/diag/estimator",
+                                         lambda s: diag.append(json.loads(s.payload.to_bytes())))
+        wait_for(lambda: list(session.liveliness().get(f"{ns}/alive/estimator", timeout=1.0)), 60, "the estimator")
+        pubs = {k: session.declare_publisher(f"{ns}/{k}", congestion_control=zenoh.CongestionControl.BLOCK,
+                                             reliability=zenoh.Reliability.RELIABLE) for k in ("odom", "scan")}
+        real = Odometry(stamp_ns=100_000_000, seq=0, v=0.5, omega=0.0, dt=0.1)
+        pubs["odom"].put(encode(real))
+        wide = encode(RangeBearingScan(stamp_ns=1, seq=0, observations=[RangeBearing(range=1.0, bearing=0.0)] * 10_001))
+        absurd = encode(Odometry(stamp_ns=200_000_000, seq=1, v=1e200, omega=0.0, dt=0.1))
+        huge = b"[" + b"1," * (5 << 19) + b"1]"
+        dropped = lambda: max((sum(d["drops"].values()) for d in diag), default=0)
+        rss = {}
+        for i in range(100_000):
+            if i % 1000 == 500:
+                pubs["scan"].put(wide if i % 2000 == 500 else huge)
+            elif i % 3 == 2:
+                pubs["odom"].put(encode(Odometry(stamp_ns=10**15 + i, seq=10**6 + i, v=0.1, omega=0.0, dt=0.1)))
+            else:
+                pubs["odom"].put(encode(real) if i % 2 else absurd)
+            if i + 1 in (10_000, 100_000):
+                wait_for(lambda: dropped() >= i + 1, 300, f"the estimator to take {i + 1} inputs")
+                rss[i + 1] = _rss_bytes(estimator.pid)
+        sub.undeclare()
+    finally:
+        session.close()
+    assert dropped() == 100_000
+    assert rss[100_000] - rss[10_000] < 64 << 20, rss
+    estimator.send_signal(signal.SIGINT)
+    assert estimator.wait(timeout=60) in (0, 130)
+    router.send_signal(signal.SIGINT)
+    assert router.wait(timeout=30) == 0
 
 
 def _ip(*argv) -> subprocess.CompletedProcess:
