@@ -89,6 +89,13 @@ def counts(path):
     return {k: v["count"] for k, v in summarize(path)["channels"].items()}
 
 
+def data_counts(path):
+    """Message counts of the channels a run determines (inputs, truth, estimates, end markers):
+    not the diagnostics (paced by the wall clock) or the Foxglove trajectories (drawn at each map
+    from what the recorder has seen so far, which depends on arrival order across keys)."""
+    return {k: n for k, n in counts(path).items() if "/foxglove/" not in k and "/diag/" not in k}
+
+
 def wait_for(predicate, timeout, what):
     deadline = time.monotonic() + timeout
     while not predicate():
@@ -595,7 +602,7 @@ def test_access_control_gives_each_node_its_rights_and_forged_inputs_change_noth
     assert rc == 0 and "complete: every stream" in stdout, stderr
     assert estimates and not odom_seen  # it may watch the estimate, not the inputs
     assert compare(clean, attacked) is None
-    assert counts(clean) == counts(attacked)
+    assert data_counts(clean) == data_counts(attacked)
     router.send_signal(signal.SIGINT)
     assert router.wait(timeout=30) == 0
     # the same directory with the launcher's embedded router
@@ -736,7 +743,7 @@ def test_router_estimator_and_the_other_nodes_in_separate_network_namespaces_giv
         rc, _, stderr = finish(launch(ns, local, "--rate", "0", "--duration", "20")[0])
         assert rc == 0, stderr
         assert compare(local, out) is None
-        assert counts(local) == counts(out)
+        assert data_counts(local) == data_counts(out)
     finally:
         for proc in procs:
             kill_tree(proc)
