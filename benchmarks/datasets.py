@@ -172,8 +172,11 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
 
 
 def trajectory_difference(a: Evaluation, b_xy: np.ndarray) -> float:
-    """RMSE [m] between two estimates of one run at the same stamps, in their shared gauge."""
-    return round(float(np.sqrt(np.mean(np.sum((a.est[:, :2] - b_xy) ** 2, axis=1)))), 4)
+    """RMSE [m] between two estimates of one run at the same stamps, after the best rigid
+    alignment: both start in the same gauge, but a smoother may rotate the whole solution
+    against a weak prior (the rotation costs it little where the first poses see nothing)."""
+    R, t = align_se2(a.est[:, :2], b_xy)
+    return round(rmse(a.est[:, :2] @ R.T + t - b_xy), 4)
 
 
 def without_truth(rep: dict, prefix: str) -> dict:
@@ -197,8 +200,8 @@ def validation_run(base: pathlib.Path, tmp: pathlib.Path, dataset: int, robot: i
     return {"dataset": f"MRCLAM{dataset}", "robot": robot, "calibration": f"MRCLAM6 robot {robot}", **timing,
             **without_truth(frep, "filter_"), **without_truth(srep, "smoother_"),
             "smoother_iterations": smooth["smooth_iterations"],
-            "filter_vs_smoother_rmse_m": trajectory_difference(filt, sm.est[:, :2]),
-            "isam2_causal_vs_smoother_rmse_m": trajectory_difference(sm, anchor_xy),
+            "filter_vs_smoother_aligned_rmse_m": trajectory_difference(filt, sm.est[:, :2]),
+            "isam2_causal_vs_smoother_aligned_rmse_m": trajectory_difference(sm, anchor_xy),
             "isam2_causal_cpu_s": anchor["isam2_causal_cpu_s"], **gtsam_lm,
             "filter_map_errors_m": frep.get("map_errors_m", {}),
             "smoother_map_errors_m": srep.get("map_errors_m", {})}
