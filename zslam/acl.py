@@ -16,12 +16,12 @@ created readable by their owner only.
 """
 
 import json
-import os
 import pathlib
 import secrets
 
 from schemas.errors import ZslamError
 from schemas.keys import validate_namespace
+from zslam.common import write_file
 from zslam.node import NODES as NODE_NAMES
 
 OUTSIDE = "client"  # the outside viewer's subject and file
@@ -68,7 +68,7 @@ def write_configs(out: pathlib.Path, ns: str) -> dict[str, pathlib.Path]:
     out.mkdir(parents=True, exist_ok=True)
     passwords = {name: secrets.token_urlsafe(18) for name in ("router", *NODE_NAMES, LAUNCHER, OUTSIDE)}
     users = out / "users.txt"
-    _write_private(users, "".join(f"{u}:{pw}\n" for u, pw in passwords.items()))
+    write_file(users, "".join(f"{u}:{pw}\n" for u, pw in passwords.items()).encode(), private=True)
     rules, subjects, policies = acl_rules(ns)
     base = {"scouting": {"multicast": {"enabled": False}}}
     router = {**base,
@@ -77,18 +77,12 @@ def write_configs(out: pathlib.Path, ns: str) -> dict[str, pathlib.Path]:
               "access_control": {"enabled": True, "default_permission": "deny", "rules": rules,
                                  "subjects": subjects, "policies": policies}}
     paths = {"users": users, "router": out / "router.json5"}
-    _write_private(paths["router"], json.dumps(router, indent=2) + "\n")
+    write_file(paths["router"], (json.dumps(router, indent=2) + "\n").encode(), private=True)
     for name in (*NODE_NAMES, LAUNCHER, OUTSIDE):
         paths[name] = out / f"{name}.json5"
         conf = {**base, "transport": {"auth": {"usrpwd": {"user": name, "password": passwords[name]}}}}
-        _write_private(paths[name], json.dumps(conf, indent=2) + "\n")
+        write_file(paths[name], (json.dumps(conf, indent=2) + "\n").encode(), private=True)
     return paths
-
-
-def _write_private(path: pathlib.Path, text: str) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
 
 
 def add_arguments(parser) -> None:

@@ -13,10 +13,10 @@ created readable by their owner only.
 import datetime
 import ipaddress
 import json
-import os
 import pathlib
 
 from schemas.errors import ZslamError
+from zslam.common import write_file
 
 
 def _name(common_name: str):
@@ -58,7 +58,7 @@ def issue(out: pathlib.Path, names, days: int) -> dict[str, pathlib.Path]:
                                        crl_sign=True, encipher_only=False, decipher_only=False), critical=True)
           .sign(ca_key, hashes.SHA256()))
     paths = {"ca": out / "ca.pem"}
-    _write(paths["ca"], ca.public_bytes(serialization.Encoding.PEM), private=False)
+    write_file(paths["ca"], ca.public_bytes(serialization.Encoding.PEM), private=False)
     for who, usage in (("router", ExtendedKeyUsageOID.SERVER_AUTH), ("node", ExtendedKeyUsageOID.CLIENT_AUTH)):
         key = ec.generate_private_key(ec.SECP256R1())
         cert = (x509.CertificateBuilder().subject_name(_name(f"zslam {who}")).issuer_name(ca.subject)
@@ -70,16 +70,10 @@ def issue(out: pathlib.Path, names, days: int) -> dict[str, pathlib.Path]:
                 .sign(ca_key, hashes.SHA256()))
         paths[who] = out / f"{who}.pem"
         paths[f"{who}_key"] = out / f"{who}-key.pem"
-        _write(paths[who], cert.public_bytes(serialization.Encoding.PEM), private=False)
-        _write(paths[f"{who}_key"], key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+        write_file(paths[who], cert.public_bytes(serialization.Encoding.PEM), private=False)
+        write_file(paths[f"{who}_key"], key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                                                       serialization.NoEncryption()), private=True)
     return paths
-
-
-def _write(path: pathlib.Path, data: bytes, private: bool) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o644)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
 
 
 def tls_config(paths: dict[str, pathlib.Path]) -> dict:

@@ -2,6 +2,7 @@
 
 import importlib.metadata
 import json
+import os
 import pathlib
 import sys
 
@@ -138,3 +139,10 @@ def zenoh_config_of(given: str, who: str) -> str:
     if not mine.is_file():
         raise ZslamError(f"--zenoh-config {given} is a directory without {mine.name} (zslam acl writes one per node)")
     return str(mine)
+
+
+def write_file(path: pathlib.Path, data: bytes, private: bool = False) -> None:
+    """Write ``data`` to ``path``; ``private``: created readable by its owner only (keys, passwords)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o644)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
