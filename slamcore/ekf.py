@@ -410,16 +410,16 @@ class EkfSlam:
         oc = np.array([col_of[s] for s in obs_slots])
         cols_arr = np.array([0, 1, 2, *(x for s in slots for x in (s, s + 1))])
         cfg = self.config
-        first = self._first[cols_arr]
+        x = mean[cols_arr]
+        first = self._first[cols_arr] if cfg.first_estimate_jacobians or cfg.observability_constrained else None
         if cfg.observability_constrained:
-            Hc, nu = _linearize(mean[cols_arr], oc, z)
+            Hc, nu = _linearize(x, oc, z)
             _constrain_observability(Hc, oc, self._predicted_xy, first[oc], first[oc + 1])
-        elif cfg.first_estimate_jacobians:
+        elif first is not None:
             at = first.copy()
             at[:2] = self._predicted_xy
-            Hc, nu = _linearize(mean[cols_arr], oc, z, at)
+            Hc, nu = _linearize(x, oc, z, at)
             if cfg.constrain_when_first_estimate_off:
-                x = mean[cols_arr]
                 off = np.hypot(x[oc] - first[oc], x[oc + 1] - first[oc + 1])
                 near = off > cfg.constrain_when_first_estimate_off * np.hypot(x[oc] - x[0], x[oc + 1] - x[1])
                 if near.any():
@@ -428,7 +428,7 @@ class EkfSlam:
                     rows = np.repeat(near, 2)
                     Hc[rows] = Hoc[rows]
         else:
-            Hc, nu = _linearize(mean[cols_arr], oc, z)
+            Hc, nu = _linearize(x, oc, z)
         Pc = self._columns(slots)  # n x c, columns in the order of cols_arr
         Pcc = Pc[cols_arr]
         S = Hc @ Pcc @ Hc.T
