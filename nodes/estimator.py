@@ -7,6 +7,7 @@ the tests all drive this same class, so their outputs are the same bytes.
 
 import asyncio
 import contextlib
+import json
 import logging
 import threading
 import time
@@ -19,6 +20,7 @@ from nodes.support import DropCounter, decode_or_drop
 from schemas import (
     EndOfStream,
     FilterStats,
+    Header,
     InputSeq,
     Keys,
     LandmarkEstimate,
@@ -28,8 +30,10 @@ from schemas import (
     PoseEstimate,
     RangeBearingScan,
     StateSnapshot,
+    decode,
     encode,
 )
+from schemas.errors import ZslamError
 from schemas.scenario import Estimator as EstimatorConfig
 from schemas.scenario import estimator_method
 from slamcore import EkfSlam, FilterConfig, Observation, UpdateResult
@@ -491,7 +495,7 @@ POLL_PERIOD = 0.2  # seconds between the event loop's checks for dead producers
 
 
 async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_period: float = 1.0,
-              slow_ms: float = 0.0) -> int:
+              slow_ms: float = 0.0, resume: bool = False) -> int:
     """The estimator node: inputs from Zenoh into :class:`EstimatorLogic`, estimates back out.
 
     odom and scan arrive through Zenoh FIFO channels, each read by a thread of this node that
@@ -501,6 +505,10 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     ``estimate/state`` queries, stopping), under the same lock. Each input taken is
     acknowledged on ``ack/estimator`` (flow control: sources stay a window ahead). ``slow_ms``
     (a test option) sleeps that long per input, to prove a slow estimator changes nothing.
+    With ``resume`` it takes over from an estimator that died: subscribed to the inputs, it first
+    feeds the logic every input the recorder holds (``recorder/inputs``) and acknowledges them,
+    publishing only the estimates the recorder lacks; the logic is deterministic, so it arrives
+    at the state the dead one had, and live inputs it has seen already are duplicates.
     """
     import zenoh
 
@@ -514,8 +522,13 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     lock = threading.Lock()
     failure: list[BaseException] = []
 
+    recorded_through: dict[str, int] = {}  # resume: the last seq the recorder holds per estimate key
+
     def publish(key: str, data: bytes) -> None:
         nonlocal final_diag_sent
+        if recorded_through and key in recorded_through:
+            if decode(Header, data).seq <= recorded_through[key]:
+                return  # the recorder has it from the estimator before this one
         if key == eos_key and not final_diag_sent:  # diagnostics go out before the end markers
             ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, step_us, final=True, queries=query_counts))
             final_diag_sent = True
@@ -630,9 +643,11 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
               for k in (keys.odom, keys.scan)]
     readers = [threading.Thread(target=read_inputs, args=(sub, k), name=f"estimator {keys.suffix(k)}", daemon=True)
                for sub, k in inputs]
+    ctx.subscribe(keys.ns + "/eos/*")
+    if resume:
+        recorded_through.update(await asyncio.to_thread(_catch_up, ctx.session, keys, logic, acker, lock))
     for t in readers:
         t.start()
-    ctx.subscribe(keys.ns + "/eos/*")
     queryable = ctx.session.declare_queryable(keys.estimate_state, on_query)
     await pose_pubs.wait_matching([keys.estimate_pose], timeout=5.0, required=False)
     await ctx.pubs.wait_matching(others, timeout=5.0, required=False)
@@ -675,6 +690,35 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
         answering.cancel()
         queryable.undeclare()
         acker.undeclare()
+
+
+def _catch_up(session, keys, logic: EstimatorLogic, acker, lock) -> dict[str, int]:
+    """Feed ``logic`` every input the recorder holds, acknowledging each; returns the last seq the
+    recorder holds on each estimate key."""
+    parts, last_seq = {}, {}
+    import zenoh
+
+    # every part: the default consolidation would keep only the latest reply on the key
+    for reply in session.get(keys.recorder_inputs, timeout=120.0, consolidation=zenoh.ConsolidationMode.NONE):
+        if reply.ok is None:
+            why = reply.err.payload.to_bytes().decode(errors="replace")
+            raise ZslamError(f"cannot resume: the recorder says {why}")
+        body = json.loads(reply.ok.payload.to_bytes())
+        parts[body["part"]] = body["inputs"]
+        last_seq.update(body.get("last_seq", {}))
+        expected = body["parts"]
+    if not parts or sorted(parts) != list(range(expected)):
+        raise ZslamError("cannot resume: no complete answer from the recorder on recorder/inputs")
+    n = 0
+    with lock:
+        for part in range(expected):
+            for key, text in parts[part]:
+                logic.on_input(key, text.encode())
+                acker.received(key)
+                n += 1
+    acker.send()
+    log.warning("resumed: caught up on %d recorded inputs", n)
+    return last_seq
 
 
 def _diag(logic: EstimatorLogic, step_us: list[float], final: bool = False, queries: dict | None = None) -> bytes:

@@ -98,6 +98,7 @@ class McapRecorder:
         if self._pending:
             self._writer.flush()
             self._pending = 0
+        self._file.flush()  # to the OS: a reader of the file (a resuming estimator's inputs) sees it
 
     def finish(self, extra_metadata: dict[str, str] | None = None) -> None:
         self.flush()

@@ -15,6 +15,7 @@ import re
 import signal
 import socket
 import threading
+import time
 
 import msgspec
 import zenoh
@@ -309,12 +310,15 @@ class FlowControl:
     """A source's half of flow control: before each put on a key, wait until every consumer of
     that key has acknowledged all but ``window`` of the messages sent on it, so no queue between
     them ever holds more than the window, however slow or paused the consumer is. A consumer
-    whose liveliness token goes away is an error (its data would be lost), never a timeout.
+    whose liveliness token goes away is an error (its data would be lost), never a timeout; with
+    ``grace`` > 0 only once it has stayed away that long (a restarted consumer comes back and
+    resumes from the recorder, acknowledging again from where the last one was).
 
     ``consumers`` maps a node name to the key suffixes it consumes (e.g. ``{"estimator": ["odom"]}``).
     """
 
-    def __init__(self, session: zenoh.Session, keys, consumers: dict[str, list[str]], window: int = WINDOW):
+    def __init__(self, session: zenoh.Session, keys, consumers: dict[str, list[str]], window: int = WINDOW,
+                 grace: float = 0.0):
         self.keys = keys
         self.window = window
         self.consumers = {n: set(s) for n, s in consumers.items()}
@@ -322,6 +326,8 @@ class FlowControl:
         self._acked = {n: {} for n in self.consumers}
         self._seen_alive: set[str] = set()
         self.gone: set[str] = set()
+        self._gone_since: dict[str, float] = {}
+        self.grace = grace
         self._session = session
         self._loop = asyncio.get_running_loop()
         self._changed = asyncio.Event()
@@ -366,8 +372,10 @@ class FlowControl:
             return
         if sample.kind == zenoh.SampleKind.PUT:
             self._seen_alive.add(name)
+            self.gone.discard(name)
         elif name in self._seen_alive:
             self.gone.add(name)
+            self._gone_since[name] = time.monotonic()
             self._wake()
 
     def _lagging(self, suffix: str, ahead: int) -> list[str]:
@@ -380,7 +388,8 @@ class FlowControl:
             lagging = self._lagging(suffix, ahead)
             if not lagging:
                 return True
-            dead = [c for c in lagging if c in self.gone]
+            now = time.monotonic()
+            dead = [c for c in lagging if c in self.gone and now - self._gone_since[c] >= self.grace]
             if dead:
                 raise ZslamError(f"{', '.join(dead)} went away with {suffix} messages not taken")
             if stop is not None and stop.is_set():

@@ -53,7 +53,7 @@ class SensorLogic:
                                                       last_seq=seq, last_stamp_ns=stamp))]
 
 
-async def run(ctx, scenario: Scenario, flow: dict[str, list[str]] | None = None) -> int:
+async def run(ctx, scenario: Scenario, flow: dict[str, list[str]] | None = None, flow_grace: float = 0.0) -> int:
     """Scans from the sim's true poses, acknowledged on ``ack/sensor``; ``flow`` as for the sim."""
     keys = ctx.keys
     logic = SensorLogic(scenario, keys)
@@ -64,7 +64,7 @@ async def run(ctx, scenario: Scenario, flow: dict[str, list[str]] | None = None)
     await ctx.pubs.wait_matching(ctx.pubs.declare({
         keys.scan: "RangeBearingScan", keys.truth_associations: "TruthAssociations",
         keys.eos("sensor"): "EndOfStream"}), required=False)
-    fc = FlowControl(ctx.session, keys, flow or {})
+    fc = FlowControl(ctx.session, keys, flow or {}, grace=flow_grace)
     ctx.ready()
     last_pose = None
     sent = (-1, -1)  # (seq, stamp) of the last scan published

@@ -66,7 +66,8 @@ class SimLogic:
         return out
 
 
-async def run(ctx, scenario: Scenario, rate: float, wait_for=(), flow: dict[str, list[str]] | None = None) -> int:
+async def run(ctx, scenario: Scenario, rate: float, wait_for=(), flow: dict[str, list[str]] | None = None,
+              flow_grace: float = 0.0) -> int:
     """Publish the scenario's run; ``rate`` is sim time per real time (0: as fast as possible).
     ``wait_for``: nodes whose liveliness to wait for before starting. ``flow``: consumers and the
     keys they acknowledge; the sim stays a window ahead of each and sends its end markers only
@@ -77,7 +78,7 @@ async def run(ctx, scenario: Scenario, rate: float, wait_for=(), flow: dict[str,
     await ctx.wait_for_nodes(wait_for)
     await pubs.wait_matching(pubs.declare({keys.truth_landmarks: "LandmarkLayout", keys.truth_pose: "Pose2D",
                                            keys.odom: "Odometry", keys.eos("sim"): "EndOfStream"}))
-    fc = FlowControl(ctx.session, keys, flow or {})
+    fc = FlowControl(ctx.session, keys, flow or {}, grace=flow_grace)
     sent: dict[str, tuple[int, int]] = {}  # key -> (seq, stamp) of the last message published
 
     async def publish(key, msg) -> bool:

@@ -42,6 +42,7 @@ class Keys:
         self.estimate_map = p + "estimate/map"
         self.estimate_stats = p + "estimate/stats"
         self.estimate_state = p + "estimate/state"
+        self.recorder_inputs = p + "recorder/inputs"  # queryable: the inputs recorded so far
         self.all = p + "**"
         self.estimates = p + "estimate/**"
 

@@ -5,6 +5,7 @@ import json
 import math
 import os
 import pathlib
+import random
 import signal
 import subprocess
 import sys
@@ -243,8 +244,10 @@ def _pid_of(parent, node):
 
 @pytest.mark.parametrize("victim", ["estimator", "recorder"])
 def test_a_killed_node_is_named_and_the_log_stays_readable(ns, tmp_path, victim):
+    """Without restarts (an estimator is restarted by default: the next test), a killed node ends
+    the run, named."""
     out = tmp_path / "run.mcap"
-    proc, _ = launch(ns, out, "--rate", "1", "--duration", "60")
+    proc, _ = launch(ns, out, "--rate", "1", "--duration", "60", "--estimator-restarts", "0")
     def logged_odom():
         return summarize(out)["channels"].get(f"{ns}/odom", {}).get("count", 0)
 
@@ -693,6 +696,34 @@ def test_a_flood_of_a_hundred_thousand_hostile_messages_over_zenoh_leaves_the_es
     assert estimator.wait(timeout=60) in (0, 130)
     router.send_signal(signal.SIGINT)
     assert router.wait(timeout=30) == 0
+
+
+@pytest.mark.parametrize("rate", ["0", "20"])
+def test_a_sigkilled_estimator_is_restarted_and_the_log_equals_an_uninterrupted_run(ns, tmp_path, rate):
+    """SIGKILL of the estimator at a random point of the run (flat out, and at 20x real time):
+    the launcher restarts it, it resumes from the recorder's inputs, and the log's estimates are
+    byte for byte those of a run nobody killed; the run is complete and exits 0."""
+    kill_after = random.Random().randint(50, 4000)  # estimates seen before the kill (of 6,001 poses)
+    out = tmp_path / "killed.mcap"
+    proc, endpoint = launch(ns, out, "--rate", rate, "--duration", "300")
+    session = zenoh.open(zenoh_config("client", [endpoint]))
+    try:
+        seen = []
+        sub = session.declare_subscriber(f"{ns}/estimate/pose", lambda s: seen.append(1))
+        wait_for(lambda: len(seen) >= kill_after or proc.poll() is not None, 120, f"{kill_after} estimates")
+        sub.undeclare()
+    finally:
+        session.close()
+    victim = _pid_of(proc, "estimator")
+    os.kill(victim, signal.SIGKILL)
+    rc, stdout, stderr = finish(proc, timeout=300)
+    assert rc == 0 and "complete: every stream" in stdout, (kill_after, stderr[-3000:])
+    assert "restarting it to resume" in stderr and "resumed: caught up on" in stderr, stderr[-3000:]
+    clean = tmp_path / "clean.mcap"
+    rc, _, stderr = finish(launch(ns, clean, "--rate", "0", "--duration", "300")[0])
+    assert rc == 0, stderr
+    assert compare(clean, out) is None, kill_after
+    assert data_counts(clean) == data_counts(out)
 
 
 def _ip(*argv) -> subprocess.CompletedProcess:

@@ -21,7 +21,7 @@ import time
 import zenoh
 
 from nodes.runtime import open_session, zenoh_config
-from nodes.support import DEFAULT_ENDPOINT, PARENT_ENV, add_zenoh_arguments
+from nodes.support import DEFAULT_ENDPOINT, PARENT_ENV, add_zenoh_arguments, log
 from schemas import (
     Keys,
     LandmarkLayout,
@@ -38,6 +38,7 @@ from zslam.logread import LogCheck, LogReader
 
 INTERRUPT_GRACE_S = 20.0  # after Ctrl-C, how long the nodes may take to finish from the end markers
 NODE_ORDER = ("sim", "sensor", "estimator", "viewer", "recorder")  # shutdown order
+RESTART_GRACE_S = 60.0  # how long the sources wait for a restarted estimator to come back
 EXPECTED_EOS = ["sim:truth/pose", "sim:odom", "sensor:scan", "estimator:estimate/pose",
                 "estimator:estimate/map", "estimator:estimate/stats"]
 
@@ -143,6 +144,8 @@ async def launch(args) -> int:
         conf = zenoh_config("router", (), listen, own, low_latency=not args.zenoh_config)
     if not (args.wait > 0 and math.isfinite(args.wait)):
         raise ZslamError("--wait must be > 0")
+    if args.estimator_restarts < 0:
+        raise ZslamError("--estimator-restarts must be >= 0")
     for name in ("sim", "sensor", "estimator", "recorder", *(["viewer"] if args.view else [])):
         if args.zenoh_config and name not in args.elsewhere:
             common.zenoh_config_of(args.zenoh_config, name)  # every node's file exists before anything starts
@@ -179,6 +182,9 @@ async def launch(args) -> int:
                                **{v: ["truth/pose", "odom"] for v in viewing}})
         sensor_flow = _flow_args({"estimator": ["scan"], "recorder": ["scan", "truth/associations"],
                                   **{v: ["scan", "truth/associations"] for v in viewing}})
+        if args.estimator_restarts:  # the sources wait for a restarted estimator instead of failing
+            grace = ["--flow-grace", str(RESTART_GRACE_S)]
+            sim_flow, sensor_flow = sim_flow + grace, sensor_flow + grace
         if "estimator" not in args.elsewhere:
             nodes["estimator"] = Node("estimator", node_argv("estimator", args, endpoint_args,
                                                              scen + estimator_args), env)
@@ -192,8 +198,22 @@ async def launch(args) -> int:
         nodes["sim"] = Node("sim", node_argv("sim", args, endpoint_args, scen + [
             "--rate", str(args.rate), "--duration", str(scenario.duration), *waits, *sim_flow]), env)
         failure = await _wait_alive(nodes, watcher, (*nodes, *args.elsewhere), stop, timeout=args.wait)
+        restarts = {"left": args.estimator_restarts}
+
+        def restart(name: str) -> bool:
+            """Start a node that died again, resuming (the estimator, within its retries)."""
+            if name != "estimator" or restarts["left"] <= 0 or "estimator" in args.elsewhere:
+                return False
+            restarts["left"] -= 1
+            dead = nodes["estimator"]
+            log.warning("node estimator died (exit code %s): restarting it to resume from the recorder (%d "
+                        "restart(s) left)", dead.returncode, restarts["left"])
+            nodes["estimator"] = Node("estimator", [*dead.argv, *([] if "--resume" in dead.argv else ["--resume"])],
+                                      env)
+            return True
+
         if failure is None and not stop.is_set():
-            failure = await _monitor(nodes, watcher, stop, progress, scenario, args.rate)
+            failure = await _monitor(nodes, watcher, stop, progress, scenario, args.rate, restart)
     finally:
         progress.close()
         for name in NODE_ORDER:
@@ -242,7 +262,7 @@ async def _wait_alive(nodes, watcher, names, stop, timeout) -> str | None:
     return None
 
 
-async def _monitor(nodes, watcher, stop, progress, scenario, rate) -> str | None:
+async def _monitor(nodes, watcher, stop, progress, scenario, rate, restart=lambda name: False) -> str | None:
     """Watch the run; returns a failure message or None when every node finished cleanly."""
     budget = (scenario.duration / rate if rate > 0 else scenario.duration) + 60.0
     deadline = time.monotonic() + budget
@@ -258,6 +278,8 @@ async def _monitor(nodes, watcher, stop, progress, scenario, rate) -> str | None
             node = nodes.get(name)
             rc = node.returncode if node else None
             if rc is not None and rc != 0 and not node.signalled:
+                if restart(name):
+                    continue
                 return f"node {name} died (exit code {rc}); stopped the others"
         if all(n.returncode is not None for n in nodes.values()):
             return None
@@ -328,6 +350,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--elsewhere", action="append", default=[], choices=["estimator", "sensor"],
                         help="a node started on another host (zslam node NAME --connect EP --scenario S): not "
                              "started here; the run waits for it to come up (repeatable)")
+    parser.add_argument("--estimator-restarts", type=int, default=3, metavar="N",
+                        help="restart an estimator that dies up to N times; each resumes from the recorder's "
+                             "inputs, so the log's estimates equal an uninterrupted run (default 3, 0: never)")
     parser.add_argument("--wait", type=float, default=60.0,
                         help="seconds to wait for every node to come up (default 60)")
     common.add_estimator_arguments(parser)

@@ -31,6 +31,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--flow", action="append", default=[], metavar="NODE=KEY[,KEY]",
                         help="sim, sensor: flow control, stay a window ahead of NODE's acknowledged count of "
                              "these keys (repeatable; launch sets it)")
+    parser.add_argument("--flow-grace", type=float, default=0.0, metavar="S",
+                        help="sim, sensor: a consumer that goes away may come back within S seconds (a restarted "
+                             "estimator) before the run fails (default 0)")
+    parser.add_argument("--resume", action="store_true",
+                        help="estimator: take over a run whose estimator died: catch up on the inputs the "
+                             "recorder holds, publishing only the estimates it lacks")
     parser.add_argument("--slow-ms", type=float, default=0.0, help=argparse.SUPPRESS)  # test hook: estimator
     add_zenoh_arguments(parser)
 
@@ -50,12 +56,12 @@ def run(args) -> int:
         if args.duration is not None:
             scenario.duration = args.duration
         flow = parse_flow(args.flow)
-        body = lambda ctx: sim.run(ctx, scenario, args.rate, args.wait_for, flow)
+        body = lambda ctx: sim.run(ctx, scenario, args.rate, args.wait_for, flow, args.flow_grace)
     elif args.name == "sensor":
         from nodes import sensor
 
         flow = parse_flow(args.flow)
-        body = lambda ctx: sensor.run(ctx, scenario, flow)
+        body = lambda ctx: sensor.run(ctx, scenario, flow, args.flow_grace)
     elif args.name == "estimator":
         from threadpoolctl import threadpool_limits
 
@@ -63,7 +69,8 @@ def run(args) -> int:
 
         threadpool_limits(1)  # one BLAS thread: the pipeline's processes share the cores
         cfg = scenario.estimator
-        body = lambda ctx: estimator.run(ctx, cfg, scenario.robot.initial_pose, slow_ms=args.slow_ms)
+        body = lambda ctx: estimator.run(ctx, cfg, scenario.robot.initial_pose, slow_ms=args.slow_ms,
+                                         resume=args.resume)
     elif args.name == "viewer":
         try:
             from nodes import viewer
