@@ -5,6 +5,9 @@ import logging
 import pathlib
 
 import msgspec
+from mcap.exceptions import EndOfFile
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from schemas import Header, Keys, json_schema
@@ -106,3 +109,18 @@ class McapRecorder:
             self._writer.add_metadata("zslam.recorder", extra_metadata)
         self._writer.finish()
         self._file.close()
+
+
+def read_back(path: str | pathlib.Path):
+    """(topic, sequence, data) of every message in a file a :class:`McapRecorder` is still
+    writing, up to its last flush (the recorder reads its own file back; no summary yet)."""
+    with open(path, "rb") as f:
+        topics: dict[int, str] = {}
+        try:
+            for record in StreamReader(f).records:
+                if isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, Message):
+                    yield topics[record.channel_id], record.sequence, record.data
+        except EndOfFile:  # the end of what was flushed
+            return

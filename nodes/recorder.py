@@ -9,7 +9,7 @@ import logging
 import time
 
 from nodes.foxglove import FoxgloveChannels
-from nodes.mcapwriter import McapRecorder
+from nodes.mcapwriter import McapRecorder, read_back
 from nodes.reorder import CompletionTracker
 from nodes.runtime import TIMEOUT, Acker
 from schemas import EndOfStream, Header, SchemaError, decode
@@ -113,12 +113,10 @@ def _answer_inputs(query, rec: McapRecorder, out_path: str, keys) -> None:
     """Reply to ``recorder/inputs``: every odom and scan recorded so far, in the order recorded,
     and the last seq recorded on each estimate key, read back from the file (flushed first), so
     the recorder holds no copy of its inputs. Replies are numbered parts of JSON."""
-    from zslam.logread import LogReader
-
     try:
         rec.flush()
         inputs, last_seq = [], {}
-        for topic, _, seq, data in LogReader(out_path).messages():
+        for topic, seq, data in read_back(out_path):
             if topic in (keys.odom, keys.scan):
                 inputs.append((topic, data.decode()))
             elif topic.startswith(keys.ns + "/estimate/"):

@@ -11,7 +11,7 @@ from mcap.reader import make_reader
 
 from nodes.inprocess import generate_inputs, run_estimator
 from nodes.mcapwriter import McapRecorder
-from schemas import Keys
+from schemas import Keys, Odometry, encode
 from tests.helpers import small_scenario
 from zslam.diff import compare
 from zslam.info import summarize
@@ -102,3 +102,24 @@ def test_in_process_replay_reproduces_the_estimates(tmp_path):
     replay_in_process(ReplayInputs(tmp_path / "a.mcap", scenario_override=None), tmp_path / "b.mcap")
     # the log stores only a minimal scenario attachment; its [estimator] defaults are the run's too
     assert compare(tmp_path / "a.mcap", tmp_path / "b.mcap") is None
+
+
+def test_a_recorder_reads_its_own_file_back_up_to_its_last_flush(tmp_path):
+    """What a resuming estimator is served: the messages flushed so far, without a summary."""
+    from nodes.mcapwriter import read_back
+
+    keys = Keys("t")
+    path = tmp_path / "live.mcap"
+    rec = McapRecorder(path, keys, {})
+    odom = lambda i: encode(Odometry(stamp_ns=i + 1, seq=i, v=0.1, omega=0.0, dt=0.1))
+    for i in range(5):
+        rec.write(keys.odom, odom(i))
+    rec.flush()
+    assert [(t, s) for t, s, _ in read_back(path)] == [(keys.odom, i) for i in range(5)]
+    for i in range(5, 9):
+        rec.write(keys.odom, odom(i))
+    assert len(list(read_back(path))) == 5  # not flushed yet
+    rec.flush()
+    assert [d for *_, d in read_back(path)] == [odom(i) for i in range(9)]
+    rec.finish()
+    assert len(list(read_back(path))) == 9
