@@ -168,9 +168,30 @@ def test_acl_configs_are_private_per_node_and_a_directory_missing_one_is_a_one_l
     sim_puts = next(r for r in rules["rules"] if r["id"] == "sim puts")["key_exprs"]
     assert "lab/robot1/odom" in sim_puts and not any("estimate" in k for k in sim_puts)
     (acl / "sensor.json5").unlink()
-    res = subprocess.run([sys.executable, "-m", "zslam", "launch", "--zenoh-config", str(acl), "--duration", "1"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    res = subprocess.run([sys.executable, "-m", "zslam", "launch", "--zenoh-config", str(acl), "--ns", "lab/robot1",
+                          "--duration", "1"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "without sensor.json5" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    res = subprocess.run([sys.executable, "-m", "zslam", "launch", "--zenoh-config", str(acl), "--ns", "other"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "grants nothing in namespace 'other'" in res.stderr
     res = subprocess.run([sys.executable, "-m", "zslam", "acl", "--out", str(tmp_path / "x"), "--ns", "bad/**"],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "invalid namespace" in res.stderr
+
+
+def test_the_example_zenoh_configs_parse_and_the_acl_example_has_the_generators_rules():
+    """examples/zenoh: what the README shows; the ACL example must not drift from `zslam acl`."""
+    from nodes.runtime import zenoh_config
+    from zslam.acl import acl_rules
+
+    examples = ROOT / "examples" / "zenoh"
+    for path in [*examples.glob("*.json5"), *(examples / "acl").glob("*.json5")]:
+        zenoh_config("client", ["tcp/127.0.0.1:7447"], (), str(path))  # Zenoh's own parser takes it
+    router = (examples / "acl" / "router.json5").read_text()
+    control = json.loads(router[router.index("{"):])["access_control"]
+    rules, subjects, policies = acl_rules("zslam")
+    assert (control["rules"], control["subjects"], control["policies"]) == (rules, subjects, policies)
+    users = dict(line.split(":", 1) for line in (examples / "acl" / "users.txt").read_text().split())
+    for name, password in users.items():
+        conf = (examples / "acl" / f"{name}.json5").read_text()
+        assert json.loads(conf[conf.index("{"):])["transport"]["auth"]["usrpwd"]["password"] == password

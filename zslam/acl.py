@@ -85,6 +85,19 @@ def write_configs(out: pathlib.Path, ns: str) -> dict[str, pathlib.Path]:
     return paths
 
 
+def check_namespace(config_dir, ns: str) -> None:
+    """Refuse a directory whose router ACL grants nothing in namespace ``ns`` (every node would
+    wait for rights it never gets)."""
+    router = pathlib.Path(config_dir) / "router.json5"
+    try:
+        text = router.read_text()
+    except OSError:
+        return
+    if "access_control" in text and f'"{ns}/' not in text:
+        raise ZslamError(f"the access control in {router} grants nothing in namespace {ns!r}: "
+                         f"write configs for it with zslam acl --out DIR --ns {ns}")
+
+
 def add_arguments(parser) -> None:
     parser.description = ("Writes Zenoh configs for access control into --out: router.json5 (deny by default; each "
                           "node may put only its own keys, an outside viewer may only subscribe to estimate/** and "

@@ -146,6 +146,10 @@ async def launch(args) -> int:
         raise ZslamError("--wait must be > 0")
     if args.estimator_restarts < 0:
         raise ZslamError("--estimator-restarts must be >= 0")
+    if args.zenoh_config and pathlib.Path(args.zenoh_config).is_dir():
+        from zslam.acl import check_namespace
+
+        check_namespace(args.zenoh_config, args.ns)
     for name in ("sim", "sensor", "estimator", "recorder", *(["viewer"] if args.view else [])):
         if args.zenoh_config and name not in args.elsewhere:
             common.zenoh_config_of(args.zenoh_config, name)  # every node's file exists before anything starts
