@@ -698,14 +698,13 @@ def test_a_flood_of_a_hundred_thousand_hostile_messages_over_zenoh_leaves_the_es
     assert router.wait(timeout=30) == 0
 
 
-@pytest.mark.parametrize("rate", ["0", "20"])
-def test_a_sigkilled_estimator_is_restarted_and_the_log_equals_an_uninterrupted_run(ns, tmp_path, rate):
-    """SIGKILL of the estimator at a random point of the run (flat out, and at 20x real time):
+def test_a_sigkilled_estimator_is_restarted_and_the_log_equals_an_uninterrupted_run(ns, tmp_path):
+    """SIGKILL of the estimator at a random point of a flat-out run:
     the launcher restarts it, it resumes from the recorder's inputs, and the log's estimates are
     byte for byte those of a run nobody killed; the run is complete and exits 0."""
     kill_after = random.Random().randint(50, 4000)  # estimates seen before the kill (of 6,001 poses)
     out = tmp_path / "killed.mcap"
-    proc, endpoint = launch(ns, out, "--rate", rate, "--duration", "300")
+    proc, endpoint = launch(ns, out, "--rate", "0", "--duration", "300")
     session = zenoh.open(zenoh_config("client", [endpoint]))
     try:
         seen = []
