@@ -117,6 +117,7 @@ class EstimatorLogic:
         self.prepare_ahead = prepare_ahead and self.ekf is not None
         self._prepared = None  # (event, processed count, PreparedPredict, encoded pose)
         self.prepared_used = self.prepared_discarded = 0
+        self._landmark_count = 0  # published landmarks: only a scan changes the map
 
     @property
     def filter(self):
@@ -349,6 +350,7 @@ class EstimatorLogic:
             out.append(self._emit(self.keys.estimate_pose, pose, data))
         else:
             res, assoc, ignored = self._update(msg)
+            self._landmark_count = len(self._published_ids())
             self.input_seq["scan"] = msg.seq
             # the pose goes out first: it is what latency-sensitive subscribers wait for
             out.append(self._emit(self.keys.estimate_pose, self._pose_message(msg.stamp_ns)))
@@ -427,11 +429,11 @@ class EstimatorLogic:
 
     def _pose_message(self, stamp_ns: int, pose=None, pose_cov=None, odom_seq: int | None = None) -> PoseEstimate:
         """The estimate now, or with the given pose, covariance and odometry seq."""
-        x, y, th = (float(v) for v in (self.filter.pose if pose is None else pose))
+        x, y, th = (self.filter.pose if pose is None else pose).tolist()
         cov = self.filter.pose_cov if pose_cov is None else pose_cov
         return PoseEstimate(
             stamp_ns=stamp_ns, seq=self._next_seq(self.keys.estimate_pose), x=x, y=y, theta=th,
-            covariance=cov.ravel().tolist(), landmark_count=len(self._published_ids()),
+            covariance=cov.ravel().tolist(), landmark_count=self._landmark_count,
             input_seq=InputSeq(odom=self.input_seq["odom"] if odom_seq is None else odom_seq,
                                scan=self.input_seq["scan"]))
 

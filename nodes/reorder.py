@@ -15,7 +15,7 @@ Nothing here reads a clock: stall decisions are taken by the caller.
 """
 
 import heapq
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 RANKS = {"odom": 0, "scan": 1}
 INPUT_STREAMS = tuple(RANKS)
@@ -116,20 +116,20 @@ class StreamSequencer:
 
 
 
-@dataclass(order=True)
+@dataclass
 class Event:
     stamp_ns: int
     rank: int
     seq: int
-    stream: str = field(compare=False)
-    item: object = field(compare=False)
-    late: bool = field(default=False, compare=False)
+    stream: str
+    item: object
+    late: bool = False
 
 
 class ReorderBuffer:
     def __init__(self, streams=INPUT_STREAMS):
         self.streams = tuple(streams)
-        self._heap: list[Event] = []
+        self._heap: list[tuple[int, int, int, Event]] = []  # (stamp_ns, rank, seq, event): release order
         self.watermark: dict[str, int | None] = {s: None for s in self.streams}
         self.ended: dict[str, bool] = {s: False for s in self.streams}
         self.stalled: dict[str, bool] = {s: False for s in self.streams}
@@ -151,12 +151,12 @@ class ReorderBuffer:
         if self._released is not None and (stamp_ns, ev.rank) < self._released:
             ev.late = True
             return None, ev
-        heapq.heappush(self._heap, ev)
+        heapq.heappush(self._heap, (stamp_ns, ev.rank, seq, ev))
         return None, None
 
     def peek(self) -> Event | None:
         """The next event to be released, if any (without releasing it)."""
-        return self._heap[0] if self._heap else None
+        return self._heap[0][3] if self._heap else None
 
     def end(self, stream: str) -> None:
         """The stream will send nothing more."""
@@ -177,7 +177,7 @@ class ReorderBuffer:
 
     def head_blockers(self) -> list[str]:
         """The streams the next event waits for."""
-        return self._blockers(self._heap[0]) if self._heap else []
+        return self._blockers(self._heap[0][3]) if self._heap else []
 
     def stall(self, stream: str) -> None:
         """Stop waiting for ``stream`` (declared dead by the caller) until it delivers again."""
@@ -186,8 +186,8 @@ class ReorderBuffer:
     def pop_ready(self, flush: bool = False) -> list[Event]:
         """Release every event whose turn has come (all of them with ``flush``)."""
         out = []
-        while self._heap and (flush or not self._blockers(self._heap[0])):
-            ev = heapq.heappop(self._heap)
+        while self._heap and (flush or not self._blockers(self._heap[0][3])):
+            ev = heapq.heappop(self._heap)[3]
             self._released = (ev.stamp_ns, ev.rank)
             out.append(ev)
         return out

@@ -16,7 +16,7 @@ import numpy as np
 import scipy.linalg.cython_blas as _cython_blas
 
 _c_int_p = ctypes.POINTER(ctypes.c_int)
-_c_double_p = ctypes.POINTER(ctypes.c_double)
+_c_double_p = ctypes.c_void_p  # arrays go in by address (a.ctypes.data): a cast costs more than the call
 _c_char_p = ctypes.c_char_p
 
 _PyCapsule_GetPointer = ctypes.pythonapi.PyCapsule_GetPointer
@@ -45,11 +45,12 @@ _dsyr2k = _function(
     "dsyr2k", _c_char_p, _c_char_p, _c_int_p, _c_int_p, _c_double_p, _c_double_p, _c_int_p,
     _c_double_p, _c_int_p, _c_double_p, _c_double_p, _c_int_p,
 )
+_ONE = ctypes.c_double(1.0)
 NATIVE = _dsyrk is not None and _dsyr2k is not None  # False: the NumPy fallback is in use
 
 
-def _ptr(a: np.ndarray):
-    return a.ctypes.data_as(_c_double_p)
+def _ptr(a: np.ndarray) -> int:
+    return a.ctypes.data
 
 
 def _check(buf: np.ndarray, n: int, *factors: np.ndarray) -> None:
@@ -76,7 +77,7 @@ def syrk_lower(buf: np.ndarray, n: int, a: np.ndarray, alpha: float) -> None:
     ld = ctypes.c_int(buf.shape[1])
     _dsyrk(b"U", b"T", ctypes.byref(ctypes.c_int(n)), ctypes.byref(ctypes.c_int(k)),
            ctypes.byref(ctypes.c_double(alpha)), _ptr(a), ctypes.byref(ctypes.c_int(k)),
-           ctypes.byref(ctypes.c_double(1.0)), _ptr(buf), ctypes.byref(ld))
+           ctypes.byref(_ONE), _ptr(buf), ctypes.byref(ld))
 
 
 def syr2k_lower(buf: np.ndarray, n: int, a: np.ndarray, b: np.ndarray, alpha: float) -> None:
@@ -95,4 +96,4 @@ def syr2k_lower(buf: np.ndarray, n: int, a: np.ndarray, b: np.ndarray, alpha: fl
     kk = ctypes.c_int(k)
     _dsyr2k(b"U", b"T", ctypes.byref(ctypes.c_int(n)), ctypes.byref(kk),
             ctypes.byref(ctypes.c_double(alpha)), _ptr(a), ctypes.byref(kk), _ptr(b), ctypes.byref(kk),
-            ctypes.byref(ctypes.c_double(1.0)), _ptr(buf), ctypes.byref(ld))
+            ctypes.byref(_ONE), _ptr(buf), ctypes.byref(ld))

@@ -3,7 +3,8 @@
 The covariance lives in a preallocated buffer that grows by doubling; every operation works in
 place on its leading ``n x n`` block:
 
-- predict touches only the robot rows and columns (O(n));
+- predict changes the pose block and defers the robot-landmark block (O(1); the product of the
+  motion Jacobians is applied to it once, before the next read);
 - a scan's observations of known landmarks are stacked into one update whose Jacobian touches only
   the columns involved; the covariance correction is one in-place symmetric rank-k BLAS update
   (``dsyrk``, O(k n^2), no n x n temporaries). Only the lower triangle of P is stored and updated,
@@ -28,9 +29,9 @@ from slamcore.consistency import chi2_quantile
 from slamcore.models import (
     inverse_observation,
     motion,
-    motion_jacobians,
-    process_noise,
-    range_bearing_jacobian,
+    motion_jacobian_entries,
+    propagate_pose_covariance,
+    range_bearing_entries,
 )
 
 
@@ -124,7 +125,7 @@ class PreparedPredict:
 
     pose: np.ndarray  # (3,) the new pose
     pose_cov: np.ndarray  # (3, 3) its covariance
-    cross: np.ndarray  # (n - 3, 3) the new landmark-robot covariance block
+    motion: np.ndarray  # (3, 3) the motion Jacobian, which the landmark-robot covariance goes through
     version: int
 
 
@@ -145,22 +146,36 @@ class UpdateResult:
 class _Covariance:
     """The state covariance in a capacity-sized buffer, of which only the lower triangle of the
     leading n x n block is valid (the upper one is stale): the in-place rank-k updates touch only
-    that triangle, and every read here mirrors it. The one place that knows this layout."""
+    that triangle, and every read here mirrors it. The one place that knows this layout.
+
+    Predicts are O(1): the landmark-pose cross covariance after predicts with motion Jacobians
+    F1 .. Fk is ``cross F1^T .. Fk^T = cross (Fk .. F1)^T``, so the product of the Jacobians is
+    kept (``_motion``) and applied to the n x 3 block once, before anything reads or changes it."""
 
     def __init__(self, size: int):
         self.buf = np.zeros((size, size))
+        self._motion: np.ndarray | None = None  # Fk .. F1 not yet applied to rows 3.. of columns 0..2
 
     @property
     def capacity(self) -> int:
         return self.buf.shape[0]
 
+    def _settle(self, n: int) -> None:
+        """Apply the pending motion to the landmark-pose cross covariance."""
+        if self._motion is not None:
+            cross = self.buf[3:n, :3]
+            cross[...] = cross @ self._motion.T
+            self._motion = None
+
     def full(self, n: int) -> np.ndarray:
         """The symmetric n x n matrix (a new array)."""
+        self._settle(n)
         low = np.tril(self.buf[:n, :n])
         return low + np.tril(low, -1).T
 
     def block(self, s: int, size: int) -> np.ndarray:
-        """The symmetric diagonal block ``[s:s+size, s:s+size]`` (a new array)."""
+        """The symmetric diagonal block ``[s:s+size, s:s+size]`` (a new array): the pose block
+        (s = 0, size 3) or a landmark's (not touched by the pending motion)."""
         blk = self.buf[s : s + size, s : s + size].copy()
         for i in range(1, size):
             blk[:i, i] = blk[i, :i]
@@ -169,6 +184,7 @@ class _Covariance:
     def columns(self, n: int, cols: np.ndarray) -> np.ndarray:
         """Full columns ``cols`` (n x len(cols)): rows at or below a column come from that column,
         rows above it from the transposed row."""
+        self._settle(n)
         P = self.buf[:n, :n]
         below = np.arange(n)[:, None] >= cols
         return np.where(below, P[:, cols], P[cols].T)
@@ -179,38 +195,41 @@ class _Covariance:
         P = self.buf
         return np.stack([P[s, s], P[s + 1, s], P[s + 1, s + 1]], axis=1)
 
-    def pose_cross(self, n: int) -> np.ndarray:
-        """The landmark-pose cross covariance (n-3 x 3), a view."""
-        return self.buf[3:n, :3]
-
-    def set_pose(self, n: int, pose_cov: np.ndarray, cross: np.ndarray) -> None:
-        """New pose block and landmark-pose cross covariance (rows 3..n, all below the diagonal)."""
+    def set_pose(self, n: int, pose_cov: np.ndarray, motion: np.ndarray) -> None:
+        """A predict: the new pose block, and the cross covariance to the landmarks (rows 3..n)
+        multiplied on the right by ``motion^T`` (applied when next needed)."""
         self.buf[:3, :3] = pose_cov
-        self.buf[3:n, :3] = cross
+        if n > 3:
+            self._motion = motion.copy() if self._motion is None else motion @ self._motion
 
     def append(self, n: int, rows: np.ndarray, block: np.ndarray) -> None:
         """Two new rows at index n: their covariance with the first n (2 x n) and their own block."""
+        self._settle(n)
         self.buf[n : n + 2, :n] = rows
         self.buf[n : n + 2, n : n + 2] = block
 
     def remove(self, s: int, n: int) -> None:
         """Drop rows and columns s, s+1 of the n x n block (later ones move down)."""
+        self._settle(n)
         P = self.buf
         P[s:n - 2, :n] = P[s + 2:n, :n]
         P[:n - 2, s:n - 2] = P[:n - 2, s + 2:n]
 
     def grow(self, size: int, n: int) -> None:
         """A larger buffer holding the same n x n block."""
+        self._settle(n)
         P = np.zeros((size, size))
         P[:n, :n] = self.buf[:n, :n]
         self.buf = P
 
     def add_outer(self, n: int, a: np.ndarray, alpha: float) -> None:
         """``P += alpha a a^T`` in place."""
+        self._settle(n)
         syrk_lower(self.buf, n, a, alpha)
 
     def add_symmetric_outer(self, n: int, a: np.ndarray, b: np.ndarray, alpha: float) -> None:
         """``P += alpha (a b^T + b a^T)`` in place."""
+        self._settle(n)
         syr2k_lower(self.buf, n, a, b, alpha)
 
 
@@ -330,7 +349,8 @@ class EkfSlam:
 
     # -- predict ------------------------------------------------------------------------------
     def predict(self, v: float, omega: float, dt: float, v_std=None, omega_std=None) -> None:
-        """Propagate the pose through the unicycle model; O(n), only robot rows/columns change.
+        """Propagate the pose through the unicycle model; O(1): the pose block changes, and the
+        robot-landmark covariance is brought up to date once, when next needed.
 
         ``v_std``/``omega_std`` override the configured control noise for this step (per message).
         """
@@ -343,24 +363,20 @@ class EkfSlam:
         for the scans' watermark) prepares it while idle and applies it when its turn comes.
         """
         cfg = self.config
-        n = self._n
         pose = self._mean[:3]
-        fx, fu = motion_jacobians(pose, v, omega, dt)
         new_pose = motion(pose, v, omega, dt)
+        a, b, *u = motion_jacobian_entries(float(pose[2]), v, omega, dt)
         if cfg.first_estimate_jacobians:
-            fx[0, 2] = self._predicted_xy[1] - new_pose[1]
-            fx[1, 2] = new_pose[0] - self._predicted_xy[0]
-        q = process_noise(
-            fu,
-            cfg.v_std if v_std is None else v_std,
-            cfg.omega_std if omega_std is None else omega_std,
-            cfg.pose_noise_std,
-        )
-        prr = fx @ self._block(0, 3) @ fx.T + q
-        cross = self._P.pose_cross(n) @ fx.T
-        if not (np.all(np.isfinite(new_pose)) and np.all(np.isfinite(prr)) and np.all(np.isfinite(cross))):
+            a = float(self._predicted_xy[1] - new_pose[1])
+            b = float(new_pose[0] - self._predicted_xy[0])
+        sv = cfg.v_std if v_std is None else v_std
+        sw = cfg.omega_std if omega_std is None else omega_std
+        pose_var = None if cfg.pose_noise_std is None else [s * s for s in cfg.pose_noise_std]
+        prr = propagate_pose_covariance(self._P.buf[:3, :3].tolist(), a, b, u, dt, sv * sv, sw * sw, pose_var)
+        if not math.isfinite(sum(new_pose.tolist()) + sum(prr[0]) + sum(prr[1]) + sum(prr[2])):
             raise np.linalg.LinAlgError("the predicted state is not finite")
-        return PreparedPredict(new_pose, 0.5 * (prr + prr.T), cross, self._version)
+        return PreparedPredict(new_pose, np.array(prr), np.array([[1.0, 0.0, a], [0.0, 1.0, b], [0.0, 0.0, 1.0]]),
+                               self._version)
 
     def apply_predict(self, prepared: "PreparedPredict") -> None:
         """Apply a prepared predict; refused if the state changed since it was prepared."""
@@ -370,7 +386,7 @@ class EkfSlam:
         self._version += 1
         self._mean[:3] = prepared.pose
         self._predicted_xy[:] = prepared.pose[:2]
-        self._P.set_pose(n, prepared.pose_cov, prepared.cross)
+        self._P.set_pose(n, prepared.pose_cov, prepared.motion)
 
     # -- update ---------------------------------------------------------------------------------
     def update(self, observations, range_std=None, bearing_std=None) -> UpdateResult:
@@ -395,71 +411,87 @@ class EkfSlam:
 
     def _stacked_update(self, obs, r_var: float, b_var: float, scan_index: list[int]) -> UpdateResult:
         """One stacked, gated update with sightings ``obs`` of mapped landmarks (``scan_index``:
-        their indices in the scan)."""
+        their indices in the scan). A scan is a few sightings, so the per-sighting work (the
+        Jacobian rows, innovations and the gate) is done on floats and only the products with
+        the covariance in NumPy and BLAS."""
         if not obs:
             return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0)
         n = self._n
         mean = self._mean
+        cfg = self.config
         slot_of = self._slot
         obs_slots = [slot_of[ob.landmark_id] for ob in obs]
         slots = sorted(set(obs_slots))
+        cols = [0, 1, 2]
+        for s in slots:
+            cols += (s, s + 1)
         col_of = {s: 3 + 2 * j for j, s in enumerate(slots)}
-        k = len(obs)
-        table = np.array([(s, ob.range, ob.bearing, *ob.variances(r_var, b_var)) for s, ob in zip(obs_slots, obs)])
-        z = table[:, 1:3]
-        oc = np.array([col_of[s] for s in obs_slots])
-        cols_arr = np.array([0, 1, 2, *(x for s in slots for x in (s, s + 1))])
-        cfg = self.config
-        x = mean[cols_arr]
-        first = self._first[cols_arr] if cfg.first_estimate_jacobians or cfg.observability_constrained else None
-        if cfg.observability_constrained:
-            Hc, nu = _linearize(x, oc, z)
-            _constrain_observability(Hc, oc, self._predicted_xy, first[oc], first[oc + 1])
-        elif first is not None:
-            at = first.copy()
-            at[:2] = self._predicted_xy
-            Hc, nu = _linearize(x, oc, z, at)
-            if cfg.constrain_when_first_estimate_off:
-                off = np.hypot(x[oc] - first[oc], x[oc + 1] - first[oc + 1])
-                near = off > cfg.constrain_when_first_estimate_off * np.hypot(x[oc] - x[0], x[oc + 1] - x[1])
-                if near.any():
-                    Hoc, _ = _linearize(x, oc, z)
-                    _constrain_observability(Hoc, oc, self._predicted_xy, first[oc], first[oc + 1])
-                    rows = np.repeat(near, 2)
-                    Hc[rows] = Hoc[rows]
-        else:
-            Hc, nu = _linearize(x, oc, z)
-        Pc = self._columns(slots)  # n x c, columns in the order of cols_arr
-        Pcc = Pc[cols_arr]
-        S = Hc @ Pcc @ Hc.T
-        R = table[:, 3:].reshape(2 * k)
+        cols_arr = np.array(cols)
+        c, k = len(cols), len(obs)
+        x = mean[cols_arr].tolist()
+        xr, yr, th = x[0], x[1], x[2]
+        oc_project = cfg.observability_constrained
+        fej = cfg.first_estimate_jacobians and not oc_project
+        first = self._first[cols_arr].tolist() if cfg.first_estimate_jacobians or oc_project else None
+        px, py = self._predicted_xy.tolist()
+        near_ratio = cfg.constrain_when_first_estimate_off if fej else 0.0
+        H = [[0.0] * c for _ in range(2 * k)]
+        nu, R, near = [], [], []
+        for j, (ob, s) in enumerate(zip(obs, obs_slots)):
+            col = col_of[s]
+            lx, ly = x[col], x[col + 1]
+            r, angle, j00, j01, j10, j11 = range_bearing_entries(lx - xr, ly - yr)
+            nu += (ob.range - r, wrap_angle(ob.bearing - wrap_angle(angle - th)))
+            if fej:  # at the landmark's first estimate, the robot where the propagation was linearised
+                fx_, fy_ = first[col], first[col + 1]
+                if near_ratio and math.hypot(lx - fx_, ly - fy_) > near_ratio * math.hypot(lx - xr, ly - yr):
+                    near.append(j)  # keeps the current estimates' Jacobian, projected below
+                else:
+                    _, _, j00, j01, j10, j11 = range_bearing_entries(fx_ - px, fy_ - py)
+            rr, rb = H[2 * j], H[2 * j + 1]
+            rr[0], rr[1], rr[col], rr[col + 1] = -j00, -j01, j00, j01
+            rb[0], rb[1], rb[2], rb[col], rb[col + 1] = -j10, -j11, -1.0, j10, j11
+            R += ob.variances(r_var, b_var)
+        Hc = np.array(H)
+        if oc_project or near:
+            at = list(range(k)) if oc_project else near
+            rows = [i for j in at for i in (2 * j, 2 * j + 1)]
+            oc = np.array([col_of[obs_slots[j]] for j in at])
+            sub = Hc[rows]
+            fa = np.array(first)
+            _constrain_observability(sub, oc, self._predicted_xy, fa[oc], fa[oc + 1])
+            Hc[rows] = sub
+        PHt = self._P.columns(n, cols_arr) @ Hc.T  # n x 2k (the columns of P in the order of cols)
+        S = Hc @ PHt[cols_arr]
         S.flat[:: 2 * k + 1] += R
 
         # individual compatibility gate: Mahalanobis distance in each 2x2 diagonal block of S
-        rows_r = 2 * np.arange(k)
-        rows_b = rows_r + 1
-        a, b, d = S[rows_r, rows_r], S[rows_r, rows_b], S[rows_b, rows_b]
-        v0, v1 = nu[rows_r], nu[rows_b]
-        d2 = (d * v0 * v0 - 2.0 * b * v0 * v1 + a * v1 * v1) / (a * d - b * b)
-        ok = d2 <= self.config.gate_threshold
+        Sl = S.tolist()
+        gate = cfg.gate_threshold
+        ok = []
+        for j in range(k):
+            i = 2 * j
+            a, b, d = Sl[i][i], Sl[i][i + 1], Sl[i + 1][i + 1]
+            v0, v1 = nu[i], nu[i + 1]
+            ok.append((d * v0 * v0 - 2.0 * b * v0 * v1 + a * v1 * v1) / (a * d - b * b) <= gate)
         accepted = [ob.landmark_id for ob, good in zip(obs, ok) if good]
         rejected = [ob.landmark_id for ob, good in zip(obs, ok) if not good]
-        refused = [n for n, good in zip(scan_index, ok) if not good]
+        refused = [i for i, good in zip(scan_index, ok) if not good]
         if not accepted:
             return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0, [], rejected, rejected_observations=refused)
         if rejected:
-            keep = np.flatnonzero(np.repeat(ok, 2))
-            Hc, nu, S = Hc[keep], nu[keep], S[np.ix_(keep, keep)]
+            keep = [i for j, good in enumerate(ok) if good for i in (2 * j, 2 * j + 1)]
+            PHt, nu, S = PHt[:, keep], [nu[i] for i in keep], S[np.ix_(keep, keep)]
+        nu = np.array(nu)
         chol_inv = _inverse_cholesky(S)  # C^-1 (lower), S = C C^T
         white = chol_inv @ nu
         nis = float(white @ white)
-        PHt = Pc @ Hc.T  # n x m
         L = PHt @ chol_inv.T  # P H^T C^-T (n x m, C-contiguous): K S K^T = L L^T
-        if not (np.all(np.isfinite(L)) and np.all(np.isfinite(white))):
+        if not math.isfinite(float(L.sum()) + nis):
             raise np.linalg.LinAlgError("the update is not finite")  # before anything changes
         mean[:n] += L @ white
         mean[2] = wrap_angle(mean[2])
-        if self.config.joseph:
+        if cfg.joseph:
             # (I-KH) P (I-KH)^T + K R K^T = P - K PHt^T - PHt K^T + K S K^T
             #                             = P + W K^T + K W^T  with W = K S / 2 - PHt.
             K = L @ chol_inv  # P H^T S^-1
@@ -509,21 +541,18 @@ def _linearize(x: np.ndarray, oc: np.ndarray, z: np.ndarray, at: np.ndarray | No
     """The seed's stacked ``[H_x, H_m]`` of k observations at the states ``x`` = pose and the
     observed landmarks (observation j sees the landmark at ``x[oc[j]:oc[j]+2]``), and ``z - h(x)``
     (bearings wrapped): (2k x len(x)), (2k,). With ``at``, the Jacobian is taken there instead
-    (same layout as ``x``; its heading is not used)."""
+    (same layout as ``x``; its heading is not used). Vectorised over the observations (the
+    filter's scan update builds the same rows on floats)."""
     k = len(oc)
-    dx = x[oc] - x[0]
-    dy = x[oc + 1] - x[1]
-    bearing = np.arctan2(dy, dx)
-    r_x = np.sqrt(np.maximum(dx * dx + dy * dy, 1e-12))
+    r_x, bearing, *jac = range_bearing_entries(x[oc] - x[0], x[oc + 1] - x[1])
     if at is not None:
-        dx = at[oc] - at[0]
-        dy = at[oc + 1] - at[1]
-    hm = range_bearing_jacobian(np.stack([dx, dy], axis=1))  # to the landmark; minus that for the robot
+        _, _, *jac = range_bearing_entries(at[oc] - at[0], at[oc + 1] - at[1])
+    j00, j01, j10, j11 = jac
     H = np.zeros((k, 2, len(x)))
     ar = np.arange(k)
-    H[:, :, :2] = -hm
+    H[:, 0, 0], H[:, 0, 1], H[:, 1, 0], H[:, 1, 1] = -j00, -j01, -j10, -j11
     H[:, 1, 2] = -1.0
-    H[ar, :, oc], H[ar, :, oc + 1] = hm[:, :, 0], hm[:, :, 1]
+    H[ar, 0, oc], H[ar, 0, oc + 1], H[ar, 1, oc], H[ar, 1, oc + 1] = j00, j01, j10, j11
     err = np.empty((k, 2))
     err[:, 0] = z[:, 0] - r_x
     err[:, 1] = wrap_angles(z[:, 1] - wrap_angles(bearing - x[2]))

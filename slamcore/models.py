@@ -87,25 +87,52 @@ def motion_increment(v, omega, dt):
     return chord * cos(h), chord * sin(h), omega * dt
 
 
+def motion_jacobian_entries(theta, v, omega, dt):
+    """The entries of :func:`motion_jacobians` that are not constant: ``F_x = [[1, 0, a], [0, 1,
+    b], [0, 0, 1]]`` and ``F_u = [[u00, u01], [u10, u11], [0, dt]]``; returns (a, b, u00, u01, u10,
+    u11) for floats or arrays. The one copy of the motion Jacobians."""
+    h, chord = arc(v, omega, dt)
+    s = sinc(h)
+    ds = sinc_prime(h)
+    c = theta + h
+    cos, sin = _trig(c)
+    cc, sc = cos(c), sin(c)
+    k = v * dt * (0.5 * dt)
+    return -chord * sc, chord * cc, dt * s * cc, k * (ds * cc - s * sc), dt * s * sc, k * (ds * sc + s * cc)
+
+
 def motion_jacobians(pose, v, omega, dt) -> tuple[np.ndarray, np.ndarray]:
     """Jacobians of :func:`motion`: ``F_x`` (3x3, to the pose) and ``F_u`` (3x2, to (v, omega)).
     With arrays (poses N x 3, controls of length N) they are stacks (N, 3, 3) and (N, 3, 2)."""
     th = pose[..., 2] if isinstance(pose, np.ndarray) and pose.ndim == 2 else float(pose[2])
-    h, chord = arc(v, omega, dt)
-    s = sinc(h)
-    ds = sinc_prime(h)
-    c = th + h
-    cos, sin = _trig(c)
-    cc, sc = cos(c), sin(c)
-    fx = _matrix([[1.0, 0.0, -chord * sc], [0.0, 1.0, chord * cc], [0.0, 0.0, 1.0]])
-    half_dt = 0.5 * dt
+    a, b, u00, u01, u10, u11 = motion_jacobian_entries(th, v, omega, dt)
+    fx = _matrix([[1.0, 0.0, a], [0.0, 1.0, b], [0.0, 0.0, 1.0]])
     zero = 0.0 if isinstance(dt, float | int) else np.zeros_like(dt)
-    fu = _matrix([
-        [dt * s * cc, v * dt * half_dt * (ds * cc - s * sc)],
-        [dt * s * sc, v * dt * half_dt * (ds * sc + s * cc)],
-        [zero, dt],
-    ])
+    fu = _matrix([[u00, u01], [u10, u11], [zero, dt]])
     return fx, fu
+
+
+def propagate_pose_covariance(p, a: float, b: float, u, dt: float, v_var: float, omega_var: float,
+                              pose_var=None) -> list[list[float]]:
+    """``F_x P F_x^T + F_u diag(v_var, omega_var) F_u^T (+ diag(pose_var))`` for one step, written
+    out for the Jacobians' sparsity (:func:`motion_jacobian_entries`: ``a``, ``b``, ``u`` = (u00,
+    u01, u10, u11)) on floats: ``p`` is the 3x3 pose covariance as nested lists (only its lower
+    triangle is read). Returns the symmetric result as nested lists: a scalar step costs a tenth
+    of the NumPy matrix products at this size."""
+    p00, p10, p11 = p[0][0], p[1][0], p[1][1]
+    p20, p21, p22 = p[2][0], p[2][1], p[2][2]
+    u00, u01, u10, u11 = u
+    q02 = u01 * dt * omega_var
+    q12 = u11 * dt * omega_var
+    c02 = p20 + a * p22 + q02
+    c12 = p21 + b * p22 + q12
+    c00 = p00 + 2.0 * a * p20 + a * a * p22 + u00 * u00 * v_var + u01 * u01 * omega_var
+    c11 = p11 + 2.0 * b * p21 + b * b * p22 + u10 * u10 * v_var + u11 * u11 * omega_var
+    c01 = p10 + a * p21 + b * p20 + a * b * p22 + u00 * u10 * v_var + u01 * u11 * omega_var
+    c22 = p22 + dt * dt * omega_var
+    if pose_var is not None:
+        c00, c11, c22 = c00 + pose_var[0], c11 + pose_var[1], c22 + pose_var[2]
+    return [[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]
 
 
 def process_noise(fu: np.ndarray, v_std: float, omega_std: float, pose_noise_std=None) -> np.ndarray:
@@ -127,17 +154,29 @@ def observe(pose, landmark) -> np.ndarray:
     return np.array([math.hypot(dx, dy), wrap_angle(math.atan2(dy, dx) - float(pose[2]))])
 
 
+def range_bearing_entries(dx, dy):
+    """For the offset (dx, dy) = landmark - robot position (floats, or arrays): the predicted
+    range and the bearing of the offset (before the heading is subtracted), and the Jacobian of
+    [range, bearing] to the landmark position, ``[[j00, j01], [j10, j11]]``; returns (range,
+    angle, j00, j01, j10, j11). The Jacobian to the robot position is the negative of this; to the
+    heading it is ``[0, -1]``. The one copy of the observation model's Jacobian: every filter,
+    the association and the smoother build theirs from it."""
+    if isinstance(dx, float):
+        q = max(dx * dx + dy * dy, 1e-12)
+        r = math.sqrt(q)
+        return r, math.atan2(dy, dx), dx / r, dy / r, -dy / q, dx / q
+    q = np.maximum(dx * dx + dy * dy, 1e-12)
+    r = np.sqrt(q)
+    return r, np.arctan2(dy, dx), dx / r, dy / r, -dy / q, dx / q
+
+
 def range_bearing_jacobian(d: np.ndarray) -> np.ndarray:
     """Jacobians (k, 2, 2) of ``[range, bearing]`` to the landmark position, for k offsets ``d``
-    (k, 2) = landmark - robot position. The Jacobian to the robot position is the negative of
-    this; to the heading it is ``[0, -1]``. The one copy of the observation Jacobian: every
-    filter, the association and the smoother build theirs from it."""
+    (k, 2) = landmark - robot position (:func:`range_bearing_entries`, stacked)."""
     d = np.asarray(d, dtype=float)
-    q = np.maximum(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1], 1e-12)
-    r = np.sqrt(q)
+    _, _, j00, j01, j10, j11 = range_bearing_entries(d[:, 0], d[:, 1])
     hm = np.empty((len(d), 2, 2))
-    hm[:, 0, 0], hm[:, 0, 1] = d[:, 0] / r, d[:, 1] / r
-    hm[:, 1, 0], hm[:, 1, 1] = -d[:, 1] / q, d[:, 0] / q
+    hm[:, 0, 0], hm[:, 0, 1], hm[:, 1, 0], hm[:, 1, 1] = j00, j01, j10, j11
     return hm
 
 

@@ -80,6 +80,45 @@ def random_filter(rng, n_landmarks, config=FilterConfig()):
     return EkfSlam.from_prior(config, mean, cov, landmark_ids=[100 + 7 * i for i in range(n_landmarks)])
 
 
+def test_predicts_in_a_row_equal_the_seeds_dense_predicts_through_every_read_of_the_state():
+    """Predicts defer the robot-landmark covariance (the product of their Jacobians is applied
+    once): after any number of them, every way of reading or changing the state sees the seed's
+    dense F P F^T + Q, step by step."""
+    rng = np.random.default_rng(5)
+    ekf = random_filter(rng, 5, SEED_CONFIG)
+    y, P = ekf.mean.copy(), ekf.cov.copy()
+    R = np.diag([SEED_CONFIG.range_std ** 2, SEED_CONFIG.bearing_std ** 2])
+
+    def predicts(k):
+        nonlocal y, P
+        for _ in range(k):
+            u = np.array([rng.uniform(0.2, 1.0), rng.uniform(-0.3, 0.3), 0.1])
+            y, P = seed.ekf_slam_predict(y, P, u, SEED_Q_POSE)
+            ekf.predict(*u)
+
+    predicts(7)
+    np.testing.assert_allclose(ekf.pose_cov, P[:3, :3], atol=1e-12, rtol=0)
+    np.testing.assert_allclose(ekf.landmark(121)[1], P[9:11, 9:11], atol=1e-12, rtol=0)
+    np.testing.assert_allclose(ekf.robot_columns(), P[:, :3], atol=1e-12, rtol=0)
+    predicts(4)
+    np.testing.assert_allclose(ekf.cov, P, atol=1e-12, rtol=0)
+    predicts(3)  # then an update: the stacked update reads the robot's columns
+    z = observe(y[:3], y[5:7]) + rng.normal(0, [0.1, 0.02])
+    y, P = seed.ekf_slam_update_landmark(y, P, z, 1, R)
+    ekf.update([Observation(z[0], z[1], 107)])
+    np.testing.assert_allclose(ekf.mean, y, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(ekf.cov, P, atol=1e-9, rtol=0)
+    predicts(5)  # then a new landmark, which takes its cross covariance from the robot's columns
+    z = np.array([4.0, 0.3])
+    ekf.update([Observation(z[0], z[1], 999)])
+    y, P = seed.add_landmark(y, P, z, R)
+    np.testing.assert_allclose(ekf.cov, P, atol=1e-9, rtol=0)
+    predicts(2)  # then a removal, which moves the later rows down
+    ekf.remove_landmark(100)
+    keep = np.r_[0:3, 5:len(y)]
+    np.testing.assert_allclose(ekf.cov, P[np.ix_(keep, keep)], atol=1e-9, rtol=0)
+
+
 def test_stacked_update_equals_dense_stacked_and_one_by_one_at_same_linearisation():
     rng = np.random.default_rng(11)
     ekf = random_filter(rng, 6, FilterConfig(gate_prob=None))
