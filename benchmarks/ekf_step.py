@@ -2,7 +2,8 @@
 
 Prints one JSON line per landmark count with the median step time, the dense seed-style
 reference's time on the same inputs, the memory floor (one in-place pass over P of the same size)
-and the step's peak traced memory.
+and the in-place rank-2k BLAS update alone, both timed between the steps, and the step's peak
+traced memory.
 
 Usage, from the repository root: python -m benchmarks.ekf_step --json [--sizes 10 100]
 """
@@ -17,6 +18,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from slamcore import EkfSlam, FilterConfig, Observation, observe
+from slamcore.blas import syrk_lower
 from slamcore.models import motion_jacobians, process_noise
 from tests import seed_reference as dense  # the seed's dense EKF, the test oracle
 
@@ -42,14 +44,32 @@ def make_scan(rng, mean, n_landmarks):
     return obs
 
 
-def time_engine(ekf, scans, control):
-    times = []
-    for obs in scans:
-        t0 = time.perf_counter()
-        ekf.predict(*control)
-        ekf.update(obs)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+def time_engine(ekf, scans, control, block=5):
+    """Median step time, and the medians of the two anchors timed in turns with the steps (blocks
+    of ``block`` runs each, so that all three see the same machine, and the steps of a block find
+    P where a run of the filter leaves it): one in-place pass over a matrix the size of P (the
+    memory floor) and the in-place rank-2k BLAS update alone (the arithmetic floor of the
+    step's update)."""
+    n = ekf.n
+    floor_matrix = np.ones((n, n))
+    rank_k = np.zeros((n, n))
+    factor = np.random.default_rng(1).normal(size=(n, 2 * K_OBSERVED))
+    times, floors, updates = [], [], []
+    for start in range(0, len(scans), block):
+        for _ in range(block):
+            t0 = time.perf_counter()
+            np.multiply(floor_matrix, 1.0, out=floor_matrix)
+            floors.append(time.perf_counter() - t0)
+        for _ in range(block):
+            t0 = time.perf_counter()
+            syrk_lower(rank_k, n, factor, -1e-9)
+            updates.append(time.perf_counter() - t0)
+        for obs in scans[start:start + block]:
+            t0 = time.perf_counter()
+            ekf.predict(*control)
+            ekf.update(obs)
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times), statistics.median(floors), statistics.median(updates)
 
 
 def time_dense(mean, cov, scans, control):
@@ -62,16 +82,6 @@ def time_dense(mean, cov, scans, control):
         q = process_noise(fu, CONFIG.v_std, CONFIG.omega_std)
         y, P = dense.ekf_slam_predict(y, P, np.array(control), q)
         y, P, *_ = dense.stacked_update(y, P, [(o.range, o.bearing) for o in obs], [o.landmark_id for o in obs], R)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
-def time_floor(n, repeats):
-    P = np.ones((n, n))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        np.multiply(P, 1.0, out=P)
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
 
@@ -96,9 +106,8 @@ def run(n_landmarks, seed=0):
     scans = [make_scan(rng, mean, n_landmarks) for _ in range(steps)]
     ekf = EkfSlam.from_prior(CONFIG, mean, cov, range(n_landmarks))
     ekf.update(scans[0])  # warm up
-    step_s = time_engine(ekf, scans, control)
+    step_s, floor_s, rank_k_s = time_engine(ekf, scans, control)
     dense_s = time_dense(mean, cov, scans[:dense_steps], control)
-    floor_s = time_floor(cov.shape[0], 15)
     peak = peak_of_step(ekf, scans[0], control)
     p_bytes = cov.nbytes
     return {
@@ -108,6 +117,8 @@ def run(n_landmarks, seed=0):
         "speedup_vs_dense": round(dense_s / step_s, 1),
         "floor_ms": round(floor_s * 1e3, 4),
         "floor_ratio": round(step_s / floor_s, 2),
+        "rank_k_update_ms": round(rank_k_s * 1e3, 4),
+        "rank_k_update_over_floor": round(rank_k_s / floor_s, 2),
         "peak_mb": round(peak / 2**20, 3),
         "p_mb": round(p_bytes / 2**20, 3),
         "peak_over_p": round(peak / p_bytes, 4),

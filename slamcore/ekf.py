@@ -182,12 +182,15 @@ class _Covariance:
         return blk
 
     def columns(self, n: int, cols: np.ndarray) -> np.ndarray:
-        """Full columns ``cols`` (n x len(cols)): rows at or below a column come from that column,
-        rows above it from the transposed row."""
+        """Full columns ``cols`` (n x len(cols)): rows above a column come from its row (read
+        whole: contiguous), rows at or below it from the column itself (read strided: one cache
+        line per entry, so only the half that is needed is read)."""
         self._settle(n)
-        P = self.buf[:n, :n]
-        below = np.arange(n)[:, None] >= cols
-        return np.where(below, P[:, cols], P[cols].T)
+        P = self.buf
+        out = P[cols, :n].T.copy()
+        for j, c in enumerate(cols.tolist()):
+            out[c:, j] = P[c:n, c]
+        return out
 
     def landmark_entries(self, n: int) -> np.ndarray:
         """(N, 3) [cxx, cxy, cyy] of the 2x2 blocks from index 3 on."""
@@ -461,8 +464,8 @@ class EkfSlam:
             fa = np.array(first)
             _constrain_observability(sub, oc, self._predicted_xy, fa[oc], fa[oc + 1])
             Hc[rows] = sub
-        PHt = self._P.columns(n, cols_arr) @ Hc.T  # n x 2k (the columns of P in the order of cols)
-        S = Hc @ PHt[cols_arr]
+        Pc = self._P.columns(n, cols_arr)  # n x c, the columns of P in the order of cols
+        S = Hc @ Pc[cols_arr] @ Hc.T
         S.flat[:: 2 * k + 1] += R
 
         # individual compatibility gate: Mahalanobis distance in each 2x2 diagonal block of S
@@ -481,12 +484,12 @@ class EkfSlam:
             return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0, [], rejected, rejected_observations=refused)
         if rejected:
             keep = [i for j, good in enumerate(ok) if good for i in (2 * j, 2 * j + 1)]
-            PHt, nu, S = PHt[:, keep], [nu[i] for i in keep], S[np.ix_(keep, keep)]
+            Hc, nu, S = Hc[keep], [nu[i] for i in keep], S[np.ix_(keep, keep)]
         nu = np.array(nu)
         chol_inv = _inverse_cholesky(S)  # C^-1 (lower), S = C C^T
         white = chol_inv @ nu
         nis = float(white @ white)
-        L = PHt @ chol_inv.T  # P H^T C^-T (n x m, C-contiguous): K S K^T = L L^T
+        L = Pc @ (Hc.T @ chol_inv.T)  # P H^T C^-T (n x m, C-contiguous; one pass over Pc): K S K^T = L L^T
         if not math.isfinite(float(L.sum()) + nis):
             raise np.linalg.LinAlgError("the update is not finite")  # before anything changes
         mean[:n] += L @ white
@@ -495,7 +498,7 @@ class EkfSlam:
             # (I-KH) P (I-KH)^T + K R K^T = P - K PHt^T - PHt K^T + K S K^T
             #                             = P + W K^T + K W^T  with W = K S / 2 - PHt.
             K = L @ chol_inv  # P H^T S^-1
-            W = 0.5 * (K @ S) - PHt
+            W = 0.5 * (K @ S) - Pc @ Hc.T
             self._P.add_symmetric_outer(n, W, K, 1.0)
         else:
             self._P.add_outer(n, L, -1.0)
