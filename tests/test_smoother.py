@@ -18,11 +18,14 @@ from slamcore.smoother import (
     Controls,
     Problem,
     Sightings,
+    _Chain,
     control_jacobian,
+    keyframe_odometry,
     marginal_covariances,
     odometry_information,
     smooth,
     solve_normal_equations,
+    step_covariance,
 )
 from tests.helpers import SMALL_SCENARIO, record_run
 from zslam.evaluate import Evaluation
@@ -330,3 +333,85 @@ def test_sightings_from_the_first_pose_alone_place_the_landmark():
                  sightings_of([(0, 7, *z)], R_STD, B_STD), np.zeros((1, 3)), {7: (2.5, 1.5)})
     assert res.converged and res.landmark_ids == [7]
     np.testing.assert_allclose(res.landmarks[0], (3.0, 1.0), atol=1e-6)
+
+
+def _chain_controls(rng, n):
+    return Controls(rng.uniform(0.0, 1.0, n), rng.uniform(-1.0, 1.0, n), rng.uniform(0.01, 0.1, n),
+                    np.full(n, V_STD), np.full(n, W_STD))
+
+
+def _dense_chain(controls, a, b, pose_noise_std):
+    """Step by step, as the filter propagates: the relative poses of nodes a+1..b in the frame of
+    node a and the Jacobian of all of them to every step's noise (its own frame)."""
+    q = step_covariance(controls, pose_noise_std)
+    dx, dy, dth = motion_increment(controls.v, controls.omega, controls.dt)
+    poses, p = [], np.zeros(3)
+    for i in range(a, b):
+        c, s = math.cos(p[2]), math.sin(p[2])
+        p = p + [c * dx[i] - s * dy[i], s * dx[i] + c * dy[i], dth[i]]
+        poses.append(p.copy())
+    L = b - a
+    J = np.zeros((3 * L, 3 * L))  # d node_(a+1+j) / d noise of step a+i
+    for j in range(L):
+        for i in range(j + 1):
+            start = np.zeros(3) if i == 0 else poses[i - 1]
+            c, s = math.cos(start[2]), math.sin(start[2])
+            G = np.eye(3)
+            G[:2, :2] = [[c, -s], [s, c]]
+            G[0, 2], G[1, 2] = -(poses[j][1] - poses[i][1]), poses[j][0] - poses[i][0]
+            J[3 * j:3 * j + 3, 3 * i:3 * i + 3] = G
+    Q = np.zeros((3 * L, 3 * L))
+    for i in range(L):
+        Q[3 * i:3 * i + 3, 3 * i:3 * i + 3] = q[a + i]
+    return np.array(poses), J @ Q @ J.T
+
+
+def test_keyframe_odometry_is_the_step_by_step_propagation_and_the_bridge_its_conditional_mean():
+    """Composed keyframe factors equal the relative pose and covariance propagated step by step
+    (the filter's F P F^T + F_u Q F_u^T), and the poses between solved keyframes are the chain's
+    conditional mean given both ends, computed densely."""
+    rng = np.random.default_rng(3)
+    controls = _chain_controls(rng, 40)
+    keys = np.array([0, 7, 8, 20, 33, 40])
+    noise = (0.01, 0.01, 0.001)
+    increments, covs = keyframe_odometry(controls, keys, noise)
+    key_poses = rng.normal(0, 1.0, (len(keys), 3))
+    bridged = _Chain(controls, keys, noise).bridge(key_poses)
+    np.testing.assert_allclose(bridged[keys], np.c_[key_poses[:, :2], [wrap_angle(t) for t in key_poses[:, 2]]],
+                               atol=1e-12)
+    for k, (a, b) in enumerate(zip(keys[:-1], keys[1:])):
+        rel, cov = _dense_chain(controls, a, b, noise)
+        np.testing.assert_allclose(increments[k], [*rel[-1, :2], wrap_angle(rel[-1, 2])], atol=1e-12)
+        np.testing.assert_allclose(covs[k], cov[-3:, -3:], rtol=1e-10, atol=1e-15)
+        # the conditional mean of the nodes between, given the end's relative pose
+        pa, pb = key_poses[k], key_poses[k + 1]
+        c, s = math.cos(pa[2]), math.sin(pa[2])
+        d = pb[:2] - pa[:2]
+        observed = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], pb[2] - pa[2]])
+        miss = observed - rel[-1]
+        miss[2] = wrap_angle(miss[2])
+        mean = rel.ravel() + cov[:, -3:] @ np.linalg.solve(cov[-3:, -3:], miss)
+        for j in range(b - a - 1):
+            r = mean[3 * j:3 * j + 3]
+            expect = [pa[0] + c * r[0] - s * r[1], pa[1] + s * r[0] + c * r[1], wrap_angle(pa[2] + r[2])]
+            np.testing.assert_allclose(bridged[a + 1 + j], expect, atol=1e-10)
+
+
+def test_keyframes_give_the_full_problems_answer():
+    """Smoothing on keyframes, with the nodes between them bridged, agrees with the full problem
+    (an odometry factor per control) to well under the noise: poses, map and marginals."""
+    rng = np.random.default_rng(8)
+    controls, rows, truth, lms = simulated_run(rng, 3000, 0.05, V_STD, W_STD, R_STD, B_STD, scan_every=10)
+    sightings = sightings_of(rows, R_STD, B_STD)
+    init = truth + rng.normal(0, [0.05, 0.05, 0.01], truth.shape)
+    init_map = {i: lms[i] + 0.05 for i in range(len(lms))}
+    full = smooth((0.0, 0.0, 0.0), (1e-3, 1e-3, 1e-3), controls, sightings, init, init_map, keyframes=False)
+    fast = smooth((0.0, 0.0, 0.0), (1e-3, 1e-3, 1e-3), controls, sightings, init, init_map)
+    assert full.converged and fast.converged
+    d = np.hypot(*(fast.poses[:, :2] - full.poses[:, :2]).T)
+    err_full = np.hypot(*(full.poses[:, :2] - truth[:, :2]).T)
+    assert np.sqrt(np.mean(d ** 2)) < 0.05 * np.sqrt(np.mean(err_full ** 2))
+    np.testing.assert_allclose(fast.landmarks, full.landmarks, atol=2e-3)
+    scale = np.abs(full.pose_covs).max(axis=(1, 2))
+    assert np.all(np.abs(fast.pose_covs - full.pose_covs).max(axis=(1, 2)) <= 1e-3 * scale)
+    assert fast.cost == pytest.approx(full.cost, rel=1e-3)
