@@ -2,7 +2,8 @@
 and over Zenoh) and `zslam diff` against it, on a quiet machine and with two CPU-burning
 processes on the cores. Prints input events/s and how many replays were not byte-identical or
 exited non-zero (target: 0 under load). ``--long`` adds a 3000 s flat-out launch with the
-Foxglove channels on, checked for completeness.
+Foxglove channels on, checked for completeness. The in-process rate is set beside a plain
+textbook numpy EKF loop over the same log in the same run (benchmarks/naive_ekf.py).
 
 Usage: python benchmarks/replay.py --json [--duration 300] [--tries 10] [--long]
 """
@@ -59,6 +60,16 @@ class Load:
             p.wait()
 
 
+def naive(src: pathlib.Path) -> dict:
+    """The plain textbook numpy EKF loop (benchmarks/naive_ekf.py) over the same log, median of 3."""
+    rates = []
+    for _ in range(3):
+        res = subprocess.run([sys.executable, "-m", "benchmarks.naive_ekf", str(src)], cwd=ROOT, capture_output=True,
+                             text=True, timeout=1800, check=True)
+        rates.append(json.loads(res.stdout)["naive_events_per_s"])
+    return {"events_per_s": round(statistics.median(rates))}
+
+
 def launch(out: pathlib.Path, duration: float, *extra) -> dict:
     t0 = time.monotonic()
     res = zslam("launch", "--rate", "0", "--duration", str(duration), "--out", str(out), "--ns", "bench_replay",
@@ -86,6 +97,9 @@ def main():
         src = tmp / "src.mcap"
         result = {"source": launch(src, args.duration)}
         result["in_process"] = replays(src, tmp, 3, "--in-process")
+        result["naive_numpy_loop"] = naive(src)
+        result["in_process_over_naive"] = round(result["in_process"]["events_per_s_median"]
+                                                / result["naive_numpy_loop"]["events_per_s"], 2)
         result["zenoh_quiet"] = replays(src, tmp, 3)
         with Load():
             result["zenoh_loaded"] = replays(src, tmp, args.tries)

@@ -3,7 +3,8 @@
 Real runs (MRCLAM dataset 6, robots 1-5, with an in-sample calibration, and Victoria Park), each
 from the filter's estimates, as ``zslam smooth`` does it: the CPU seconds of ``zslam smooth``'s
 solve (keyframes, then the nodes between bridged, then the marginals of every node), of the
-same solve on the full problem (an odometry factor per control: the smoother before keyframes),
+full problem (an odometry factor per control, converged to a 1e-8 relative decrease: the smoother
+before keyframes),
 and of GTSAM's Levenberg-Marquardt on the same keyframe graph and sightings (benchmarks/anchors.py;
 the `bench` extra), all in this run; and how far the keyframe answer is from the full one (the
 aligned ATE against Vicon where there is truth, and the largest position difference).
@@ -44,9 +45,9 @@ def real_run(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     problem = SmoothingProblem(inputs, [kd for *_, released in steps for kd in released])
     out = {"poses": len(problem.init_poses), "sightings": len(problem.sightings.node)}
     solved = {}
-    for label, keyframes in (("smoother", True), ("full_problem", False)):
+    for label, keyframes, tolerance in (("smoother", True, 1e-6), ("full_problem", False, 1e-8)):
         t0 = time.process_time()
-        solved[label] = problem.solve(keyframes=keyframes)
+        solved[label] = problem.solve(keyframes=keyframes, relative_decrease=tolerance)
         out[f"{label}_cpu_s"] = round(time.process_time() - t0, 3)
         out[f"{label}_iterations"] = solved[label].iterations
     ours = solved["smoother"]

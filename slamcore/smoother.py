@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import cho_solve_banded, cholesky_banded
+from scipy.sparse import csr_matrix, issparse
 
 from slamcore.angles import wrap_angles
 from slamcore.consistency import chi2_quantile
@@ -343,9 +344,11 @@ class Problem:
         C[np.arange(nl), :, np.arange(nl), :] = cblocks
         bl = -self.lm_prior_w * (landmarks - self.lm_prior)
         np.add.at(bl, lm, -_apply(_t(hm), rw * e))
-        B = np.zeros((n, 3, nl, 2))
-        np.add.at(B, (node, slice(None), lm), _t(hx) @ rhm)
-        return diag, upper, bp, B.reshape(3 * n, 2 * nl), C.reshape(2 * nl, 2 * nl), bl
+        # B is sparse (a sighting couples one pose and one landmark): kept so, its products are too
+        rows = (3 * node)[:, None, None] + np.arange(3)[None, :, None] + np.zeros((1, 1, 2), dtype=int)
+        cols = (2 * lm)[:, None, None] + np.zeros((1, 3, 1), dtype=int) + np.arange(2)[None, None, :]
+        B = csr_matrix(((_t(hx) @ rhm).ravel(), (rows.ravel(), cols.ravel())), shape=(3 * n, 2 * nl))
+        return diag, upper, bp, B, C.reshape(2 * nl, 2 * nl), bl
 
 
 def _banded(diag: np.ndarray, upper: np.ndarray) -> np.ndarray:
@@ -365,9 +368,10 @@ def _banded(diag: np.ndarray, upper: np.ndarray) -> np.ndarray:
 def solve_normal_equations(diag, upper, bp, B, C, bl):
     """The Gauss-Newton step by the Schur complement on the landmarks; also what the marginals need."""
     chol = cholesky_banded(_banded(diag, upper), lower=True, check_finite=False)
-    Y = cho_solve_banded((chol, True), B, check_finite=False) if B.shape[1] else B  # A^-1 B
+    Bd = B.toarray() if issparse(B) else B
+    Y = cho_solve_banded((chol, True), Bd, check_finite=False) if B.shape[1] else Bd  # A^-1 B (dense)
     y = cho_solve_banded((chol, True), bp.ravel(), check_finite=False)
-    S = C - B.T @ Y
+    S = C - B.T @ Y  # sparse times dense: the cost of the sightings, not of poses x landmarks
     dl = np.linalg.solve(S, bl.ravel() - B.T @ y) if len(S) else np.zeros(0)
     dp = y - Y @ dl
     return dp.reshape(-1, 3), dl.reshape(-1, 2), (chol, Y, S)
@@ -401,12 +405,14 @@ def marginal_covariances(diag, upper, chol, Y, S) -> tuple[np.ndarray, np.ndarra
 
 def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init_poses, init_landmarks: dict,
            pose_noise_std=None, gate_prob: float | None = 0.999, trusted=None, max_iterations: int = 100,
-           max_gate_rounds: int = 5, on_iteration=None, keyframes: bool = True) -> SmoothedRun:
+           max_gate_rounds: int = 5, on_iteration=None, keyframes: bool = True,
+           relative_decrease: float = 1e-6) -> SmoothedRun:
     """The MAP trajectory and map, from ``init_poses`` (N + 1, 3) and ``init_landmarks`` {id: xy}
     (every sighted id must be there), with marginal covariances. ``trusted`` (M,) marks the
     sightings to solve with first (for example those the filter's gate accepted; default all);
     the gate then decides on every sighting at each solution. ``on_iteration(count, cost)``, if
-    given, is called after every iteration (for progress).
+    given, is called after every iteration (for progress). Each Levenberg-Marquardt run stops
+    once a step lowers the cost by at most ``relative_decrease`` of it.
 
     With ``keyframes`` the problem is first solved on the nodes that have sightings (and the first
     and last), the odometry between them composed into one factor each (:func:`keyframe_odometry`):
@@ -443,12 +449,13 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
         key_prob = Problem(prior_pose, prior_std, None, key_sightings, ids, landmarks, increments)
         key_prob.active = prob.active.copy()
         key_poses, landmarks, converged = _solve_gated(key_prob, poses[keys], landmarks, np.linalg.inv(cov), gate,
-                                                       True, max_iterations, max_gate_rounds, count)
+                                                       True, max_iterations, max_gate_rounds, count,
+                                                       relative_decrease)
         poses = chain.bridge(key_poses)
         prob.active = key_prob.active
     else:
         poses, landmarks, converged = _solve_gated(prob, poses, landmarks, w_odom, gate, True, max_iterations,
-                                                   max_gate_rounds, count)
+                                                   max_gate_rounds, count, relative_decrease)
     diag, upper, bp, B, C, bl = prob.system(poses, landmarks, w_odom)
     *_, (chol, Y, S) = solve_normal_equations(diag, upper, bp, B, C, bl)
     pose_covs, lm_covs = marginal_covariances(diag, upper, chol, Y, S)
@@ -458,28 +465,32 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
 
 
 def _solve_gated(prob: Problem, poses, landmarks, w_odom, gate: float, robust: bool, max_iterations: int,
-                 max_gate_rounds: int, count):
+                 max_gate_rounds: int, count, relative_decrease: float):
     """Levenberg-Marquardt with the gate: first (if ``robust``) with a Huber loss from the gate on,
     so the outliers among the sightings solved with cannot hold the solution away from the
     inliers; then with the sightings inside the gate and the plain loss, until that set stops
     changing. Leaves ``prob.active`` the set solved with; returns poses, landmarks, converged."""
     if robust and math.isfinite(gate):
         prob.huber = gate
-        poses, landmarks, _ = _levenberg_marquardt(prob, poses, landmarks, w_odom, max_iterations, count)
+        poses, landmarks, _ = _levenberg_marquardt(prob, poses, landmarks, w_odom, max_iterations, count,
+                                                   relative_decrease)
     prob.huber = None
     active = prob.sighting_chi2(poses, landmarks) <= gate if robust else prob.active
     for _ in range(max_gate_rounds):
         prob.active = active
-        poses, landmarks, converged = _levenberg_marquardt(prob, poses, landmarks, w_odom, max_iterations, count)
+        poses, landmarks, converged = _levenberg_marquardt(prob, poses, landmarks, w_odom, max_iterations, count,
+                                                           relative_decrease)
         active = prob.sighting_chi2(poses, landmarks) <= gate
         if np.array_equal(active, prob.active):
             return poses, landmarks, converged
     return poses, landmarks, False  # the gated set was still changing; prob.active is the one solved with
 
 
-def _levenberg_marquardt(prob: Problem, poses, landmarks, w_odom, max_iterations: int, count):
+def _levenberg_marquardt(prob: Problem, poses, landmarks, w_odom, max_iterations: int, count,
+                         relative_decrease: float):
     """Levenberg-Marquardt from (poses, landmarks): the solution and whether it converged;
-    ``count(cost)`` after each iteration."""
+    ``count(cost)`` after each iteration. It has converged when a step moves no coordinate by
+    1e-4 or lowers the cost by at most ``relative_decrease`` of it."""
     lam = 1e-6
     cost = prob.cost(poses, landmarks, w_odom)
     it = 0
@@ -507,6 +518,6 @@ def _levenberg_marquardt(prob: Problem, poses, landmarks, w_odom, max_iterations
         poses, landmarks, cost = new_poses, new_lms, new_cost
         lam = max(lam / 10.0, 1e-12)
         count(cost)
-        if step < 1e-4 or decrease <= 1e-8 * max(cost, 1.0):
+        if step < 1e-4 or decrease <= relative_decrease * max(cost, 1.0):
             return poses, landmarks, True
     return poses, landmarks, False

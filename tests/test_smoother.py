@@ -104,6 +104,7 @@ def _dense(diag, upper, B, C):
     for k in range(n - 1):
         A[3 * k:3 * k + 3, 3 * k + 3:3 * k + 6] = upper[k]
         A[3 * k + 3:3 * k + 6, 3 * k:3 * k + 3] = upper[k].T
+    B = B.toarray()
     return np.block([[A, B], [B.T, C]])
 
 
@@ -224,8 +225,9 @@ def test_a_gross_outlier_is_gated_out_and_changes_nothing():
     bad = len(rows) // 2
     node, lid, r, b = rows[bad]
     with_outlier = rows[:bad] + [(node, lid, r + 1.5, b - 0.5)] + rows[bad:]
-    res = _smooth(controls, with_outlier, fposes, fmap)
-    clean = _smooth(controls, rows, fposes, fmap)
+    # both solved to the optimum (a tight tolerance), which the outlier must not move
+    res = _smooth(controls, with_outlier, fposes, fmap, relative_decrease=1e-10)
+    clean = _smooth(controls, rows, fposes, fmap, relative_decrease=1e-10)
     assert np.flatnonzero(res.outliers).tolist() == [bad] and res.converged
     assert not clean.outliers.any()
     np.testing.assert_allclose(res.poses, clean.poses, atol=1e-4)

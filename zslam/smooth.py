@@ -98,7 +98,7 @@ class SmoothingProblem:
         self.initial_pose = inputs.scenario.robot.initial_pose
         self.cfg = cfg
 
-    def solve(self, on_iteration=None, keyframes: bool = True) -> SmoothedRun:
+    def solve(self, on_iteration=None, keyframes: bool = True, relative_decrease: float = 1e-6) -> SmoothedRun:
         size = 3 * len(self.init_poses) * 2 * len(self.mapped) * 8
         if size > MAX_SCHUR_BYTES:
             raise ZslamError(f"too large to smooth: {len(self.init_poses)} poses x {len(self.mapped)} landmarks "
@@ -106,7 +106,7 @@ class SmoothingProblem:
         cfg = self.cfg
         return smooth(self.initial_pose, cfg.initial_pose_std, self.controls, self.sightings, self.init_poses,
                       self.mapped, cfg.pose_noise_std, cfg.gate_prob, self.trusted, on_iteration=on_iteration,
-                      keyframes=keyframes)
+                      keyframes=keyframes, relative_decrease=relative_decrease)
 
 
 def smooth_log(inputs: ReplayInputs, out_path, command_line: str = "", progress=None, on_iteration=None) -> dict:
