@@ -60,7 +60,10 @@ def real_run(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     out["gtsam_keyframe_lm_iterations"] = gtsam_iterations
     out["smoother_over_gtsam_cpu"] = round(out["smoother_cpu_s"] / out["gtsam_keyframe_lm_cpu_s"], 2)
     a, b = ours.poses[:, :2], solved["full_problem"].poses[:, :2]
-    out["keyframe_vs_full_max_position_difference_m"] = round(float(np.hypot(*(a - b).T).max()), 5)
+    gap = np.hypot(*(a - b).T)
+    out["keyframe_vs_full_max_position_difference_m"] = round(float(gap.max()), 5)
+    # bounds how far any trajectory error of the two can differ (the triangle inequality)
+    out["keyframe_vs_full_rms_position_difference_m"] = round(float(np.sqrt(np.mean(gap ** 2))), 5)
     if truth is not None:
         stamps = np.array([p.stamp_ns for p in problem.filter_poses], dtype=float)
         nodes = np.array(problem.node_of_pose)

@@ -30,7 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import cho_solve_banded, cholesky_banded
-from scipy.sparse import csr_matrix, issparse
+from scipy.sparse import bmat, coo_matrix, csr_matrix, issparse
+from scipy.sparse.linalg import splu
 
 from slamcore.angles import wrap_angles
 from slamcore.consistency import chi2_quantile
@@ -365,6 +366,27 @@ def _banded(diag: np.ndarray, upper: np.ndarray) -> np.ndarray:
     return ab
 
 
+def solve_step(diag, upper, bp, B, C, bl) -> tuple[np.ndarray, np.ndarray]:
+    """The Gauss-Newton step (poses (n, 3), landmarks (L, 2)) by a sparse LU of the whole system.
+    The Schur complement of :func:`solve_normal_equations` solves A Y = B for as many right-hand
+    sides as there are landmark coordinates, which dominates each iteration when landmarks are
+    many (Victoria Park: 302); the sparse factorisation's cost follows the sightings instead."""
+    n, m = len(diag), C.shape[0]
+    r = np.arange(n)
+    blk = (3 * r)[:, None, None] + np.zeros((1, 3, 3), dtype=int)
+    i3, j3 = np.arange(3)[None, :, None], np.arange(3)[None, None, :]
+    nxt = blk[:-1] + 3
+    rows = np.concatenate([(blk + i3).ravel(), (blk[:-1] + i3).ravel(), (nxt + j3).ravel()])
+    cols = np.concatenate([(blk + j3).ravel(), (nxt + j3).ravel(), (blk[:-1] + i3).ravel()])
+    vals = np.concatenate([diag.ravel(), upper.ravel(), upper.ravel()])
+    A = coo_matrix((vals, (rows, cols)), shape=(3 * n, 3 * n))
+    H = bmat([[A, B], [B.T, csr_matrix(C)]], format="csc") if m else A.tocsc()
+    # symmetric positive definite: minimum degree on its pattern, pivots on the diagonal
+    lu = splu(H, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    x = lu.solve(np.concatenate([bp.ravel(), bl.ravel()]))
+    return x[:3 * n].reshape(-1, 3), x[3 * n:].reshape(-1, 2)
+
+
 def solve_normal_equations(diag, upper, bp, B, C, bl):
     """The Gauss-Newton step by the Schur complement on the landmarks; also what the marginals need."""
     chol = cholesky_banded(_banded(diag, upper), lower=True, check_finite=False)
@@ -503,7 +525,7 @@ def _levenberg_marquardt(prob: Problem, poses, landmarks, w_odom, max_iterations
             damped[:, idx, idx] *= 1.0 + lam
             Cd = C.copy()
             Cd[np.diag_indices_from(Cd)] *= 1.0 + lam
-            dp, dl, _ = solve_normal_equations(damped, upper, bp, B, Cd, bl)
+            dp, dl = solve_step(damped, upper, bp, B, Cd, bl)
             new_poses = poses + dp
             new_poses[:, 2] = wrap_angles(new_poses[:, 2])
             new_lms = landmarks + dl

@@ -25,6 +25,7 @@ from slamcore.smoother import (
     odometry_information,
     smooth,
     solve_normal_equations,
+    solve_step,
     step_covariance,
 )
 from tests.helpers import SMALL_SCENARIO, record_run
@@ -135,8 +136,10 @@ def test_step_and_marginal_covariances_equal_the_dense_solution():
     diag, upper, bp, B, C, bl = prob.system(poses, lms, w_odom)
     dp, dl, (chol, Y, S) = solve_normal_equations(diag, upper, bp, B, C, bl)
     H = _dense(diag, upper, B, C)
-    np.testing.assert_allclose(np.r_[dp.ravel(), dl.ravel()], np.linalg.solve(H, np.r_[bp.ravel(), bl.ravel()]),
-                               rtol=1e-8, atol=1e-12)
+    dense = np.linalg.solve(H, np.r_[bp.ravel(), bl.ravel()])
+    np.testing.assert_allclose(np.r_[dp.ravel(), dl.ravel()], dense, rtol=1e-8, atol=1e-12)
+    dp, dl = solve_step(diag, upper, bp, B, C, bl)  # the sparse LU Levenberg-Marquardt steps with
+    np.testing.assert_allclose(np.r_[dp.ravel(), dl.ravel()], dense, rtol=1e-8, atol=1e-12)
     pose_covs, lm_covs = marginal_covariances(diag, upper, chol, Y, S)
     Hinv = np.linalg.inv(H)
     n = len(poses)
