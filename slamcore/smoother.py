@@ -11,9 +11,10 @@ maximum a-posteriori estimate of every pose and landmark at once, by Levenberg-M
   noise (control noise through ``F_u``, plus the optional additive pose noise),
 - one range-bearing factor per sighting,
 
-relinearised at every iteration. The pose chain is block tridiagonal, so each step is a banded
-Cholesky of the poses and a Schur complement on the landmarks (linear in the trajectory length),
-and the marginal covariances of every pose and landmark come out exactly by the same structure.
+relinearised at every iteration, each step a sparse LU of the whole (symmetric positive definite)
+system. The pose chain is block tridiagonal, so the marginal covariances of every pose and
+landmark come out exactly from a banded Cholesky of the poses and a Schur complement on the
+landmarks (linear in the trajectory length).
 
 Most nodes see nothing: between two scans there are tens of controls. By default the problem is
 solved on keyframes (the nodes with sightings), the odometry between them composed into one
