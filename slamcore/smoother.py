@@ -55,6 +55,7 @@ LANDMARK_PRIOR_STD = 1e3
 # solution, that costs accuracy (MRCLAM 6 robot 2: 4 mm of aligned ATE with no extra keyframes,
 # none at 100 controls, 1.5 s of driving).
 KEYFRAME_EVERY = 100
+SPARSE_STEP_ABOVE = 64  # landmark coordinates beyond which a step is a sparse LU (see solve_step)
 
 
 @dataclass(frozen=True)
@@ -368,11 +369,15 @@ def _banded(diag: np.ndarray, upper: np.ndarray) -> np.ndarray:
 
 
 def solve_step(diag, upper, bp, B, C, bl) -> tuple[np.ndarray, np.ndarray]:
-    """The Gauss-Newton step (poses (n, 3), landmarks (L, 2)) by a sparse LU of the whole system.
-    The Schur complement of :func:`solve_normal_equations` solves A Y = B for as many right-hand
-    sides as there are landmark coordinates, which dominates each iteration when landmarks are
-    many (Victoria Park: 302); the sparse factorisation's cost follows the sightings instead."""
+    """The Gauss-Newton step (poses (n, 3), landmarks (L, 2)). The Schur complement of
+    :func:`solve_normal_equations` solves A Y = B for as many right-hand sides as there are
+    landmark coordinates: the fastest way with few landmarks (MRCLAM: 30), and what dominates
+    each iteration with many (Victoria Park: 302). Beyond ``SPARSE_STEP_ABOVE`` coordinates the
+    step is a sparse LU of the whole system instead, whose cost follows the sightings."""
     n, m = len(diag), C.shape[0]
+    if m <= SPARSE_STEP_ABOVE:
+        dp, dl, _ = solve_normal_equations(diag, upper, bp, B, C, bl)
+        return dp, dl
     r = np.arange(n)
     blk = (3 * r)[:, None, None] + np.zeros((1, 3, 3), dtype=int)
     i3, j3 = np.arange(3)[None, :, None], np.arange(3)[None, None, :]

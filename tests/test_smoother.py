@@ -10,7 +10,7 @@ import pytest
 from nodes.inprocess import generate_inputs
 from nodes.mcapwriter import McapRecorder
 from schemas import Keys, MapEstimate, PoseEstimate, decode
-from slamcore import EkfSlam, FilterConfig, Observation, motion, motion_jacobians, observe
+from slamcore import EkfSlam, FilterConfig, Observation, motion, motion_jacobians, observe, smoother
 from slamcore.angles import wrap_angle
 from slamcore.models import motion_increment
 from slamcore.simulation import LOOP_COMMANDS, command_at, sightings_of, simulated_run
@@ -129,7 +129,7 @@ def test_normal_equations_match_numerical_jacobians_of_independent_residuals():
     assert prob.cost(poses, lms, w_odom) == pytest.approx(r @ r, rel=1e-12)
 
 
-def test_step_and_marginal_covariances_equal_the_dense_solution():
+def test_step_and_marginal_covariances_equal_the_dense_solution(monkeypatch):
     rng = np.random.default_rng(2)
     prob, poses, lms = _random_problem(rng, n_controls=15, n_landmarks=3)
     w_odom = odometry_information(prob.u)
@@ -138,8 +138,10 @@ def test_step_and_marginal_covariances_equal_the_dense_solution():
     H = _dense(diag, upper, B, C)
     dense = np.linalg.solve(H, np.r_[bp.ravel(), bl.ravel()])
     np.testing.assert_allclose(np.r_[dp.ravel(), dl.ravel()], dense, rtol=1e-8, atol=1e-12)
-    dp, dl = solve_step(diag, upper, bp, B, C, bl)  # the sparse LU Levenberg-Marquardt steps with
-    np.testing.assert_allclose(np.r_[dp.ravel(), dl.ravel()], dense, rtol=1e-8, atol=1e-12)
+    for sparse_above in (0, 64):  # the sparse LU and the Schur complement for the steps
+        monkeypatch.setattr(smoother, "SPARSE_STEP_ABOVE", sparse_above)
+        dp, dl = solve_step(diag, upper, bp, B, C, bl)
+        np.testing.assert_allclose(np.r_[dp.ravel(), dl.ravel()], dense, rtol=1e-8, atol=1e-12)
     pose_covs, lm_covs = marginal_covariances(diag, upper, chol, Y, S)
     Hinv = np.linalg.inv(H)
     n = len(poses)
