@@ -23,7 +23,7 @@ import numpy as np
 from scipy.linalg.lapack import dpotrf as _dpotrf
 from scipy.linalg.lapack import dtrtri as _dtrtri
 
-from slamcore.angles import wrap_angle, wrap_angles
+from slamcore.angles import wrap_angle
 from slamcore.blas import syr2k_lower, syrk_lower
 from slamcore.consistency import chi2_quantile
 from slamcore.models import (
@@ -538,28 +538,6 @@ class EkfSlam:
         first = np.zeros(new_cap)
         first[:n] = self._first[:n]
         self._mean, self._first = mean, first
-
-
-def _linearize(x: np.ndarray, oc: np.ndarray, z: np.ndarray, at: np.ndarray | None = None):
-    """The seed's stacked ``[H_x, H_m]`` of k observations at the states ``x`` = pose and the
-    observed landmarks (observation j sees the landmark at ``x[oc[j]:oc[j]+2]``), and ``z - h(x)``
-    (bearings wrapped): (2k x len(x)), (2k,). With ``at``, the Jacobian is taken there instead
-    (same layout as ``x``; its heading is not used). Vectorised over the observations (the
-    filter's scan update builds the same rows on floats)."""
-    k = len(oc)
-    r_x, bearing, *jac = range_bearing_entries(x[oc] - x[0], x[oc + 1] - x[1])
-    if at is not None:
-        _, _, *jac = range_bearing_entries(at[oc] - at[0], at[oc + 1] - at[1])
-    j00, j01, j10, j11 = jac
-    H = np.zeros((k, 2, len(x)))
-    ar = np.arange(k)
-    H[:, 0, 0], H[:, 0, 1], H[:, 1, 0], H[:, 1, 1] = -j00, -j01, -j10, -j11
-    H[:, 1, 2] = -1.0
-    H[ar, 0, oc], H[ar, 0, oc + 1], H[ar, 1, oc], H[ar, 1, oc + 1] = j00, j01, j10, j11
-    err = np.empty((k, 2))
-    err[:, 0] = z[:, 0] - r_x
-    err[:, 1] = wrap_angles(z[:, 1] - wrap_angles(bearing - x[2]))
-    return H.reshape(2 * k, len(x)), err.reshape(2 * k)
 
 
 def _constrain_observability(H: np.ndarray, oc: np.ndarray, robot_xy, lx: np.ndarray, ly: np.ndarray) -> None:

@@ -10,7 +10,7 @@ from schemas.scenario import Estimator
 from slamcore import EkfSlam, FilterConfig, Observation, motion, observe
 from slamcore.angles import wrap_angle
 from slamcore.consistency import chi2_bounds, nees, pose_error, ring_run
-from slamcore.ekf import _constrain_observability, _linearize
+from slamcore.ekf import _constrain_observability
 from tests import seed_reference as seed
 
 SEED_Q_POSE = np.diag([0.02**2, 0.02**2, np.deg2rad(1.0) ** 2])
@@ -403,14 +403,24 @@ def test_first_estimate_jacobians_gain_no_heading_information_without_a_prior_ma
     assert lowest["standard"] < 0.1, lowest
 
 
+def _seed_jacobian(at, oc):
+    """The seed's stacked [H_x, H_m] of observations of the landmarks at columns ``oc`` of the
+    state ``at`` (pose and landmarks)."""
+    H = np.zeros((2 * len(oc), len(at)))
+    for j, c in enumerate(oc):
+        hx, hm = seed.jacobian_measurement_wrt_pose_and_landmark(at[:3], at[c:c + 2])
+        H[2 * j:2 * j + 2, :3] = hx
+        H[2 * j:2 * j + 2, c:c + 2] = hm
+    return H
+
+
 def test_the_observability_constrained_jacobian_is_the_nearest_that_keeps_the_gauge_unobservable():
     rng = np.random.default_rng(5)
     x = np.r_[rng.uniform(-3, 3, 2), 0.4, rng.uniform(-6, 6, 6)]  # robot and three landmarks
     first = x + np.r_[0, 0, 0, rng.normal(0, 0.5, 6)]  # the landmarks' first estimates, off
     robot_xy = x[:2] + rng.normal(0, 0.3, 2)  # where the propagation was linearised
     oc = np.array([3, 5, 7, 3])
-    z = rng.uniform(1, 3, (4, 2))
-    H, _ = _linearize(x, oc, z)
+    H = _seed_jacobian(x, oc)
     Hoc = H.copy()
     _constrain_observability(Hoc, oc, robot_xy, first[oc], first[oc + 1])
     N = np.zeros((len(x), 3))  # translations, and the rotation about the origin
@@ -427,7 +437,7 @@ def test_the_observability_constrained_jacobian_is_the_nearest_that_keeps_the_ga
     np.testing.assert_allclose(np.sum((H - Hoc) * Hoc), 0.0, atol=1e-12)
     # at first estimates consistent with the robot's, FEJ's Jacobian already satisfies it: unchanged
     at = np.r_[robot_xy, x[2], first[3:]]
-    Hfej, _ = _linearize(x, oc, z, at)
+    Hfej = _seed_jacobian(at, oc)
     same = Hfej.copy()
     _constrain_observability(same, oc, robot_xy, first[oc], first[oc + 1])
     np.testing.assert_allclose(same, Hfej, atol=1e-12)
