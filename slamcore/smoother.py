@@ -19,8 +19,8 @@ landmarks (linear in the trajectory length).
 Most nodes see nothing: between two scans there are tens of controls. By default the problem is
 solved on keyframes (the nodes with sightings), the odometry between them composed into one
 factor each with its exactly propagated covariance; the nodes between are then the odometry
-chain's conditional mean given the two keyframes around them, and from there the full problem
-(the same objective as without keyframes) is polished in an iteration or two.
+chain's conditional mean given the two keyframes around them, and the marginals of every node
+come from the full problem's system at that solution, once.
 
 Sightings whose residual exceeds the chi-square gate at the solution are outliers: they are left
 out and the problem solved again, until the set stops changing.
@@ -138,9 +138,7 @@ def keyframe_odometry(controls: Controls, keys: np.ndarray, pose_noise_std=None)
     first 0 and the last N) composed into one relative pose each, in the frame of the key node
     it starts from, with its covariance propagated exactly (to first order, as the filter does
     step by step): returns increments (K-1, 3) and covariances (K-1, 3, 3)."""
-    chain = _Chain(controls, keys, pose_noise_std)
-    last = chain.keys[1:] - 1  # each segment's last step, whose end is the segment's end key
-    return chain.after[last], chain.covariance_with_end(last)[0]
+    return _Chain(controls, keys, pose_noise_std).factors()
 
 
 class _Chain:
@@ -153,11 +151,11 @@ class _Chain:
 
     def __init__(self, controls: Controls, keys: np.ndarray, pose_noise_std=None):
         self.keys = np.asarray(keys, dtype=int)
-        self.increments = np.stack(motion_increment(controls.v, controls.omega, controls.dt), 1)
+        increments = np.stack(motion_increment(controls.v, controls.omega, controls.dt), 1)
         q = step_covariance(controls, pose_noise_std)
-        self.before, self.after = segment_poses(self.increments, self.keys)
+        before, self.after = segment_poses(increments, self.keys)
         self.after[:, 2] = wrap_angles(self.after[:, 2])
-        th, p_next = self.before[:, 2], self.after[:, :2]
+        th, p_next = before[:, 2], self.after[:, :2]
         M = np.zeros((len(q), 3, 3))
         M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1] = np.cos(th), -np.sin(th), np.sin(th), np.cos(th)
         M[:, 0, 2], M[:, 1, 2], M[:, 2, 2] = p_next[:, 1], -p_next[:, 0], 1.0  # -J p_(i+1)
@@ -170,6 +168,11 @@ class _Chain:
             total = np.cumsum(x, axis=0)
             before_segment = np.concatenate([np.zeros((1,) + x.shape[1:]), total])[self.keys[:-1]]
             self.sums.append(total - before_segment[self.seg])
+
+    def factors(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each segment composed into one factor: its end key's relative pose and covariance."""
+        last = self.keys[1:] - 1  # each segment's last step, whose end is the segment's end key
+        return self.after[last], self.covariance_with_end(last)[0]
 
     def covariance_with_end(self, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For the nodes at the end of ``steps``: the covariance of each with itself and with its
@@ -445,9 +448,9 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
     With ``keyframes`` the problem is first solved on the nodes that have sightings (and the first
     and last), the odometry between them composed into one factor each (:func:`keyframe_odometry`):
     the same information about those nodes to first order, in a problem as many times smaller as
-    there are controls per scan. The other nodes then start from the odometry between the solved
-    key nodes (the chain's conditional mean), and the full problem (the same objective as without
-    keyframes) is polished from there, which takes an iteration or two instead of tens."""
+    there are controls per scan. The other nodes are then the odometry chain's conditional mean
+    given the solved key nodes around them, and the marginals come from the full problem's system
+    at that solution."""
     ids = sorted(init_landmarks)
     landmarks = np.array([init_landmarks[i] for i in ids], dtype=float).reshape(-1, 2)
     prob = Problem(prior_pose, prior_std, controls, sightings, ids, landmarks)
@@ -470,19 +473,17 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
         if KEYFRAME_EVERY:
             keys = np.unique(np.concatenate([keys, np.arange(0, prob.n, KEYFRAME_EVERY)]))
         chain = _Chain(controls, keys, pose_noise_std)
-        last = keys[1:] - 1
-        increments, cov = chain.after[last], chain.covariance_with_end(last)[0]
+        increments, cov = chain.factors()
         key_sightings = Sightings(np.searchsorted(keys, sightings.node), sightings.landmark_id, sightings.range,
                                   sightings.bearing, sightings.range_std, sightings.bearing_std)
         key_prob = Problem(prior_pose, prior_std, None, key_sightings, ids, landmarks, increments)
         key_prob.active = prob.active.copy()
         key_poses, landmarks, converged = _solve_gated(key_prob, poses[keys], landmarks, np.linalg.inv(cov), gate,
-                                                       True, max_iterations, max_gate_rounds, count,
-                                                       relative_decrease)
+                                                       max_iterations, max_gate_rounds, count, relative_decrease)
         poses = chain.bridge(key_poses)
         prob.active = key_prob.active
     else:
-        poses, landmarks, converged = _solve_gated(prob, poses, landmarks, w_odom, gate, True, max_iterations,
+        poses, landmarks, converged = _solve_gated(prob, poses, landmarks, w_odom, gate, max_iterations,
                                                    max_gate_rounds, count, relative_decrease)
     diag, upper, bp, B, C, bl = prob.system(poses, landmarks, w_odom)
     *_, (chol, Y, S) = solve_normal_equations(diag, upper, bp, B, C, bl)
@@ -492,18 +493,18 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
                        prob.cost(poses, landmarks, w_odom), initial_cost)
 
 
-def _solve_gated(prob: Problem, poses, landmarks, w_odom, gate: float, robust: bool, max_iterations: int,
+def _solve_gated(prob: Problem, poses, landmarks, w_odom, gate: float, max_iterations: int,
                  max_gate_rounds: int, count, relative_decrease: float):
-    """Levenberg-Marquardt with the gate: first (if ``robust``) with a Huber loss from the gate on,
+    """Levenberg-Marquardt with the gate: first with a Huber loss from the gate on,
     so the outliers among the sightings solved with cannot hold the solution away from the
     inliers; then with the sightings inside the gate and the plain loss, until that set stops
     changing. Leaves ``prob.active`` the set solved with; returns poses, landmarks, converged."""
-    if robust and math.isfinite(gate):
+    if math.isfinite(gate):
         prob.huber = gate
         poses, landmarks, _ = _levenberg_marquardt(prob, poses, landmarks, w_odom, max_iterations, count,
                                                    relative_decrease)
     prob.huber = None
-    active = prob.sighting_chi2(poses, landmarks) <= gate if robust else prob.active
+    active = prob.sighting_chi2(poses, landmarks) <= gate
     for _ in range(max_gate_rounds):
         prob.active = active
         poses, landmarks, converged = _levenberg_marquardt(prob, poses, landmarks, w_odom, max_iterations, count,
