@@ -443,14 +443,14 @@ class EkfSlam:
         for j, (ob, s) in enumerate(zip(obs, obs_slots)):
             col = col_of[s]
             lx, ly = x[col], x[col + 1]
-            r, angle, j00, j01, j10, j11 = range_bearing_entries(lx - xr, ly - yr)
-            nu += (ob.range - r, wrap_angle(ob.bearing - wrap_angle(angle - th)))
+            r, j00, j01, j10, j11 = range_bearing_entries(lx - xr, ly - yr)
+            nu += (ob.range - r, wrap_angle(ob.bearing - wrap_angle(math.atan2(ly - yr, lx - xr) - th)))
             if fej:  # at the landmark's first estimate, the robot where the propagation was linearised
                 fx_, fy_ = first[col], first[col + 1]
                 if near_ratio and math.hypot(lx - fx_, ly - fy_) > near_ratio * math.hypot(lx - xr, ly - yr):
                     near.append(j)  # keeps the current estimates' Jacobian, projected below
                 else:
-                    _, _, j00, j01, j10, j11 = range_bearing_entries(fx_ - px, fy_ - py)
+                    _, j00, j01, j10, j11 = range_bearing_entries(fx_ - px, fy_ - py)
             rr, rb = H[2 * j], H[2 * j + 1]
             rr[0], rr[1], rr[col], rr[col + 1] = -j00, -j01, j00, j01
             rb[0], rb[1], rb[2], rb[col], rb[col + 1] = -j10, -j11, -1.0, j10, j11

@@ -156,25 +156,24 @@ def observe(pose, landmark) -> np.ndarray:
 
 def range_bearing_entries(dx, dy):
     """For the offset (dx, dy) = landmark - robot position (floats, or arrays): the predicted
-    range and the bearing of the offset (before the heading is subtracted), and the Jacobian of
-    [range, bearing] to the landmark position, ``[[j00, j01], [j10, j11]]``; returns (range,
-    angle, j00, j01, j10, j11). The Jacobian to the robot position is the negative of this; to the
-    heading it is ``[0, -1]``. The one copy of the observation model's Jacobian: every filter,
-    the association and the smoother build theirs from it."""
+    range and the Jacobian of [range, bearing] to the landmark position, ``[[j00, j01], [j10,
+    j11]]``; returns (range, j00, j01, j10, j11). The Jacobian to the robot position is the
+    negative of this; to the heading it is ``[0, -1]``. The one copy of the observation model's
+    Jacobian: every filter, the association and the smoother build theirs from it."""
     if isinstance(dx, float):
         q = max(dx * dx + dy * dy, 1e-12)
         r = math.sqrt(q)
-        return r, math.atan2(dy, dx), dx / r, dy / r, -dy / q, dx / q
+        return r, dx / r, dy / r, -dy / q, dx / q
     q = np.maximum(dx * dx + dy * dy, 1e-12)
     r = np.sqrt(q)
-    return r, np.arctan2(dy, dx), dx / r, dy / r, -dy / q, dx / q
+    return r, dx / r, dy / r, -dy / q, dx / q
 
 
 def range_bearing_jacobian(d: np.ndarray) -> np.ndarray:
     """Jacobians (k, 2, 2) of ``[range, bearing]`` to the landmark position, for k offsets ``d``
     (k, 2) = landmark - robot position (:func:`range_bearing_entries`, stacked)."""
     d = np.asarray(d, dtype=float)
-    _, _, j00, j01, j10, j11 = range_bearing_entries(d[:, 0], d[:, 1])
+    _, j00, j01, j10, j11 = range_bearing_entries(d[:, 0], d[:, 1])
     hm = np.empty((len(d), 2, 2))
     hm[:, 0, 0], hm[:, 0, 1], hm[:, 1, 0], hm[:, 1, 1] = j00, j01, j10, j11
     return hm
