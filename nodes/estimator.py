@@ -9,6 +9,9 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
+import pathlib
+import pickle
 import threading
 import time
 
@@ -33,7 +36,7 @@ from schemas import (
     decode,
     encode,
 )
-from schemas.errors import ZslamError
+from schemas.errors import SchemaError, ZslamError
 from schemas.scenario import Estimator as EstimatorConfig
 from schemas.scenario import estimator_method
 from slamcore import EkfSlam, FilterConfig, Observation, UpdateResult
@@ -118,6 +121,7 @@ class EstimatorLogic:
         self._prepared = None  # (event, processed count, PreparedPredict, encoded pose)
         self.prepared_used = self.prepared_discarded = 0
         self._landmark_count = 0  # published landmarks: only a scan changes the map
+        self.inputs_seen = 0  # payloads offered on the input keys, dropped ones included
 
     @property
     def filter(self):
@@ -132,6 +136,7 @@ class EstimatorLogic:
         What is accepted depends only on the stream's messages in seq order (never on arrival
         order or time), so a live run and a replay of its log accept and refuse the same inputs."""
         stream = self._stream_of.get(key)
+        self.inputs_seen += 1
         if stream is None:
             self.drops.drop(key, "not an input key")
             return []
@@ -308,6 +313,33 @@ class EstimatorLogic:
             out.append(f"input stream(s) stalled: {', '.join(sorted(self.ever_stalled))} "
                        f"({self.late} consumed late, out of order)")
         return out
+
+    # -- checkpoints ----------------------------------------------------------------------------
+    def checkpoint(self) -> bytes:
+        """The whole state, exactly: restored (:meth:`restore`) and fed the inputs it has not
+        taken (:meth:`has_input`), it gives the outputs this one would have given, byte for byte.
+        Pickled, so it is for the node's own checkpoint file only, never for bytes from the bus."""
+        return pickle.dumps(self, protocol=pickle.HIGHEST_PROTOCOL)
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "sink": None}
+
+    @staticmethod
+    def restore(data: bytes, sink=None) -> "EstimatorLogic":
+        """The logic a :meth:`checkpoint` holds, publishing to ``sink``."""
+        logic = pickle.loads(data)
+        if not isinstance(logic, EstimatorLogic):
+            raise ValueError("not an estimator checkpoint")
+        logic.sink = sink
+        return logic
+
+    def has_input(self, stream: str, seq: int) -> bool:
+        """Whether ``stream``'s seq was taken, given up or is held (offered again: a duplicate)."""
+        return self.sequencers[stream].has(seq)
+
+    def emitted(self, key: str) -> int:
+        """How many messages went out on ``key`` (the next one's seq)."""
+        return self._seq.get(key, 0)
 
     # -- processing ---------------------------------------------------------------------------
     def _emit(self, key: str, msg, data: bytes | None = None) -> tuple[str, bytes]:
@@ -497,7 +529,7 @@ POLL_PERIOD = 0.2  # seconds between the event loop's checks for dead producers
 
 
 async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_period: float = 1.0,
-              slow_ms: float = 0.0, resume: bool = False) -> int:
+              slow_ms: float = 0.0, resume: bool = False, checkpoints: "CheckpointStore | None" = None) -> int:
     """The estimator node: inputs from Zenoh into :class:`EstimatorLogic`, estimates back out.
 
     odom and scan arrive through Zenoh FIFO channels, each read by a thread of this node that
@@ -507,10 +539,14 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     ``estimate/state`` queries, stopping), under the same lock. Each input taken is
     acknowledged on ``ack/estimator`` (flow control: sources stay a window ahead). ``slow_ms``
     (a test option) sleeps that long per input, to prove a slow estimator changes nothing.
-    With ``resume`` it takes over from an estimator that died: subscribed to the inputs, it first
-    feeds the logic every input the recorder holds (``recorder/inputs``) and acknowledges them,
-    publishing only the estimates the recorder lacks; the logic is deterministic, so it arrives
-    at the state the dead one had, and live inputs it has seen already are duplicates.
+    ``checkpoints``: where the logic's state is saved every so many inputs. With ``resume`` it
+    takes over from an estimator that died: subscribed to the inputs, it restores the newest
+    checkpoint whose estimates the recorder holds (or starts afresh), feeds the logic the inputs
+    the recorder holds from there on (``recorder/inputs``) and acknowledges them, publishing only
+    the estimates the recorder lacks; the logic is deterministic, so it arrives at the state the
+    dead one had, and live inputs it has seen already are duplicates. Inputs sent before it
+    subscribed that reach the recorder only after its answer show up as a hole in the seqs (or a
+    stream that stays silent): those it asks the recorder for again.
     """
     import zenoh
 
@@ -569,7 +605,10 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
                     step_us.append((time.perf_counter() - t0) * 1e6)
                     if logic.finished:
                         ctx.inbox.notify()
+                    state = logic.checkpoint() if checkpoints and checkpoints.due(logic.inputs_seen) else None
                 acker.received(key)
+                if state is not None:
+                    checkpoints.save(logic.inputs_seen, state)
         except Exception as exc:  # a bug, not bad input (that is counted): stop the node with it
             failure.append(exc)
             ctx.inbox.notify()
@@ -647,7 +686,8 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
                for sub, k in inputs]
     ctx.subscribe(keys.ns + "/eos/*")
     if resume:
-        recorded_through.update(await asyncio.to_thread(_catch_up, ctx.session, keys, logic, acker, lock))
+        logic = await asyncio.to_thread(_resume, ctx.session, keys, logic, checkpoints, acker, lock,
+                                        recorded_through)
     for t in readers:
         t.start()
     queryable = ctx.session.declare_queryable(keys.estimate_state, on_query)
@@ -656,6 +696,9 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
     ctx.ready()
     answering = asyncio.ensure_future(answer_queries())
     next_diag = time.monotonic() + diag_period
+    # resume: a request for inputs the recorder got late; one that brought nothing doubles the
+    # wait before the next (a paced run's quiet stretches do not keep the recorder reading)
+    refill, next_refill, refill_wait = None, 0.0, REFILL_AFTER
     try:
         while True:
             item = await ctx.inbox.next(timeout=POLL_PERIOD)
@@ -669,7 +712,16 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
                     if logic.finished:
                         break
                 now = time.monotonic()
-                logic.poll(silences(now))
+                silent = silences(now)
+                logic.poll(silent)
+                if resume and refill is None and now >= next_refill and _lacking(logic, silent):
+                    refill = asyncio.ensure_future(asyncio.to_thread(_refill, ctx.session, keys, logic, acker, lock))
+                if refill is not None and refill.done():
+                    if refill.exception() is not None:
+                        log.warning("asking the recorder for inputs again failed: %s", refill.exception())
+                    fed = refill.exception() is None and refill.result() > 0
+                    refill_wait = REFILL_AFTER if fed else min(2 * refill_wait, 30.0)
+                    refill, next_refill = None, time.monotonic() + refill_wait
                 if now >= next_diag:
                     next_diag = now + diag_period
                     ctx.pubs.put_bytes(keys.diag("estimator"), _diag(logic, step_us, queries=query_counts))
@@ -690,37 +742,141 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
         return 0
     finally:
         answering.cancel()
+        if refill is not None:
+            await asyncio.wait([refill])
         queryable.undeclare()
         acker.undeclare()
 
 
-def _catch_up(session, keys, logic: EstimatorLogic, acker, lock) -> dict[str, int]:
-    """Feed ``logic`` every input the recorder holds, acknowledging each; returns the last seq the
-    recorder holds on each estimate key."""
-    parts, last_seq = {}, {}
+REFILL_AFTER = 1.0  # seconds a resumed estimator's input stream may sit silent before it asks again
+ESTIMATE_STREAMS = ("estimate/pose", "estimate/map", "estimate/stats")
+
+
+class CheckpointStore:
+    """The estimator's own checkpoints (:meth:`EstimatorLogic.checkpoint`) in a private
+    directory: one every ``every`` inputs, the newest ``keep`` kept, each written whole (a
+    temporary file renamed). Only this node's own files are ever read back."""
+
+    def __init__(self, directory, every: int = 1000, keep: int = 4):
+        if every < 1:
+            raise ZslamError("the checkpoint period must be at least 1 input")
+        self.dir = pathlib.Path(directory)
+        self.dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        self.every, self.keep = every, keep
+        self._lock = threading.Lock()
+
+    def due(self, inputs_seen: int) -> bool:
+        return inputs_seen % self.every == 0
+
+    def save(self, inputs_seen: int, state: bytes) -> None:
+        path = self.dir / f"estimator-{inputs_seen:012d}.ckpt"
+        with self._lock:
+            tmp = path.with_suffix(".tmp")
+            tmp.write_bytes(state)
+            os.replace(tmp, path)
+            for old in self.newest_first()[self.keep:]:
+                old.unlink(missing_ok=True)
+
+    def newest_first(self) -> list[pathlib.Path]:
+        return sorted(self.dir.glob("estimator-*.ckpt"), reverse=True)
+
+
+def _resume(session, keys, fresh: EstimatorLogic, checkpoints: CheckpointStore | None, acker, lock,
+            recorded_through: dict[str, int]) -> EstimatorLogic:
+    """The logic that takes over: the newest checkpoint all of whose estimates the recorder
+    holds (else ``fresh``), caught up on the inputs the recorder holds beyond it. Fills
+    ``recorded_through`` with the last seq the recorder holds per estimate key first, so that
+    only the estimates it lacks are published."""
+    estimate_keys = [f"{keys.ns}/{s}" for s in ESTIMATE_STREAMS]
+    for path in checkpoints.newest_first() if checkpoints else []:
+        try:
+            logic = EstimatorLogic.restore(path.read_bytes(), fresh.sink)
+            if logic.cfg != fresh.cfg or logic.keys.ns != keys.ns:
+                raise ValueError("made with another configuration")
+        except Exception as exc:  # unreadable, or not this run's: an older one, or none
+            log.warning("checkpoint %s not used: %s", path.name, exc)
+            continue
+        inputs, counts, last_seq = _recorded_inputs(session, keys, _next_seqs(logic))
+        if all(logic.emitted(k) - 1 <= last_seq.get(k, -1) for k in estimate_keys):
+            origin = f"the checkpoint after {logic.inputs_seen} inputs"
+            break
+        log.info("checkpoint %s is ahead of what the recorder holds: trying an older one", path.name)
+    else:
+        logic, origin = fresh, "the start"
+        inputs, counts, last_seq = _recorded_inputs(session, keys, {})
+    recorded_through.update(last_seq)
+    with lock:
+        fed = _feed_new(logic, keys, inputs)
+    for key, n in counts.items():  # the sources' windows count every message the recorder took
+        acker.received(key, count=n)
+    acker.send()
+    log.warning("resumed from %s: caught up on %d recorded inputs", origin, fed)
+    return logic
+
+
+def _refill(session, keys, logic: EstimatorLogic, acker, lock) -> int:
+    """Ask the recorder again for the inputs from where each stream stands, and feed those the
+    logic lacks (acknowledging each); returns how many."""
+    with lock:
+        start = _next_seqs(logic)
+    inputs, _, _ = _recorded_inputs(session, keys, start)
+    with lock:
+        fed = _feed_new(logic, keys, inputs, acker)
+    if fed:
+        log.warning("took %d inputs from the recorder that did not come live", fed)
+    return fed
+
+
+def _lacking(logic: EstimatorLogic, silent: dict[str, float]) -> bool:
+    """Whether a stream not yet ended holds seqs behind a hole, or has been silent a while."""
+    return not logic.finished and any(
+        not logic.buffer.ended[s]
+        and (logic.sequencers[s].lowest_held() is not None or silent.get(s, 0.0) > REFILL_AFTER)
+        for s in INPUT_STREAMS)
+
+
+def _next_seqs(logic: EstimatorLogic) -> dict[str, int]:
+    return {s: q.next_seq for s, q in logic.sequencers.items()}
+
+
+def _feed_new(logic: EstimatorLogic, keys, inputs, acker=None) -> int:
+    """Feed the (key, text) inputs the logic has not taken or held; returns how many."""
+    fed = 0
+    for key, text in inputs:
+        data = text.encode()
+        try:
+            seen = logic.has_input(keys.suffix(key), decode(Header, data).seq)
+        except SchemaError:
+            seen = False  # the logic counts it as the drop it is
+        if not seen:
+            logic.on_input(key, data)
+            fed += 1
+            if acker is not None:
+                acker.received(key)
+    return fed
+
+
+def _recorded_inputs(session, keys, start: dict[str, int]):
+    """The recorder's answer on ``recorder/inputs`` for the inputs from seqs ``start``: (key,
+    text) pairs in the order recorded, the count recorded per input key, and the last seq it
+    holds per estimate key."""
     import zenoh
 
+    parts, last_seq, counts, expected = {}, {}, {}, None
     # every part: the default consolidation would keep only the latest reply on the key
-    for reply in session.get(keys.recorder_inputs, timeout=120.0, consolidation=zenoh.ConsolidationMode.NONE):
+    for reply in session.get(keys.recorder_inputs, payload=json.dumps({"from": start}).encode(), timeout=120.0,
+                             consolidation=zenoh.ConsolidationMode.NONE):
         if reply.ok is None:
             why = reply.err.payload.to_bytes().decode(errors="replace")
             raise ZslamError(f"cannot resume: the recorder says {why}")
         body = json.loads(reply.ok.payload.to_bytes())
         parts[body["part"]] = body["inputs"]
         last_seq.update(body.get("last_seq", {}))
+        counts.update(body.get("counts", {}))
         expected = body["parts"]
     if not parts or sorted(parts) != list(range(expected)):
         raise ZslamError("cannot resume: no complete answer from the recorder on recorder/inputs")
-    n = 0
-    with lock:
-        for part in range(expected):
-            for key, text in parts[part]:
-                logic.on_input(key, text.encode())
-                acker.received(key)
-                n += 1
-    acker.send()
-    log.warning("resumed: caught up on %d recorded inputs", n)
-    return last_seq
+    return [pair for part in range(expected) for pair in parts[part]], counts, last_seq
 
 
 def _diag(logic: EstimatorLogic, step_us: list[float], final: bool = False, queries: dict | None = None) -> bytes:

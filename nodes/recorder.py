@@ -3,6 +3,7 @@
 markers have arrived. What it has written it acknowledges on ``ack/recorder`` (flow control), and
 the acknowledgements themselves are not recorded: they depend on timing."""
 
+import collections
 import contextlib
 import json
 import logging
@@ -37,11 +38,33 @@ async def run(ctx, out_path: str, metadata: dict[str, str], attachments, expect_
     ctx.subscribe(keys.all)
     estimate_prefix = keys.ns + "/estimate/"
     estimate_last: dict[str, int] = {}  # the last seq recorded on each estimate key
-    queries: list = []  # recorder/inputs queries, answered on the loop, in order with the writes
+    # recorder/inputs queries, answered on the loop once every message queued before them is
+    # written: [query, messages still ahead of it]
+    queries: collections.deque = collections.deque()
 
     def on_query(query) -> None:
-        queries.append(query)
+        queries.append([query, len(ctx.inbox)])
         ctx.inbox.notify()
+
+    def record(key: str, data: bytes) -> bool:
+        """Write one message; True once the expected streams are complete."""
+        if key.startswith(estimate_prefix) and _repeated(key, data, estimate_last):
+            acker.received(key, drained=not len(ctx.inbox))
+            return False  # a resumed estimator and the one before it both sent this estimate
+        seq = rec.write(key, data)
+        acker.received(key, drained=not len(ctx.inbox))
+        if seq is not None:
+            streams.seen(key, seq)
+        if key in final_diag and _is_final(data):
+            final_diag.discard(key)
+        if expect_eos and key.startswith(eos_prefix):
+            try:
+                eos = decode(EndOfStream, data)
+                pending.discard(f"{key[len(eos_prefix):]}:{eos.stream}")
+                streams.ended(f"{keys.ns}/{eos.stream}", eos.last_seq)
+            except SchemaError:
+                pass
+        return bool(expect_eos) and complete()
 
     queryable = ctx.session.declare_queryable(keys.recorder_inputs, on_query)
     ctx.ready()
@@ -55,37 +78,23 @@ async def run(ctx, out_path: str, metadata: dict[str, str], attachments, expect_
                     if not key.startswith(ack_prefix):
                         rec.write(key, data)
                 break
-            if item is not TIMEOUT:
-                key, data = item
-                if key.startswith(ack_prefix):
-                    continue
-                if key.startswith(estimate_prefix) and _repeated(key, data, estimate_last):
-                    acker.received(key, drained=not len(ctx.inbox))
-                    continue  # a resumed estimator and the one before it both sent this estimate
-                seq = rec.write(key, data)
-                acker.received(key, drained=not len(ctx.inbox))
-                if seq is not None:
-                    streams.seen(key, seq)
-                if key in final_diag and _is_final(data):
-                    final_diag.discard(key)
-                if expect_eos and key.startswith(eos_prefix):
-                    try:
-                        eos = decode(EndOfStream, data)
-                        pending.discard(f"{key[len(eos_prefix):]}:{eos.stream}")
-                        streams.ended(f"{keys.ns}/{eos.stream}", eos.last_seq)
-                    except SchemaError:
-                        pass
-                if expect_eos and complete():
-                    log.info("all expected streams ended")
-                    break
-            while queries:
-                _answer_inputs(queries.pop(0), rec, out_path, keys)
+            for waiting in list(queries):  # (the callback thread may append meanwhile)
+                waiting[1] -= 1
+            if item is not TIMEOUT and not item[0].startswith(ack_prefix) and record(*item):
+                log.info("all expected streams ended")
+                break
+            while queries and queries[0][1] <= 0:
+                _answer_inputs(queries.popleft()[0], rec, out_path, keys)
             now = time.monotonic()
             if now - last_flush >= flush_period:
                 rec.flush()
                 last_flush = now
     finally:
         queryable.undeclare()
+        for query, _ in queries:
+            with contextlib.suppress(Exception):
+                query.reply_err(b"the recording is finished")
+            query.drop()
         acker.undeclare()
         rec.finish({"dropped_without_header": str(rec.dropped),
                     "complete": "true" if complete() else "false"})
@@ -110,22 +119,29 @@ REPLY_BATCH = 2000  # inputs per reply of recorder/inputs
 
 
 def _answer_inputs(query, rec: McapRecorder, out_path: str, keys) -> None:
-    """Reply to ``recorder/inputs``: every odom and scan recorded so far, in the order recorded,
-    and the last seq recorded on each estimate key, read back from the file (flushed first), so
-    the recorder holds no copy of its inputs. Replies are numbered parts of JSON."""
+    """Reply to ``recorder/inputs``: the odom and scan messages recorded so far, in the order
+    recorded (those from the seqs the query's JSON payload names, ``{"from": {"odom": N, "scan":
+    M}}``; all without one), how many were recorded on each input key, and the last seq recorded
+    on each estimate key, read back from the file (flushed first), so the recorder holds no copy
+    of its inputs. Replies are numbered parts of JSON."""
     try:
+        start = _starts(query)
         rec.flush()
         inputs, last_seq = [], {}
+        counts = {keys.odom: 0, keys.scan: 0}
+        stream_of = {keys.odom: "odom", keys.scan: "scan"}
         for topic, seq, data in read_back(out_path):
-            if topic in (keys.odom, keys.scan):
-                inputs.append((topic, data.decode()))
+            if topic in counts:
+                counts[topic] += 1
+                if seq >= start.get(stream_of[topic], 0):
+                    inputs.append((topic, data.decode()))
             elif topic.startswith(keys.ns + "/estimate/"):
                 last_seq[topic] = max(seq, last_seq.get(topic, -1))
         parts = max(1, -(-len(inputs) // REPLY_BATCH))
         for part in range(parts):
             body = {"part": part, "parts": parts, "inputs": inputs[part * REPLY_BATCH:(part + 1) * REPLY_BATCH]}
             if part == 0:
-                body["last_seq"] = last_seq
+                body["last_seq"], body["counts"] = last_seq, counts
             query.reply(keys.recorder_inputs, json.dumps(body).encode())
         log.info("served %d recorded inputs to a resuming estimator", len(inputs))
     except Exception as exc:  # the query fails, the recording goes on
@@ -134,6 +150,19 @@ def _answer_inputs(query, rec: McapRecorder, out_path: str, keys) -> None:
             query.reply_err(str(exc).encode())
     finally:
         query.drop()
+
+
+def _starts(query) -> dict[str, int]:
+    """The first seq wanted per input stream, from the query's payload (none: everything)."""
+    if query.payload is None:
+        return {}
+    try:
+        start = json.loads(query.payload.to_bytes()).get("from", {})
+    except (ValueError, AttributeError):
+        raise ValueError("the query's payload is not a JSON object") from None
+    if not (isinstance(start, dict) and all(isinstance(v, int) for v in start.values())):
+        raise ValueError('the query\'s "from" is not an object of seqs')
+    return start
 
 
 def _is_final(diag: bytes) -> bool:

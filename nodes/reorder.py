@@ -60,9 +60,13 @@ class StreamSequencer:
     def __len__(self) -> int:
         return len(self._pending)
 
+    def has(self, seq: int) -> bool:
+        """Whether ``seq`` was taken, given up or is held: offered again, it is a duplicate."""
+        return seq < self.next_seq or seq in self._pending
+
     def offer(self, seq: int, item) -> str | None:
         """Hold ``item`` as the stream's message ``seq``; returns the cause if it is refused."""
-        if seq < self.next_seq or seq in self._pending:
+        if self.has(seq):
             return "duplicate seq"
         if self.last_seq is not None and seq > self.last_seq:
             return "seq after the stream's end marker"

@@ -266,15 +266,15 @@ class Acker:
         # a source that waits re-asks for the counts, so no lost ack can stall it
         self._queryable = session.declare_queryable(keys.ack(node), self._on_query)
 
-    def received(self, key: str, drained: bool = False) -> None:
-        """One message taken off ``key`` (a full key; keys outside the namespace are ignored);
-        ``drained``: nothing else is waiting, so acknowledge now (see :meth:`idle`)."""
+    def received(self, key: str, drained: bool = False, count: int = 1) -> None:
+        """``count`` messages taken off ``key`` (a full key; keys outside the namespace are
+        ignored); ``drained``: nothing else is waiting, so acknowledge now (see :meth:`idle`)."""
         suffix = self.keys.suffix(key)
         if suffix is None:
             return
         with self._lock:
-            self._counts[suffix] = self._counts.get(suffix, 0) + 1
-            self._unsent += 1
+            self._counts[suffix] = self._counts.get(suffix, 0) + count
+            self._unsent += count
             due = self._unsent >= self.every or drained
         if due:
             self.send()

@@ -457,3 +457,33 @@ def test_a_flood_of_a_hundred_thousand_hostile_inputs_leaves_memory_bounded():
         tracemalloc.stop()
     assert logic.drops.total == 100_000
     assert current - base < 2 << 20 and peak - base < 16 << 20, (current - base, peak - base)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_a_logic_restored_from_a_checkpoint_and_fed_what_it_lacks_gives_the_uninterrupted_bytes(method):
+    """A checkpoint taken anywhere (some seqs held out of order, a step prepared ahead) restored
+    and fed every input again in another order, skipping those it has (has_input): its outputs
+    continue the uninterrupted run's byte for byte, and nothing counts as a drop."""
+    scenario = small_scenario()
+    scenario.estimator.method = method
+    inputs = [(k, d) for k, d in generate_inputs(scenario, KEYS) if k in (KEYS.odom, KEYS.scan)]
+    rng = np.random.default_rng(3)
+    arrival = [inputs[i] for i in np.argsort(np.arange(len(inputs)) + rng.uniform(0, 30, len(inputs)))]
+    uninterrupted, reference = run_estimator(scenario, KEYS, arrival)
+    recorded = [inputs[i] for i in np.argsort(np.arange(len(inputs)) + rng.uniform(0, 30, len(inputs)))]
+    held = 0
+    for cut in sorted(rng.choice(np.arange(5, len(inputs) - 5), 6, replace=False)):
+        logic = EstimatorLogic(scenario.estimator, KEYS, scenario.robot.initial_pose)
+        before = [o for key, data in arrival[:cut] for o in logic.on_input(key, data)]
+        held += sum(len(s) for s in logic.sequencers.values())
+        restored = EstimatorLogic.restore(logic.checkpoint())
+        assert restored.emitted(KEYS.estimate_pose) == sum(k == KEYS.estimate_pose for k, _ in before)
+        after = []
+        for key, data in recorded:
+            stream = "odom" if key == KEYS.odom else "scan"
+            if not restored.has_input(stream, decode(Odometry if stream == "odom" else RangeBearingScan, data).seq):
+                after += restored.on_input(key, data)
+        after += restored.finish()
+        assert before + after == reference, cut
+        assert restored.drops.total == 0 and restored.accounting() == uninterrupted.accounting()
+    assert held > 0  # some checkpoint held seqs that came out of order

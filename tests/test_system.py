@@ -21,6 +21,8 @@ from nodes.inprocess import generate_inputs, run_estimator
 from nodes.mcapwriter import McapRecorder
 from nodes.runtime import free_tcp_endpoint, zenoh_config
 from schemas import (
+    EndOfStream,
+    Header,
     InputSeq,
     Keys,
     Odometry,
@@ -698,13 +700,15 @@ def test_a_flood_of_a_hundred_thousand_hostile_messages_over_zenoh_leaves_the_es
     assert router.wait(timeout=30) == 0
 
 
-def test_a_sigkilled_estimator_is_restarted_and_the_log_equals_an_uninterrupted_run(ns, tmp_path):
-    """SIGKILL of the estimator at a random point of a flat-out run:
-    the launcher restarts it, it resumes from the recorder's inputs, and the log's estimates are
-    byte for byte those of a run nobody killed; the run is complete and exits 0."""
+@pytest.mark.parametrize("rate", [0, 20])
+def test_a_sigkilled_estimator_is_restarted_and_the_log_equals_an_uninterrupted_run(ns, tmp_path, rate):
+    """SIGKILL of the estimator at a random point of a flat-out run, and of one paced at 20x:
+    the launcher restarts it, it resumes from its newest checkpoint that the recorder's
+    estimates cover (every 200 inputs here) plus the inputs recorded since, and the log's
+    estimates are byte for byte those of a run nobody killed; the run is complete and exits 0."""
     kill_after = random.Random().randint(50, 4000)  # estimates seen before the kill (of 6,001 poses)
     out = tmp_path / "killed.mcap"
-    proc, endpoint = launch(ns, out, "--rate", "0", "--duration", "300")
+    proc, endpoint = launch(ns, out, "--rate", str(rate), "--duration", "300", "--checkpoint-every", "200")
     session = zenoh.open(zenoh_config("client", [endpoint]))
     try:
         seen = []
@@ -717,7 +721,9 @@ def test_a_sigkilled_estimator_is_restarted_and_the_log_equals_an_uninterrupted_
     os.kill(victim, signal.SIGKILL)
     rc, stdout, stderr = finish(proc, timeout=300)
     assert rc == 0 and "complete: every stream" in stdout, (kill_after, stderr[-3000:])
-    assert "restarting it to resume" in stderr and "resumed: caught up on" in stderr, stderr[-3000:]
+    assert "restarting it to resume" in stderr and "caught up on" in stderr, stderr[-3000:]
+    if kill_after >= 1000:  # checkpoints were saved, and the recorder is never 800 estimates behind
+        assert "resumed from the checkpoint after" in stderr, (kill_after, stderr[-3000:])
     clean = tmp_path / "clean.mcap"
     rc, _, stderr = finish(launch(ns, clean, "--rate", "0", "--duration", "300")[0])
     assert rc == 0, stderr
@@ -807,3 +813,59 @@ def test_a_zenoh_config_file_keeps_the_loopback_hardening_it_does_not_override(t
     conf = zenoh_config("peer", (), (), str(explicit))
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is True
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+
+
+def test_a_resumed_estimator_asks_the_recorder_again_for_inputs_it_lacked_in_its_answer(ns, tmp_path):
+    """Inputs sent before a resumed estimator subscribed can reach the recorder after it answered:
+    the estimator sees the hole they leave in the seqs, asks the recorder again, and its estimates
+    are those of an uninterrupted run. The recorder here is the test's: its first answer holds
+    only part of what was sent before the estimator came up."""
+    scenario_file = tmp_path / "small.toml"
+    scenario_file.write_text(SMALL_SCENARIO)
+    keys = Keys(ns)
+    inputs = [(k, d) for k, d in generate_inputs(small_scenario(), keys) if k in (keys.odom, keys.scan)]
+    _, reference = run_estimator(small_scenario(), keys, inputs, eos=False)
+    held, answered_first = len(inputs) // 2, len(inputs) // 4  # sent before it subscribed / in the first answer
+    asked = []
+
+    def on_query(query):
+        start = json.loads(query.payload.to_bytes())["from"]
+        pool = inputs[:answered_first if not asked else held]
+        asked.append(start)
+        chosen = [(k, d.decode()) for k, d in pool if decode(Header, d).seq >= start.get(keys.suffix(k), 0)]
+        counts = {k: sum(1 for kk, _ in pool if kk == k) for k in (keys.odom, keys.scan)}
+        query.reply(keys.recorder_inputs, json.dumps({"part": 0, "parts": 1, "inputs": chosen, "last_seq": {},
+                                                      "counts": counts}).encode())
+        query.drop()
+
+    endpoint = free_tcp_endpoint()
+    router = start(["router", "--listen", endpoint])
+    assert router.stdout.readline().startswith("router ")
+    session = zenoh.open(zenoh_config("client", [endpoint]))
+    poses = []
+    try:
+        recorder = session.declare_queryable(keys.recorder_inputs, on_query)
+        sub = session.declare_subscriber(keys.estimate_pose, lambda s: poses.append(s.payload.to_bytes()))
+        estimator = start(["node", "estimator", "--ns", ns, "--connect", endpoint, "--resume",
+                           "--scenario", str(scenario_file)])
+        wait_for(lambda: list(session.liveliness().get(keys.alive("estimator"), timeout=1.0)), 60, "the estimator")
+        pubs = {k: session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK,
+                                             reliability=zenoh.Reliability.RELIABLE) for k in (keys.odom, keys.scan)}
+        for key, data in inputs[held:]:
+            pubs[key].put(data)
+        for node, stream in (("sim", "odom"), ("sensor", "scan")):
+            last = max(decode(Header, d).seq for k, d in inputs if k == f"{ns}/{stream}")
+            session.put(keys.eos(node), encode(EndOfStream(stamp_ns=0, seq=0, stream=stream, last_seq=last,
+                                                           last_stamp_ns=0)))
+        expected = [d for k, d in reference if k == keys.estimate_pose]
+        wait_for(lambda: len(poses) >= len(expected) or estimator.poll() is not None, 120, "every estimate")
+        assert estimator.wait(timeout=60) == 0, estimator.stderr.read()[-2000:]
+        wait_for(lambda: len(poses) >= len(expected), 30, "the last estimates in flight")
+        sub.undeclare()
+        recorder.undeclare()
+    finally:
+        session.close()
+    assert len(asked) >= 2 and not any(asked[0].values()) and min(asked[1].values()) > 0, asked
+    assert poses == expected
+    router.send_signal(signal.SIGINT)
+    assert router.wait(timeout=30) == 0

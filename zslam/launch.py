@@ -13,9 +13,11 @@ import math
 import os
 import pathlib
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 
 import zenoh
@@ -54,6 +56,7 @@ class Node:
         self.argv = argv
         self.proc = subprocess.Popen(argv, env=env, start_new_session=True, stdin=subprocess.DEVNULL)
         self.signalled = False
+        self.excused = False  # died after its work was recorded: its exit does not fail the run
 
     @property
     def returncode(self):
@@ -146,6 +149,8 @@ async def launch(args) -> int:
         raise ZslamError("--wait must be > 0")
     if args.estimator_restarts < 0:
         raise ZslamError("--estimator-restarts must be >= 0")
+    if args.checkpoint_every < 1:
+        raise ZslamError("--checkpoint-every must be >= 1")
     if args.zenoh_config and pathlib.Path(args.zenoh_config).is_dir():
         from zslam.acl import check_namespace
 
@@ -170,6 +175,7 @@ async def launch(args) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, on_interrupt)
     failure = None
+    checkpoint_dir = None
     progress = common.Progress("sim", scenario.duration, " s")
     t_start = time.monotonic()
     try:
@@ -190,8 +196,12 @@ async def launch(args) -> int:
             grace = ["--flow-grace", str(RESTART_GRACE_S)]
             sim_flow, sensor_flow = sim_flow + grace, sensor_flow + grace
         if "estimator" not in args.elsewhere:
+            restartable = []
+            if args.estimator_restarts:  # a restarted estimator resumes from its last checkpoint
+                checkpoint_dir = tempfile.mkdtemp(prefix="zslam-checkpoints-")
+                restartable = ["--checkpoint-dir", checkpoint_dir, "--checkpoint-every", str(args.checkpoint_every)]
             nodes["estimator"] = Node("estimator", node_argv("estimator", args, endpoint_args,
-                                                             scen + estimator_args), env)
+                                                             scen + estimator_args + restartable), env)
         if "sensor" not in args.elsewhere:
             nodes["sensor"] = Node("sensor", node_argv("sensor", args, endpoint_args, scen + sensor_flow), env)
         if args.view:
@@ -206,10 +216,17 @@ async def launch(args) -> int:
 
         def restart(name: str) -> bool:
             """Start a node that died again, resuming (the estimator, within its retries)."""
-            if name != "estimator" or restarts["left"] <= 0 or "estimator" in args.elsewhere:
+            if name != "estimator" or "estimator" in args.elsewhere:
+                return False
+            dead = nodes["estimator"]
+            if nodes["recorder"].returncode == 0:  # the log is finished: the summary checks it is complete
+                log.warning("node estimator died (exit code %s) after the recorder finished the log: nothing "
+                            "to resume", dead.returncode)
+                dead.excused = True
+                return True
+            if restarts["left"] <= 0:
                 return False
             restarts["left"] -= 1
-            dead = nodes["estimator"]
             log.warning("node estimator died (exit code %s): restarting it to resume from the recorder (%d "
                         "restart(s) left)", dead.returncode, restarts["left"])
             nodes["estimator"] = Node("estimator", [*dead.argv, *([] if "--resume" in dead.argv else ["--resume"])],
@@ -227,10 +244,12 @@ async def launch(args) -> int:
             if failure is not None or interrupts > 1:
                 node.signal(signal.SIGINT)
             rc = await node.stop(grace=30.0 if name == "recorder" else 15.0)
-            if rc not in (0, None) and failure is None and not node.signalled:
+            if rc not in (0, None) and failure is None and not node.signalled and not node.excused:
                 failure = f"node {name} failed (exit code {rc})"
         watcher.close()
         session.close()
+        if checkpoint_dir:
+            shutil.rmtree(checkpoint_dir, ignore_errors=True)
     wall = time.monotonic() - t_start
     problems = _summary(out, wall, keys)
     if failure:
@@ -281,7 +300,7 @@ async def _monitor(nodes, watcher, stop, progress, scenario, rate, restart=lambd
         for name in NODE_ORDER:
             node = nodes.get(name)
             rc = node.returncode if node else None
-            if rc is not None and rc != 0 and not node.signalled:
+            if rc is not None and rc != 0 and not node.signalled and not node.excused:
                 if restart(name):
                     continue
                 return f"node {name} died (exit code {rc}); stopped the others"
@@ -354,6 +373,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--elsewhere", action="append", default=[], choices=["estimator", "sensor"],
                         help="a node started on another host (zslam node NAME --connect EP --scenario S): not "
                              "started here; the run waits for it to come up (repeatable)")
+    parser.add_argument("--checkpoint-every", type=int, default=1000, metavar="N",
+                        help="a restartable estimator saves its state every N inputs (default 1000); a "
+                             "restarted one resumes from there instead of from the start")
     parser.add_argument("--estimator-restarts", type=int, default=3, metavar="N",
                         help="restart an estimator that dies up to N times; each resumes from the recorder's "
                              "inputs, so the log's estimates equal an uninterrupted run (default 3, 0: never)")

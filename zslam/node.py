@@ -37,6 +37,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="estimator: take over a run whose estimator died: catch up on the inputs the "
                              "recorder holds, publishing only the estimates it lacks")
+    parser.add_argument("--checkpoint-dir", metavar="DIR",
+                        help="estimator: save its state here every --checkpoint-every inputs; --resume starts "
+                             "from the newest one the recorder's estimates cover (launch makes a private one)")
+    parser.add_argument("--checkpoint-every", type=int, default=1000, metavar="N",
+                        help="estimator: inputs between checkpoints (default 1000)")
     parser.add_argument("--slow-ms", type=float, default=0.0, help=argparse.SUPPRESS)  # test hook: estimator
     add_zenoh_arguments(parser)
 
@@ -69,8 +74,9 @@ def run(args) -> int:
 
         threadpool_limits(1)  # one BLAS thread: the pipeline's processes share the cores
         cfg = scenario.estimator
+        store = estimator.CheckpointStore(args.checkpoint_dir, args.checkpoint_every) if args.checkpoint_dir else None
         body = lambda ctx: estimator.run(ctx, cfg, scenario.robot.initial_pose, slow_ms=args.slow_ms,
-                                         resume=args.resume)
+                                         resume=args.resume, checkpoints=store)
     elif args.name == "viewer":
         try:
             from nodes import viewer
