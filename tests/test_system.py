@@ -700,16 +700,23 @@ def test_a_flood_of_a_hundred_thousand_hostile_messages_over_zenoh_leaves_the_es
     assert router.wait(timeout=30) == 0
 
 
-@pytest.mark.parametrize("rate", [0, 20])
-def test_a_sigkilled_estimator_is_restarted_and_the_log_equals_an_uninterrupted_run(ns, tmp_path, rate):
-    """SIGKILL of the estimator at a random point of a flat-out run, and of one paced at 20x:
-    the launcher restarts it, it resumes from its newest checkpoint that the recorder's
-    estimates cover (every 200 inputs here) plus the inputs recorded since, and the log's
-    estimates are byte for byte those of a run nobody killed; the run is complete and exits 0."""
+@pytest.mark.parametrize("rate, secured", [(0, False), (20, False), (0, True)], ids=["flat-out", "20x", "acl"])
+def test_a_sigkilled_estimator_is_restarted_and_the_log_equals_an_uninterrupted_run(ns, tmp_path, rate, secured):
+    """SIGKILL of the estimator at a random point of a flat-out run, of one paced at 20x, and of
+    one under `zslam acl`'s access control: the launcher restarts it, it resumes from its newest
+    checkpoint that the recorder's estimates cover (every 200 inputs here) plus the inputs
+    recorded since, and the log's estimates are byte for byte those of a run nobody killed; the
+    run is complete and exits 0."""
     kill_after = random.Random().randint(50, 4000)  # estimates seen before the kill (of 6,001 poses)
     out = tmp_path / "killed.mcap"
-    proc, endpoint = launch(ns, out, "--rate", str(rate), "--duration", "300", "--checkpoint-every", "200")
-    session = zenoh.open(zenoh_config("client", [endpoint]))
+    acl, client = [], None
+    if secured:
+        res = subprocess.run([*ZSLAM, "acl", "--out", str(tmp_path / "acl"), "--ns", ns], cwd=ROOT,
+                             capture_output=True, text=True, timeout=60)
+        assert res.returncode == 0, res.stderr
+        acl, client = ["--zenoh-config", str(tmp_path / "acl")], str(tmp_path / "acl" / "client.json5")
+    proc, endpoint = launch(ns, out, "--rate", str(rate), "--duration", "300", "--checkpoint-every", "200", *acl)
+    session = zenoh.open(zenoh_config("client", [endpoint], (), client))
     try:
         seen = []
         sub = session.declare_subscriber(f"{ns}/estimate/pose", lambda s: seen.append(1))

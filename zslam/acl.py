@@ -8,7 +8,8 @@ default and allows, per subject:
   query the flow-control acks and liveliness, and to put its own ``eos/``, ``diag/`` and
   ``ack/`` keys;
 - sim: to put ``odom`` and ``truth/pose``, ``truth/landmarks``; sensor: ``scan`` and
-  ``truth/associations``; estimator: ``estimate/**`` and replies on ``estimate/state``;
+  ``truth/associations``; estimator: ``estimate/**`` and replies on ``estimate/state``, and to
+  query ``recorder/inputs`` (to resume); recorder: replies on ``recorder/inputs``;
 - an outside viewer (``client``): only to subscribe to ``estimate/**`` and get ``estimate/state``.
 Each ``<node>.json5`` holds that node's user and password (random, in ``users.txt`` for the
 router): ``zslam launch --zenoh-config DIR`` gives each its own. Files holding passwords are
@@ -39,12 +40,13 @@ def acl_rules(ns: str) -> tuple[list, list, list]:
     own = lambda node: [f"{p}eos/{node}", f"{p}diag/{node}", f"{p}ack/{node}"]
     puts = {"sim": [f"{p}odom", f"{p}truth/pose", f"{p}truth/landmarks"],
             "sensor": [f"{p}scan", f"{p}truth/associations"],
-            "estimator": [f"{p}estimate/**"], "recorder": [], "viewer": []}
+            "estimator": [f"{p}estimate/**"], "recorder": [f"{p}recorder/inputs"], "viewer": []}
     rules = [
         _rule("pipeline declares", ["declare_subscriber", "declare_queryable", "declare_liveliness_subscriber",
                                     "liveliness_token", "liveliness_query"], ["ingress", "egress"], [p + "**"]),
         _rule("pipeline receives", ["put", "delete", "query", "reply"], ["egress"], [p + "**"]),
         _rule("pipeline queries", ["query"], ["ingress"], [p + "ack/**", p + "alive/**", p + "estimate/state"]),
+        _rule("estimator resumes", ["query"], ["ingress"], [p + "recorder/inputs"]),
         _rule("outside viewer subscribes", ["declare_subscriber"], ["ingress", "egress"], [p + "estimate/**"]),
         _rule("outside viewer receives", ["put", "reply"], ["egress"], [p + "estimate/**"]),
         _rule("outside viewer queries", ["query"], ["ingress"], [p + "estimate/state"]),
@@ -53,7 +55,8 @@ def acl_rules(ns: str) -> tuple[list, list, list]:
         rules.append(_rule(f"{node} puts", ["put", "delete", "reply"], ["ingress"], own(node) + puts[node]))
     subjects = [{"id": name, "usernames": [name]} for name in (*NODE_NAMES, LAUNCHER, OUTSIDE)]
     policies = [{"id": f"{node} policy", "subjects": [node],
-                 "rules": ["pipeline declares", "pipeline receives", "pipeline queries", f"{node} puts"]}
+                 "rules": ["pipeline declares", "pipeline receives", "pipeline queries", f"{node} puts",
+                           *(["estimator resumes"] if node == "estimator" else [])]}
                 for node in NODE_NAMES]
     policies.append({"id": "launcher policy", "subjects": [LAUNCHER],
                      "rules": ["pipeline declares", "pipeline receives", "pipeline queries"]})
