@@ -30,7 +30,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_solve_banded, cholesky_banded
+from scipy.linalg import cho_solve_banded, cholesky, cholesky_banded, solve_triangular
 from scipy.sparse import bmat, coo_matrix, csr_matrix, issparse
 from scipy.sparse.linalg import splu
 
@@ -425,10 +425,14 @@ def marginal_covariances(diag, upper, chol, Y, S) -> tuple[np.ndarray, np.ndarra
     for k in range(n - 2, -1, -1):
         sigma[k] = dinv[k] + gain[k] @ sigma[k + 1] @ gain[k].T
     if len(S):
-        s_inv = np.linalg.inv(S)
-        Yb = Y.reshape(n, 3, -1)
-        sigma += (Yb @ s_inv) @ _t(Yb)
-        lm_covs = np.stack([s_inv[2 * i:2 * i + 2, 2 * i:2 * i + 2] for i in range(len(S) // 2)])
+        # Y S^-1 Y^T = W W^T with W = Y Ls^-T (S = Ls Ls^T): one triangular solve, half the work
+        # of forming Y S^-1, and each pose's block is then a product of its 3 rows of W
+        ls = cholesky(S, lower=True, check_finite=False)
+        W = solve_triangular(ls, Y.T, lower=True, check_finite=False).T.reshape(n, 3, -1)
+        sigma += W @ _t(W)
+        g = solve_triangular(ls, np.eye(len(S)), lower=True, check_finite=False).T  # Ls^-T: S^-1 = g g^T
+        rows = g.reshape(-1, 2, len(S))  # two rows of g per landmark
+        lm_covs = rows @ _t(rows)
     else:
         lm_covs = np.zeros((0, 2, 2))
     return 0.5 * (sigma + np.transpose(sigma, (0, 2, 1))), lm_covs
