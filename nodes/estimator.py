@@ -605,10 +605,10 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
                     step_us.append((time.perf_counter() - t0) * 1e6)
                     if logic.finished:
                         ctx.inbox.notify()
-                    state = logic.checkpoint() if checkpoints and checkpoints.due(logic.inputs_seen) else None
+                    state = checkpoints.take(logic) if checkpoints else None
                 acker.received(key)
                 if state is not None:
-                    checkpoints.save(logic.inputs_seen, state)
+                    checkpoints.save(*state)
         except Exception as exc:  # a bug, not bad input (that is counted): stop the node with it
             failure.append(exc)
             ctx.inbox.notify()
@@ -757,25 +757,43 @@ class CheckpointStore:
     directory: one every ``every`` inputs, the newest ``keep`` kept, each written whole (a
     temporary file renamed). Only this node's own files are ever read back."""
 
-    def __init__(self, directory, every: int = 1000, keep: int = 4):
+    def __init__(self, directory, every: int = 1000, keep: int = 3):
         if every < 1:
             raise ZslamError("the checkpoint period must be at least 1 input")
         self.dir = pathlib.Path(directory)
-        self.dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        try:
+            self.dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ZslamError(f"cannot create the checkpoint directory {self.dir}: {exc.strerror}") from None
         self.every, self.keep = every, keep
         self._lock = threading.Lock()
+        self.failed = False  # a checkpoint could not be taken or written: the run goes on without them
 
-    def due(self, inputs_seen: int) -> bool:
-        return inputs_seen % self.every == 0
+    def take(self, logic: EstimatorLogic) -> tuple[int, bytes] | None:
+        """(inputs seen, state) if a checkpoint is due (called under the logic's lock)."""
+        if self.failed or logic.inputs_seen % self.every:
+            return None
+        try:
+            return logic.inputs_seen, logic.checkpoint()
+        except Exception as exc:  # a checkpoint is an aid, never the end of the run
+            self._fail(f"cannot take a checkpoint: {exc}")
+            return None
 
     def save(self, inputs_seen: int, state: bytes) -> None:
         path = self.dir / f"estimator-{inputs_seen:012d}.ckpt"
         with self._lock:
-            tmp = path.with_suffix(".tmp")
-            tmp.write_bytes(state)
-            os.replace(tmp, path)
-            for old in self.newest_first()[self.keep:]:
-                old.unlink(missing_ok=True)
+            try:
+                tmp = path.with_suffix(".tmp")
+                tmp.write_bytes(state)
+                os.replace(tmp, path)
+                for old in self.newest_first()[self.keep:]:
+                    old.unlink(missing_ok=True)
+            except OSError as exc:
+                self._fail(f"cannot write checkpoint {path}: {exc.strerror}")
+
+    def _fail(self, why: str) -> None:
+        self.failed = True
+        log.warning("%s; going on without checkpoints (a restart would replay every recorded input)", why)
 
     def newest_first(self) -> list[pathlib.Path]:
         return sorted(self.dir.glob("estimator-*.ckpt"), reverse=True)

@@ -487,3 +487,33 @@ def test_a_logic_restored_from_a_checkpoint_and_fed_what_it_lacks_gives_the_unin
         assert before + after == reference, cut
         assert restored.drops.total == 0 and restored.accounting() == uninterrupted.accounting()
     assert held > 0  # some checkpoint held seqs that came out of order
+
+
+def test_checkpoints_keep_the_newest_whole_files_and_a_failure_to_save_only_stops_them(tmp_path):
+    import threading
+
+    from nodes.estimator import CheckpointStore
+
+    scenario = small_scenario()
+    inputs = [(k, d) for k, d in generate_inputs(scenario, KEYS) if k in (KEYS.odom, KEYS.scan)]
+    logic = EstimatorLogic(scenario.estimator, KEYS, scenario.robot.initial_pose)
+    store = CheckpointStore(tmp_path / "ckpt", every=20, keep=3)
+    saved = {}
+    for key, data in inputs[:100]:
+        logic.on_input(key, data)
+        state = store.take(logic)
+        if state is not None:
+            store.save(*state)
+            saved[state[0]] = logic.emitted(KEYS.estimate_pose)
+    assert sorted(saved) == [20, 40, 60, 80, 100]
+    files = store.newest_first()
+    assert [f.name for f in files] == [f"estimator-{n:012d}.ckpt" for n in (100, 80, 60)]
+    assert all(EstimatorLogic.restore(f.read_bytes()).emitted(KEYS.estimate_pose) == saved[int(f.stem[10:])]
+               for f in files)
+    (tmp_path / "ckpt").rename(tmp_path / "gone")
+    (tmp_path / "ckpt").write_text("a file where the directory was")
+    store.save(120, logic.checkpoint())  # cannot write: logged, and no more checkpoints
+    assert store.failed and store.take(logic) is None
+    other = CheckpointStore(tmp_path / "ckpt2", every=1)
+    logic.unpicklable = threading.Lock()
+    assert other.take(logic) is None and other.failed
