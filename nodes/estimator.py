@@ -749,7 +749,6 @@ async def run(ctx, cfg: EstimatorConfig, initial_pose=(0.0, 0.0, 0.0), diag_peri
 
 
 REFILL_AFTER = 1.0  # seconds a resumed estimator's input stream may sit silent before it asks again
-ESTIMATE_STREAMS = ("estimate/pose", "estimate/map", "estimate/stats")
 
 
 class CheckpointStore:
@@ -805,7 +804,7 @@ def _resume(session, keys, fresh: EstimatorLogic, checkpoints: CheckpointStore |
     holds (else ``fresh``), caught up on the inputs the recorder holds beyond it. Fills
     ``recorded_through`` with the last seq the recorder holds per estimate key first, so that
     only the estimates it lacks are published."""
-    estimate_keys = [f"{keys.ns}/{s}" for s in ESTIMATE_STREAMS]
+    estimate_keys = (keys.estimate_pose, keys.estimate_map, keys.estimate_stats)
     for path in checkpoints.newest_first() if checkpoints else []:
         try:
             logic = EstimatorLogic.restore(path.read_bytes(), fresh.sink)
