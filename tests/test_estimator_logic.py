@@ -11,6 +11,7 @@ from nodes.inprocess import generate_inputs, run_estimator
 from schemas import (
     EndOfStream,
     FilterStats,
+    Header,
     Keys,
     MapEstimate,
     Odometry,
@@ -517,3 +518,69 @@ def test_checkpoints_keep_the_newest_whole_files_and_a_failure_to_save_only_stop
     other = CheckpointStore(tmp_path / "ckpt2", every=1)
     logic.unpicklable = threading.Lock()
     assert other.take(logic) is None and other.failed
+
+
+class _Recorder:
+    """A stand-in Zenoh session whose ``get`` answers ``recorder/inputs`` from ``inputs``."""
+
+    def __init__(self, inputs, last_seq):
+        self.inputs, self.last_seq, self.asked = inputs, last_seq, []
+
+    def get(self, key, payload, timeout, consolidation):
+        import json
+        from types import SimpleNamespace
+
+        start = json.loads(payload)["from"]
+        self.asked.append(start)
+        chosen = [(k, d.decode()) for k, d in self.inputs if decode(Header, d).seq >= start.get(KEYS.suffix(k), 0)]
+        counts = {k: sum(1 for kk, _ in self.inputs if kk == k) for k in (KEYS.odom, KEYS.scan)}
+        body = {"part": 0, "parts": 1, "inputs": chosen, "last_seq": self.last_seq, "counts": counts}
+        data = json.dumps(body).encode()
+        return [SimpleNamespace(ok=SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: data)), err=None)]
+
+
+class _Acks:
+    def __init__(self):
+        self.counts = {}
+
+    def received(self, key, drained=False, count=1):
+        self.counts[key] = self.counts.get(key, 0) + count
+
+    def send(self):
+        pass
+
+
+def test_a_resume_takes_the_newest_checkpoint_the_recorder_covers_and_continues_the_same_bytes(tmp_path):
+    """Checkpoints after 50, 100 and 150 inputs; the recorder holds 200 inputs but only the
+    estimates up to those of the 125th: the resume passes over the newest checkpoint, takes the
+    one after 100, catches up from its seqs, acknowledges every recorded input, and publishes
+    from there the bytes an uninterrupted estimator publishes."""
+    import threading
+
+    from nodes.estimator import CheckpointStore, _resume
+
+    scenario = small_scenario()
+    inputs = [(k, d) for k, d in generate_inputs(scenario, KEYS) if k in (KEYS.odom, KEYS.scan)]
+    make = lambda sink=None: EstimatorLogic(scenario.estimator, KEYS, scenario.robot.initial_pose, sink=sink)
+    store = CheckpointStore(tmp_path, every=50)
+    dead = make()
+    for key, data in inputs[:150]:
+        dead.on_input(key, data)
+        if (state := store.take(dead)) is not None:
+            store.save(*state)
+        if dead.inputs_seen == 125:
+            recorded = {k: dead.emitted(k) - 1 for k in (KEYS.estimate_pose, KEYS.estimate_map, KEYS.estimate_stats)}
+    uninterrupted = make()
+    reference = [o for key, data in inputs for o in uninterrupted.on_input(key, data)] + uninterrupted.finish()
+    published = []
+    session = _Recorder(inputs[:200], recorded)
+    acks, through = _Acks(), {}
+    logic = _resume(session, KEYS, make(lambda k, d: published.append((k, d))), store, acks, threading.Lock(), through)
+    assert logic.inputs_seen == 100 + 100 and through == recorded
+    assert len(session.asked) == 2 and min(session.asked[1].values()) > 0  # the newest, then the one after 100
+    assert acks.counts == {k: sum(1 for kk, _ in inputs[:200] if kk == k) for k in (KEYS.odom, KEYS.scan)}
+    for key, data in inputs[200:]:
+        logic.on_input(key, data)
+    logic.finish()
+    assert published == reference[len(reference) - len(published):]
+    assert len(published) > len(reference) // 2 and logic.drops.total == 0
