@@ -205,9 +205,10 @@ class FastSlam2:
 
     @property
     def ess(self) -> float:
-        """Effective sample size 1 / sum w^2 of the normalised weights."""
+        """Effective sample size 1 / sum w^2 of the normalised weights, in [1, particles] (where
+        rounding of equal weights would put it a few ulps above)."""
         w = self.weights
-        return float(1.0 / np.dot(w, w))
+        return float(min(len(w), 1.0 / np.dot(w, w)))
 
     @property
     def best(self) -> int:
