@@ -19,8 +19,9 @@ landmarks (linear in the trajectory length).
 Most nodes see nothing: between two scans there are tens of controls. By default the problem is
 solved on keyframes (the nodes with sightings), the odometry between them composed into one
 factor each with its exactly propagated covariance; the nodes between are then the odometry
-chain's conditional mean given the two keyframes around them, and the marginals of every node
-come from the full problem's system at that solution, once.
+chain's conditional mean given the two keyframes around them. The keyframes' marginals come from
+the keyframe problem's system at its solution, and each node between has the chain's conditional
+covariance given its two keyframes plus their joint covariance carried through the bridge.
 
 Sightings whose residual exceeds the chi-square gate at the solution are outliers: they are left
 out and the problem solved again, until the set stops changing.
@@ -141,6 +142,15 @@ def keyframe_odometry(controls: Controls, keys: np.ndarray, pose_noise_std=None)
     return _Chain(controls, keys, pose_noise_std).factors()
 
 
+def keyframe_nodes(n_nodes: int, sighting_nodes: np.ndarray) -> np.ndarray:
+    """The nodes the keyframe problem solves for (sorted): the first and the last, every node
+    with a sighting, and one every ``KEYFRAME_EVERY`` controls."""
+    keys = np.unique(np.concatenate([[0, n_nodes - 1], sighting_nodes])).astype(int)
+    if KEYFRAME_EVERY:
+        keys = np.unique(np.concatenate([keys, np.arange(0, n_nodes, KEYFRAME_EVERY)]))
+    return keys
+
+
 class _Chain:
     """The odometry between key nodes, to first order. With node j's pose relative to its
     segment's start key a, (p_j, theta_j), a step i's noise Q_i reaches node j through ``G_i =
@@ -192,23 +202,31 @@ class _Chain:
         own = cov(uj, uj)
         return 0.5 * (own + _t(own)), cov(uj, ub)
 
-    def bridge(self, key_poses: np.ndarray) -> np.ndarray:
-        """Every node's pose (N+1, 3) given the key poses: the mean of the odometry chain between
-        each two keys conditioned on both (to first order): the odometry integrated from the
-        start key, plus its covariance with the end key times the end's mismatch."""
+    def _given_keys(self, key_poses: np.ndarray):
+        """Each node's relative pose (N, 3) in its segment's start frame given the key poses (the
+        chain's conditional mean), with what the covariances need: the end key's relative pose
+        per segment, C_jb C_bb^-1 per step and the conditional covariance per step."""
         keys, seg = self.keys, self.seg
-        last = keys[1:] - 1
-        own_end, _ = self.covariance_with_end(last)
+        own_end, _ = self.covariance_with_end(keys[1:] - 1)
         a, b = key_poses[:-1], key_poses[1:]
         ca, sa = np.cos(a[:, 2]), np.sin(a[:, 2])
         d = b[:, :2] - a[:, :2]
         observed = np.stack([ca * d[:, 0] + sa * d[:, 1], -sa * d[:, 0] + ca * d[:, 1], b[:, 2] - a[:, 2]], 1)
-        miss = observed - self.after[last]
+        miss = observed - self.after[keys[1:] - 1]
         miss[:, 2] = wrap_angles(miss[:, 2])
         weight = np.linalg.solve(own_end, miss[:, :, None])[:, :, 0]  # Sigma_bb^-1 miss, per segment
-        steps = np.arange(len(seg))
-        _, with_end = self.covariance_with_end(steps)
+        own, with_end = self.covariance_with_end(np.arange(len(seg)))
         rel = self.after + _apply(with_end, weight[seg])
+        gain = _t(np.linalg.solve(own_end[seg], _t(with_end)))  # C_jb C_bb^-1 (own_end is symmetric)
+        return rel, observed, gain, own - gain @ _t(with_end)
+
+    def bridge(self, key_poses: np.ndarray, given=None) -> np.ndarray:
+        """Every node's pose (N+1, 3) given the key poses: the mean of the odometry chain between
+        each two keys conditioned on both (to first order): the odometry integrated from the
+        start key, plus its covariance with the end key times the end's mismatch. ``given``:
+        ``_given_keys(key_poses)``, if already made."""
+        keys, seg = self.keys, self.seg
+        rel = (given or self._given_keys(key_poses))[0]
         start = key_poses[seg]
         c, s = np.cos(start[:, 2]), np.sin(start[:, 2])
         out = np.empty((len(seg) + 1, 3))
@@ -216,6 +234,40 @@ class _Chain:
         out[1:] = np.stack([start[:, 0] + c * rel[:, 0] - s * rel[:, 1], start[:, 1] + s * rel[:, 0] + c * rel[:, 1],
                             wrap_angles(start[:, 2] + rel[:, 2])], 1)
         out[keys] = key_poses
+        return out
+
+    def marginals(self, key_poses: np.ndarray, key_covs: np.ndarray, key_cross: np.ndarray, given=None) -> np.ndarray:
+        """Every node's marginal covariance (N+1, 3, 3) from the keys' (``key_covs``, and
+        ``key_cross`` [k] = Cov(key k, key k+1)): a node between keys a and b is the bridge
+        x_j = a (+) rel_j(a, b), so its covariance is the chain's conditional covariance given
+        both (rotated into the world) plus M Cov(a, b) M^T, M the bridge's Jacobian (3 x 6)."""
+        keys, seg = self.keys, self.seg
+        rel, observed, gain, conditional = given or self._given_keys(key_poses)
+        th = key_poses[:-1, 2]
+        c, s = np.cos(th), np.sin(th)
+        m = len(seg)
+        rot = np.zeros((len(th), 3, 3))  # blockdiag(R(theta_a), 1): relative to world
+        rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
+        # d observed / d a and d observed / d b (observed: b in a's frame)
+        obs_a = np.zeros((len(th), 3, 3))
+        obs_a[:, :2, :2] = -_t(rot[:, :2, :2])
+        obs_a[:, 0, 2], obs_a[:, 1, 2], obs_a[:, 2, 2] = observed[:, 1], -observed[:, 0], -1.0
+        obs_b = _t(rot)
+        ra = rot[seg]
+        lever = np.zeros((m, 3, 3))  # d (a (+) rel) / d a with rel held
+        lever[:, 0, 0] = lever[:, 1, 1] = lever[:, 2, 2] = 1.0
+        cs, ss = c[seg], s[seg]
+        lever[:, 0, 2] = -ss * rel[:, 0] - cs * rel[:, 1]
+        lever[:, 1, 2] = cs * rel[:, 0] - ss * rel[:, 1]
+        rg = ra @ gain
+        ma, mb = lever + rg @ obs_a[seg], rg @ obs_b[seg]
+        cab = key_cross[seg]
+        cov = (ra @ conditional @ _t(ra) + ma @ key_covs[seg] @ _t(ma) + mb @ key_covs[seg + 1] @ _t(mb)
+               + ma @ cab @ _t(mb) + mb @ _t(cab) @ _t(ma))
+        out = np.empty((m + 1, 3, 3))
+        out[0] = key_covs[0]
+        out[1:] = 0.5 * (cov + _t(cov))
+        out[keys] = key_covs
         return out
 
 
@@ -408,8 +460,9 @@ def solve_normal_equations(diag, upper, bp, B, C, bl):
     return dp.reshape(-1, 3), dl.reshape(-1, 2), (chol, Y, S)
 
 
-def marginal_covariances(diag, upper, chol, Y, S) -> tuple[np.ndarray, np.ndarray]:
-    """Marginal covariances: pose blocks of H^-1 and the landmark blocks (S^-1)."""
+def marginal_covariances(diag, upper, chol, Y, S, cross: bool = False):
+    """Marginal covariances: pose blocks of H^-1 and the landmark blocks (S^-1); with ``cross``
+    also the blocks H^-1[k, k+1] of consecutive poses (n - 1, 3, 3), after the other two."""
     n = len(diag)
     # diagonal blocks of the banded Cholesky factor: L_kk L_kk^T = D_k of block elimination
     lkk = np.zeros((n, 3, 3))
@@ -424,18 +477,22 @@ def marginal_covariances(diag, upper, chol, Y, S) -> tuple[np.ndarray, np.ndarra
     sigma[-1] = dinv[-1]
     for k in range(n - 2, -1, -1):
         sigma[k] = dinv[k] + gain[k] @ sigma[k + 1] @ gain[k].T
+    between = -gain @ sigma[1:] if cross else None  # A^-1[k, k+1] = -D_k^-1 A[k, k+1] A^-1[k+1, k+1]
     if len(S):
         # Y S^-1 Y^T = W W^T with W = Y Ls^-T (S = Ls Ls^T): one triangular solve, half the work
         # of forming Y S^-1, and each pose's block is then a product of its 3 rows of W
         ls = cholesky(S, lower=True, check_finite=False)
         W = solve_triangular(ls, Y.T, lower=True, check_finite=False).T.reshape(n, 3, -1)
         sigma += W @ _t(W)
+        if cross:
+            between += W[:-1] @ _t(W[1:])
         g = solve_triangular(ls, np.eye(len(S)), lower=True, check_finite=False).T  # Ls^-T: S^-1 = g g^T
         rows = g.reshape(-1, 2, len(S))  # two rows of g per landmark
         lm_covs = rows @ _t(rows)
     else:
         lm_covs = np.zeros((0, 2, 2))
-    return 0.5 * (sigma + np.transpose(sigma, (0, 2, 1))), lm_covs
+    sigma = 0.5 * (sigma + np.transpose(sigma, (0, 2, 1)))
+    return (sigma, lm_covs, between) if cross else (sigma, lm_covs)
 
 
 def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init_poses, init_landmarks: dict,
@@ -453,8 +510,9 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
     and last), the odometry between them composed into one factor each (:func:`keyframe_odometry`):
     the same information about those nodes to first order, in a problem as many times smaller as
     there are controls per scan. The other nodes are then the odometry chain's conditional mean
-    given the solved key nodes around them, and the marginals come from the full problem's system
-    at that solution."""
+    given the solved key nodes around them, and their marginals the chain's conditional
+    covariance plus the two key nodes' joint marginal carried through that mean
+    (:meth:`_Chain.marginals`)."""
     ids = sorted(init_landmarks)
     landmarks = np.array([init_landmarks[i] for i in ids], dtype=float).reshape(-1, 2)
     prob = Problem(prior_pose, prior_std, controls, sightings, ids, landmarks)
@@ -473,25 +531,29 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
             on_iteration(iterations, cost)
 
     if keyframes and prob.n > 2:
-        keys = np.unique(np.concatenate([[0, prob.n - 1], sightings.node])).astype(int)
-        if KEYFRAME_EVERY:
-            keys = np.unique(np.concatenate([keys, np.arange(0, prob.n, KEYFRAME_EVERY)]))
+        keys = keyframe_nodes(prob.n, sightings.node)
         chain = _Chain(controls, keys, pose_noise_std)
         increments, cov = chain.factors()
         key_sightings = Sightings(np.searchsorted(keys, sightings.node), sightings.landmark_id, sightings.range,
                                   sightings.bearing, sightings.range_std, sightings.bearing_std)
         key_prob = Problem(prior_pose, prior_std, None, key_sightings, ids, landmarks, increments)
         key_prob.active = prob.active.copy()
-        key_poses, landmarks, converged = _solve_gated(key_prob, poses[keys], landmarks, np.linalg.inv(cov), gate,
+        w_key = np.linalg.inv(cov)
+        key_poses, landmarks, converged = _solve_gated(key_prob, poses[keys], landmarks, w_key, gate,
                                                        max_iterations, max_gate_rounds, count, relative_decrease)
-        poses = chain.bridge(key_poses)
+        given = chain._given_keys(key_poses)
+        poses = chain.bridge(key_poses, given)
         prob.active = key_prob.active
+        diag, upper, bp, B, C, bl = key_prob.system(key_poses, landmarks, w_key)
+        *_, (chol, Y, S) = solve_normal_equations(diag, upper, bp, B, C, bl)
+        key_covs, lm_covs, key_cross = marginal_covariances(diag, upper, chol, Y, S, cross=True)
+        pose_covs = chain.marginals(key_poses, key_covs, key_cross, given)
     else:
         poses, landmarks, converged = _solve_gated(prob, poses, landmarks, w_odom, gate, max_iterations,
                                                    max_gate_rounds, count, relative_decrease)
-    diag, upper, bp, B, C, bl = prob.system(poses, landmarks, w_odom)
-    *_, (chol, Y, S) = solve_normal_equations(diag, upper, bp, B, C, bl)
-    pose_covs, lm_covs = marginal_covariances(diag, upper, chol, Y, S)
+        diag, upper, bp, B, C, bl = prob.system(poses, landmarks, w_odom)
+        *_, (chol, Y, S) = solve_normal_equations(diag, upper, bp, B, C, bl)
+        pose_covs, lm_covs = marginal_covariances(diag, upper, chol, Y, S)
     return SmoothedRun(poses, pose_covs, ids, landmarks, lm_covs, ~prob.active,
                        prob.sighting_chi2(poses, landmarks), iterations, converged,
                        prob.cost(poses, landmarks, w_odom), initial_cost)
@@ -523,8 +585,13 @@ def _levenberg_marquardt(prob: Problem, poses, landmarks, w_odom, max_iterations
                          relative_decrease: float):
     """Levenberg-Marquardt from (poses, landmarks): the solution and whether it converged;
     ``count(cost)`` after each iteration. It has converged when a step moves no coordinate by
-    1e-4 or lowers the cost by at most ``relative_decrease`` of it."""
-    lam = 1e-6
+    1e-4 or lowers the cost by at most ``relative_decrease`` of it.
+
+    The damping scales each diagonal entry (Marquardt), and the entries of a robot standing still
+    are 1e12 and more (MIN_STD): so it starts where a step is Gauss-Newton's and grows only when
+    a step fails. Started at 1e-6, it held such stretches in place and the solve crawled
+    (MRCLAM 6 robot 4: 21 iterations, 7 from here; GTSAM on the same problem: 5)."""
+    lam = 1e-12
     cost = prob.cost(poses, landmarks, w_odom)
     it = 0
     idx = np.arange(3)

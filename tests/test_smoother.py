@@ -422,3 +422,86 @@ def test_keyframes_give_the_full_problems_answer():
     scale = np.abs(full.pose_covs).max(axis=(1, 2))
     assert np.all(np.abs(fast.pose_covs - full.pose_covs).max(axis=(1, 2)) <= 1e-3 * scale)
     assert fast.cost == pytest.approx(full.cost, rel=1e-3)
+
+
+def test_keyframe_marginals_equal_the_full_problems_where_the_odometry_was_linearised():
+    """At the odometry's own dead reckoning (where the composed factors are linearised), the
+    keyframe problem's marginals, carried to the nodes between by the bridge, are the dense
+    inverse of the full problem's information matrix: every pose block, the landmark blocks, and
+    the keyframe problem's blocks of consecutive keys."""
+    rng = np.random.default_rng(5)
+    n = 40
+    controls = _chain_controls(rng, n)
+    keys = np.array([0, 7, 8, 20, 33, 40])  # sightings only from these: the nodes between are chain only
+    poses = [np.zeros(3)]
+    for k in range(n):
+        poses.append(motion(poses[-1], controls.v[k], controls.omega[k], controls.dt[k]))
+    poses = np.array(poses)
+    lms = rng.uniform(-3.0, 3.0, (3, 2))
+    rows = []
+    for node in keys[1:]:
+        for j, m in enumerate(lms):
+            r, b = observe(poses[node], m)
+            rows.append((node, j, r + rng.normal(0, R_STD), b + rng.normal(0, B_STD)))
+    node, lid, rng_, brg = (np.array(c) for c in zip(*rows))
+    stds = np.full(len(node), R_STD), np.full(len(node), B_STD)
+    prior = ((0.0, 0.0, 0.0), (1e-3, 1e-3, 1e-3))
+    full = Problem(*prior, controls, Sightings(node, lid, rng_, brg, *stds), [0, 1, 2], lms)
+    d, u, _, B, C, _ = full.system(poses, lms, odometry_information(controls))
+    full_inv = np.linalg.inv(_dense(d, u, B, C))
+
+    chain = _Chain(controls, keys)
+    increments, covs = chain.factors()
+    key_sightings = Sightings(np.searchsorted(keys, node), lid, rng_, brg, *stds)
+    kp = Problem(*prior, None, key_sightings, [0, 1, 2], lms, increments)
+    d, u, bp, B, C, bl = kp.system(poses[keys], lms, np.linalg.inv(covs))
+    *_, (chol, Y, S) = solve_normal_equations(d, u, bp, B, C, bl)
+    key_covs, lm_covs, cross = marginal_covariances(d, u, chol, Y, S, cross=True)
+    key_inv = np.linalg.inv(_dense(d, u, B, C))
+    for k in range(len(keys) - 1):
+        np.testing.assert_allclose(cross[k], key_inv[3 * k:3 * k + 3, 3 * k + 3:3 * k + 6], rtol=1e-7, atol=1e-14)
+
+    node_covs = chain.marginals(poses[keys], key_covs, cross)
+    for j in range(n + 1):
+        block = full_inv[3 * j:3 * j + 3, 3 * j:3 * j + 3]
+        np.testing.assert_allclose(node_covs[j], block, rtol=1e-6, atol=1e-9 * np.abs(block).max())
+    for j in range(len(lms)):
+        i = 3 * (n + 1) + 2 * j
+        np.testing.assert_allclose(lm_covs[j], full_inv[i:i + 2, i:i + 2], rtol=1e-6)
+
+
+def test_levenberg_marquardt_keeps_gauss_newtons_pace_on_stiff_odometry():
+    """A robot that stands still has odometry factors a micrometre tight (MIN_STD). Damping that
+    scales each diagonal entry must not hold back the steps that move such a stretch as a whole:
+    from the same start, Levenberg-Marquardt reaches undamped Gauss-Newton's cost in as many
+    iterations (one more to see that it has)."""
+    rng = np.random.default_rng(11)
+    n, dt = 300, 0.1
+    v = np.where((np.arange(n) // 60) % 2 == 0, 0.4, 0.0)  # driving and standing still in turns
+    omega = np.where(v > 0, 0.25, 0.0)
+    still = v == 0  # a calibrated robot's noise while it stands still: none (the MIN_STD floor)
+    controls = Controls(v, omega, np.full(n, dt), np.where(still, 0.0, V_STD), np.where(still, 0.0, W_STD))
+    truth = [np.zeros(3)]
+    for k in range(n):
+        truth.append(motion(truth[-1], v[k], omega[k], dt))
+    truth = np.array(truth)
+    lms = np.array([[2.0, 1.0], [4.0, 3.0], [1.0, 4.0], [-1.0, 2.0], [3.0, -1.0]])
+    rows = [(k, j, *(observe(truth[k], m) + rng.normal(0, [R_STD, B_STD])))
+            for k in range(0, n + 1, 5) for j, m in enumerate(lms)]
+    sightings = sightings_of(rows, R_STD, B_STD)
+    init = truth + rng.normal(0, [0.1, 0.1, 0.05], truth.shape)
+    init_map = {j: m + rng.normal(0, 0.2, 2) for j, m in enumerate(lms)}
+    prior = ((0.0, 0.0, 0.0), (1e-3, 1e-3, 1e-3))
+    res = smooth(*prior, controls, sightings, init, init_map, gate_prob=None, keyframes=False)
+    assert res.converged
+    prob = Problem(*prior, controls, sightings, list(range(len(lms))), np.array([init_map[j] for j in range(len(lms))]))
+    w = odometry_information(controls)
+    poses, marks = init.copy(), prob.lm_prior.copy()
+    costs = [prob.cost(poses, marks, w)]
+    while len(costs) < 30 and (len(costs) < 2 or costs[-2] - costs[-1] > 1e-6 * costs[-1]):
+        dp, dl = solve_step(*prob.system(poses, marks, w))
+        poses, marks = poses + dp, marks + dl
+        poses[:, 2] = [wrap_angle(t) for t in poses[:, 2]]
+        costs.append(prob.cost(poses, marks, w))
+    assert res.cost == pytest.approx(costs[-1], rel=1e-6)
+    assert res.iterations <= len(costs)  # Gauss-Newton's steps, and one to see the cost stop falling
