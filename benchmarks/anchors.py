@@ -1,19 +1,24 @@
-"""Independent anchors built in GTSAM (the ``bench`` extra) on the same inputs the smoother uses:
-iSAM2's causal estimate, each pose as estimated at its own time, the best an online estimator can
-do with these factors.
+"""Independent anchors built in GTSAM (the ``bench`` extra) on the same inputs the smoother uses.
 
-Factors: a prior on the first pose (the scenario's initial pose and sigmas); between consecutive
-keyframes (the first pose and every pose with a sighting) one BetweenFactorPose2 of the odometry
-composed in between with its exactly propagated covariance (``slamcore.models.compose_odometry``);
-one BearingRangeFactor2D per sighting with its own sigmas, under a Huber kernel (k = 1.345), so
-that outliers are down-weighted causally, as no gate that sees the future could. Poses between
-keyframes are the last keyframe's estimate composed with the odometry since, as an online system
-would publish them.
+iSAM2's causal estimate, each pose as estimated at its own time, is the best an online estimator
+can do with these factors: a prior on the first pose (the scenario's initial pose and sigmas);
+between consecutive keyframes (the first pose and every pose with a sighting) one
+BetweenFactorPose2 of the odometry composed in between with the filter's noise, exactly
+propagated (``slamcore.models.compose_odometry``); one BearingRangeFactor2D per sighting with its
+own sigmas, under a Huber kernel (k = 1.345), so that outliers are down-weighted causally, as no
+gate that sees the future could. Poses between keyframes are the last keyframe's estimate
+composed with the odometry since, as an online system would publish them.
+
+GTSAM's batch Levenberg-Marquardt solves the smoother's own problem: its keyframes
+(``slamcore.smoother.keyframe_nodes``), its composed odometry factors with its noise
+(``slamcore.smoother.keyframe_odometry``) and its wide landmark priors, so that the two solvers'
+answers and costs can be compared on one objective.
 """
 
 import numpy as np
 
 from slamcore.models import compose_odometry, inverse_observation, motion
+from slamcore.smoother import LANDMARK_PRIOR_STD, keyframe_nodes, keyframe_odometry
 
 HUBER_K = 1.345
 COVARIANCE_FLOOR = 1e-6  # m^2, rad^2 on the diagonal: a robot standing still has an exact lateral
@@ -21,10 +26,12 @@ COVARIANCE_FLOOR = 1e-6  # m^2, rad^2 on the diagonal: a robot standing still ha
 
 
 class KeyframeGraph:
-    """The factors of a :class:`zslam.smooth.SmoothingProblem` on keyframes: the first pose and
-    every pose with a sighting, consecutive keyframes joined by their composed odometry."""
+    """The factors of a :class:`zslam.smooth.SmoothingProblem` on keyframes, consecutive ones
+    joined by their composed odometry: the first pose and every pose with a sighting, the
+    odometry with the filter's noise; or (``smoother_factors``) the smoother's keyframes and
+    odometry factors."""
 
-    def __init__(self, problem, huber: bool = True):
+    def __init__(self, problem, huber: bool = True, smoother_factors: bool = False):
         import gtsam
 
         self.gtsam, self.problem, self.huber = gtsam, problem, huber
@@ -32,7 +39,14 @@ class KeyframeGraph:
         self.n_nodes = len(c.v) + 1
         self.order = np.argsort(s.node, kind="stable")
         self.nodes = s.node[self.order]
-        self.keyframes = [0, *sorted(set(self.nodes.tolist()) - {0})]
+        self.between = None
+        if smoother_factors:
+            keys = keyframe_nodes(self.n_nodes, s.node)
+            self.keyframes = keys.tolist()
+            increments, covs = keyframe_odometry(c, keys, problem.cfg.pose_noise_std)
+            self.between = {int(kf): (inc, cov) for kf, inc, cov in zip(keys[1:], increments, covs)}
+        else:
+            self.keyframes = [0, *sorted(set(self.nodes.tolist()) - {0})]
 
     @staticmethod
     def X(i):
@@ -54,11 +68,20 @@ class KeyframeGraph:
     def odometry(self, graph, prev: int, kf: int) -> None:
         """The between factor from keyframe ``prev`` to ``kf``."""
         g, c = self.gtsam, self.problem.controls
-        sl = slice(prev, kf)
-        inc, cov = compose_odometry(c.v[sl], c.omega[sl], c.dt[sl], c.v_std[sl], c.omega_std[sl],
-                                    self.problem.cfg.pose_noise_std)
+        if self.between is not None:  # the smoother's own factor (its noise has its own floor)
+            inc, cov = self.between[kf]
+        else:
+            sl = slice(prev, kf)
+            inc, cov = compose_odometry(c.v[sl], c.omega[sl], c.dt[sl], c.v_std[sl], c.omega_std[sl],
+                                        self.problem.cfg.pose_noise_std)
+            cov = cov + COVARIANCE_FLOOR * np.eye(3)
+        # the covariance is of the end pose in the start's frame; GTSAM's noise is in the tangent
+        # space at the measured relative pose z (x_b = x_a z Exp(xi)), whose position part is
+        # rotated by z's heading: xi_xy = R(z_theta)^T e_xy to first order
+        c_, s_ = np.cos(inc[2]), np.sin(inc[2])
+        rot = np.array([[c_, s_, 0.0], [-s_, c_, 0.0], [0.0, 0.0, 1.0]])
         graph.add(g.BetweenFactorPose2(self.X(prev), self.X(kf), g.Pose2(*inc),
-                                       g.noiseModel.Gaussian.Covariance(cov + COVARIANCE_FLOOR * np.eye(3))))
+                                       g.noiseModel.Gaussian.Covariance(rot @ cov @ rot.T)))
 
     def sightings_at(self, kf: int):
         """Indices of the sightings from keyframe ``kf``."""
@@ -120,9 +143,10 @@ def isam2_causal(problem, huber: bool = True) -> np.ndarray:
 
 
 def batch_lm(problem, init_poses: np.ndarray, init_landmarks: dict, huber: bool = True):
-    """GTSAM's Levenberg-Marquardt on the whole keyframe graph from the given start (poses per
-    node, landmarks by id): (keyframe nodes, their poses, landmarks by id, iterations)."""
-    kg = KeyframeGraph(problem, huber)
+    """GTSAM's Levenberg-Marquardt on the smoother's keyframe problem from the given start (poses
+    per node, landmarks by id; each landmark also has the smoother's wide prior there):
+    (keyframe nodes, their poses, landmarks by id, iterations)."""
+    kg = KeyframeGraph(problem, huber, smoother_factors=True)
     g = kg.gtsam
     graph, values = g.NonlinearFactorGraph(), g.Values()
     kg.prior(graph)
@@ -134,8 +158,10 @@ def batch_lm(problem, init_poses: np.ndarray, init_landmarks: dict, huber: bool 
         for i in kg.sightings_at(kf):
             kg.sighting(graph, kf, i)
         prev = kf
+    wide = g.noiseModel.Isotropic.Sigma(2, LANDMARK_PRIOR_STD)
     for lid, xy in init_landmarks.items():
         values.insert(kg.L(lid), g.Point2(*xy))
+        graph.add(g.PriorFactorPoint2(kg.L(lid), g.Point2(*xy), wide))
     params = g.LevenbergMarquardtParams()
     params.setMaxIterations(100)
     params.setRelativeErrorTol(1e-9)  # run to convergence: the anchor must not stop early

@@ -132,10 +132,12 @@ def causal_anchor(log: pathlib.Path, truth: np.ndarray | None) -> tuple[dict, np
 
 
 def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
-    """``zslam smooth``'s solution beside GTSAM's Levenberg-Marquardt on the same keyframe graph,
-    both from the filter's estimates: on the sightings the smoother kept (plain least squares, the
-    smoother's own final problem), and on all of them under a Huber kernel (k = 1.345). Scored at
-    the keyframes (aligned ATE where there is truth) and by the map against the landmark truth."""
+    """``zslam smooth``'s solution beside GTSAM's Levenberg-Marquardt on the smoother's own
+    keyframe problem (benchmarks/anchors.py), both from the filter's estimates: on the sightings
+    the smoother kept (plain least squares: the smoother's final objective, so the two answers
+    should agree), and on all of them under a Huber kernel (k = 1.345). Scored at the keyframes
+    (aligned ATE where there is truth) and by the map against the landmark truth; the relative
+    differences of the smoother's scores from GTSAM's plain LM are what the 1% target reads."""
     import copy
 
     from slamcore.smoother import Sightings
@@ -153,21 +155,30 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     inliers.sightings = Sightings(*(getattr(problem.sightings, f)[keep] for f in Sightings.__dataclass_fields__))
     stamps = np.array([p.stamp_ns for p in problem.filter_poses], dtype=float)
     stamp_of_node = dict(zip(problem.node_of_pose, stamps))  # the last filter estimate at each node
+    raw = {}  # unrounded scores
     for label, prob, huber in (("gtsam_lm", inliers, False), ("gtsam_lm_huber", problem, True)):
         t0 = time.process_time()
         kfs, poses, lms, iterations = batch_lm(prob, problem.init_poses, problem.mapped, huber)
         out[f"{label}_cpu_s"] = round(time.process_time() - t0, 2)
         out[f"{label}_iterations"] = iterations
-        out[f"{label}_map_aligned_rmse_m"] = round(map_score(lms, true_lms)["map_aligned_rmse_m"], 4)
+        map_rmse = map_score(lms, true_lms)["map_aligned_rmse_m"]
+        out[f"{label}_map_aligned_rmse_m"] = round(map_rmse, 4)
+        raw[f"{label}_map"] = map_rmse
         if truth is not None:
             t = np.array([stamp_of_node.get(k, -1.0) for k in kfs])  # node 0, the prior, has no stamp
             inside = (t >= truth[0, 0]) & (t <= truth[-1, 0])
             for name, xy in ((label, poses[:, :2]), (f"smoother_at_{label}_keyframes", ours.poses[kfs, :2])):
                 gt = truth_at(t[inside], truth)[:, :2]
                 R, tr = align_se2(xy[inside], gt)
-                out[f"{name}_ate_aligned_rmse_m"] = round(rmse(xy[inside] @ R.T + tr - gt), 4)
-    out["smoother_map_aligned_rmse_m"] = round(map_score(dict(zip(ours.landmark_ids, map(tuple, ours.landmarks))),
-                                                         true_lms)["map_aligned_rmse_m"], 4)
+                ate = rmse(xy[inside] @ R.T + tr - gt)
+                out[f"{name}_ate_aligned_rmse_m"] = round(ate, 4)
+                raw[name] = ate
+    ours_map = map_score(dict(zip(ours.landmark_ids, map(tuple, ours.landmarks))), true_lms)["map_aligned_rmse_m"]
+    out["smoother_map_aligned_rmse_m"] = round(ours_map, 4)
+    out["smoother_vs_gtsam_lm_map_relative_difference"] = round(ours_map / raw["gtsam_lm_map"] - 1.0, 4)
+    if truth is not None:
+        out["smoother_vs_gtsam_lm_ate_relative_difference"] = round(
+            raw["smoother_at_gtsam_lm_keyframes"] / raw["gtsam_lm"] - 1.0, 4)
     return out
 
 
@@ -274,6 +285,11 @@ def summary(rows: list[dict]) -> dict:
                   "standard_ekf_ate_aligned_rmse_m", "nominal_ate_aligned_rmse_m"):
             out[f"MRCLAM6_mean_{k}"] = round(float(np.mean([r[k] for r in six])), 4)
         out["MRCLAM6_robots_within_1.1x_isam2_causal"] = sum(r["filter_over_isam2_causal"] <= 1.1 for r in six)
+    # the smoother against GTSAM's LM on the same objective: ATE (where there is truth) and map within 1%
+    out["runs_smoother_within_1pct_of_gtsam_lm"] = sum(
+        abs(r["smoother_vs_gtsam_lm_map_relative_difference"]) <= 0.01
+        and abs(r.get("smoother_vs_gtsam_lm_ate_relative_difference", 0.0)) <= 0.01 for r in rows)
+    out["runs_compared_with_gtsam_lm"] = len(rows)
     for ds in sorted({r["dataset"] for r in rows} - {"MRCLAM6"}):
         sel = [r for r in rows if r["dataset"] == ds]
         out[f"{ds}_mean_filter_map_aligned_rmse_m"] = round(float(np.mean([r["filter_map_aligned_rmse_m"]
