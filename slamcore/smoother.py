@@ -159,11 +159,16 @@ class _Chain:
     e_3^T with u_j = (J p_j, 0), that is three running sums per segment (of M Q M^T, M Q e_3 and
     Q_33), all vectorised over the steps."""
 
-    def __init__(self, controls: Controls, keys: np.ndarray, pose_noise_std=None):
+    def __init__(self, controls: Controls, keys: np.ndarray, pose_noise_std=None, at: np.ndarray | None = None):
+        """The chain linearised along its own dead reckoning from each key, or ``at`` the given
+        poses of every node (N+1, 3), where a full problem's odometry factors would be."""
         self.keys = np.asarray(keys, dtype=int)
-        increments = np.stack(motion_increment(controls.v, controls.omega, controls.dt), 1)
         q = step_covariance(controls, pose_noise_std)
-        before, self.after = segment_poses(increments, self.keys)
+        if at is None:
+            before, self.after = segment_poses(np.stack(motion_increment(controls.v, controls.omega, controls.dt), 1),
+                                               self.keys)
+        else:
+            before, self.after = relative_to_segments(np.asarray(at, dtype=float), self.keys)
         self.after[:, 2] = wrap_angles(self.after[:, 2])
         th, p_next = before[:, 2], self.after[:, :2]
         M = np.zeros((len(q), 3, 3))
@@ -217,16 +222,15 @@ class _Chain:
         weight = np.linalg.solve(own_end, miss[:, :, None])[:, :, 0]  # Sigma_bb^-1 miss, per segment
         own, with_end = self.covariance_with_end(np.arange(len(seg)))
         rel = self.after + _apply(with_end, weight[seg])
-        gain = _t(np.linalg.solve(own_end[seg], _t(with_end)))  # C_jb C_bb^-1 (own_end is symmetric)
+        gain = with_end @ np.linalg.inv(own_end)[seg]  # C_jb C_bb^-1
         return rel, observed, gain, own - gain @ _t(with_end)
 
-    def bridge(self, key_poses: np.ndarray, given=None) -> np.ndarray:
+    def bridge(self, key_poses: np.ndarray) -> np.ndarray:
         """Every node's pose (N+1, 3) given the key poses: the mean of the odometry chain between
         each two keys conditioned on both (to first order): the odometry integrated from the
-        start key, plus its covariance with the end key times the end's mismatch. ``given``:
-        ``_given_keys(key_poses)``, if already made."""
+        start key, plus its covariance with the end key times the end's mismatch."""
         keys, seg = self.keys, self.seg
-        rel = (given or self._given_keys(key_poses))[0]
+        rel = self._given_keys(key_poses)[0]
         start = key_poses[seg]
         c, s = np.cos(start[:, 2]), np.sin(start[:, 2])
         out = np.empty((len(seg) + 1, 3))
@@ -236,39 +240,63 @@ class _Chain:
         out[keys] = key_poses
         return out
 
-    def marginals(self, key_poses: np.ndarray, key_covs: np.ndarray, key_cross: np.ndarray, given=None) -> np.ndarray:
+    def marginals(self, key_poses: np.ndarray, key_covs: np.ndarray, key_cross: np.ndarray) -> np.ndarray:
         """Every node's marginal covariance (N+1, 3, 3) from the keys' (``key_covs``, and
         ``key_cross`` [k] = Cov(key k, key k+1)): a node between keys a and b is the bridge
         x_j = a (+) rel_j(a, b), so its covariance is the chain's conditional covariance given
-        both (rotated into the world) plus M Cov(a, b) M^T, M the bridge's Jacobian (3 x 6)."""
+        both (rotated into the world) plus M Cov(a, b) M^T, M the bridge's Jacobian (3 x 6).
+        Worked on (3, 3, nodes) arrays, one vector operation per matrix entry: stacked 3 x 3
+        products in NumPy cost several times as much."""
         keys, seg = self.keys, self.seg
-        rel, observed, gain, conditional = given or self._given_keys(key_poses)
+        rel, observed, gain, conditional = self._given_keys(key_poses)
         th = key_poses[:-1, 2]
-        c, s = np.cos(th), np.sin(th)
-        m = len(seg)
-        rot = np.zeros((len(th), 3, 3))  # blockdiag(R(theta_a), 1): relative to world
-        rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
+        c, s = np.cos(th)[seg], np.sin(th)[seg]
+        zero, one = np.zeros(len(seg)), np.ones(len(seg))
+        ra = np.array([[c, -s, zero], [s, c, zero], [zero, zero, one]])  # blockdiag(R(theta_a), 1)
+        ox, oy = observed[seg, 0], observed[seg, 1]
         # d observed / d a and d observed / d b (observed: b in a's frame)
-        obs_a = np.zeros((len(th), 3, 3))
-        obs_a[:, :2, :2] = -_t(rot[:, :2, :2])
-        obs_a[:, 0, 2], obs_a[:, 1, 2], obs_a[:, 2, 2] = observed[:, 1], -observed[:, 0], -1.0
-        obs_b = _t(rot)
-        ra = rot[seg]
-        lever = np.zeros((m, 3, 3))  # d (a (+) rel) / d a with rel held
-        lever[:, 0, 0] = lever[:, 1, 1] = lever[:, 2, 2] = 1.0
-        cs, ss = c[seg], s[seg]
-        lever[:, 0, 2] = -ss * rel[:, 0] - cs * rel[:, 1]
-        lever[:, 1, 2] = cs * rel[:, 0] - ss * rel[:, 1]
-        rg = ra @ gain
-        ma, mb = lever + rg @ obs_a[seg], rg @ obs_b[seg]
-        cab = key_cross[seg]
-        cov = (ra @ conditional @ _t(ra) + ma @ key_covs[seg] @ _t(ma) + mb @ key_covs[seg + 1] @ _t(mb)
-               + ma @ cab @ _t(mb) + mb @ _t(cab) @ _t(ma))
-        out = np.empty((m + 1, 3, 3))
+        obs_a = np.array([[-c, -s, oy], [s, -c, -ox], [zero, zero, -one]])
+        obs_b = np.array([[c, s, zero], [-s, c, zero], [zero, zero, one]])
+        lever = np.array([[one, zero, -s * rel[:, 0] - c * rel[:, 1]],  # d (a (+) rel) / d a, rel held
+                          [zero, one, c * rel[:, 0] - s * rel[:, 1]], [zero, zero, one]])
+        rg = _mul(ra, _entries(gain))
+        ma, mb = lever + _mul(rg, obs_a), _mul(rg, obs_b)
+        kaa, kbb, cab = (_entries(x)[:, :, idx] for x, idx in ((key_covs, seg), (key_covs, seg + 1), (key_cross, seg)))
+        cross = _mul(_mul(ma, cab), mb, transpose_b=True)
+        cov = (_mul(_mul(ra, _entries(conditional)), ra, transpose_b=True) + _mul(_mul(ma, kaa), ma, transpose_b=True)
+               + _mul(_mul(mb, kbb), mb, transpose_b=True) + cross + cross.transpose(1, 0, 2))
+        out = np.empty((len(seg) + 1, 3, 3))
         out[0] = key_covs[0]
-        out[1:] = 0.5 * (cov + _t(cov))
+        out[1:] = np.moveaxis(0.5 * (cov + cov.transpose(1, 0, 2)), -1, 0)
         out[keys] = key_covs
         return out
+
+
+def _entries(m: np.ndarray) -> np.ndarray:
+    """Stacked matrices (n, 3, 3) as (3, 3, n): each entry a contiguous vector."""
+    return np.ascontiguousarray(np.moveaxis(m, 0, -1))
+
+
+def _mul(a: np.ndarray, b: np.ndarray, transpose_b: bool = False) -> np.ndarray:
+    """Products a_k b_k (or a_k b_k^T) of (3, 3, n) stacks, entry by entry."""
+    bt = b.transpose(1, 0, 2) if transpose_b else b
+    return np.array([[a[i, 0] * bt[0, k] + a[i, 1] * bt[1, k] + a[i, 2] * bt[2, k] for k in range(3)]
+                     for i in range(3)])
+
+
+def relative_to_segments(poses: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Like :func:`segment_poses`, for given poses of every node (N+1, 3): each step's start and
+    end node in the frame of its segment's start key."""
+    steps = np.arange(len(poses) - 1)
+    start = poses[keys[np.repeat(np.arange(len(keys) - 1), np.diff(keys))]]
+    ca, sa = np.cos(start[:, 2]), np.sin(start[:, 2])
+
+    def local(nodes):
+        d = poses[nodes, :2] - start[:, :2]
+        return np.stack([ca * d[:, 0] + sa * d[:, 1], -sa * d[:, 0] + ca * d[:, 1],
+                         wrap_angles(poses[nodes, 2] - start[:, 2])], 1)
+
+    return local(steps), local(steps + 1)
 
 
 def segment_poses(increments: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -541,13 +569,14 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
         w_key = np.linalg.inv(cov)
         key_poses, landmarks, converged = _solve_gated(key_prob, poses[keys], landmarks, w_key, gate,
                                                        max_iterations, max_gate_rounds, count, relative_decrease)
-        given = chain._given_keys(key_poses)
-        poses = chain.bridge(key_poses, given)
+        poses = chain.bridge(key_poses)
         prob.active = key_prob.active
-        diag, upper, bp, B, C, bl = key_prob.system(key_poses, landmarks, w_key)
+        # the marginals where the full problem's would be taken: the chain linearised at the solution
+        at_solution = _Chain(controls, keys, pose_noise_std, at=poses)
+        diag, upper, bp, B, C, bl = key_prob.system(key_poses, landmarks, np.linalg.inv(at_solution.factors()[1]))
         *_, (chol, Y, S) = solve_normal_equations(diag, upper, bp, B, C, bl)
         key_covs, lm_covs, key_cross = marginal_covariances(diag, upper, chol, Y, S, cross=True)
-        pose_covs = chain.marginals(key_poses, key_covs, key_cross, given)
+        pose_covs = at_solution.marginals(key_poses, key_covs, key_cross)
     else:
         poses, landmarks, converged = _solve_gated(prob, poses, landmarks, w_odom, gate, max_iterations,
                                                    max_gate_rounds, count, relative_decrease)

@@ -424,50 +424,51 @@ def test_keyframes_give_the_full_problems_answer():
     assert fast.cost == pytest.approx(full.cost, rel=1e-3)
 
 
-def test_keyframe_marginals_equal_the_full_problems_where_the_odometry_was_linearised():
-    """At the odometry's own dead reckoning (where the composed factors are linearised), the
-    keyframe problem's marginals, carried to the nodes between by the bridge, are the dense
-    inverse of the full problem's information matrix: every pose block, the landmark blocks, and
-    the keyframe problem's blocks of consecutive keys."""
+def test_keyframe_marginals_equal_the_full_problems_at_the_same_poses():
+    """With the chain linearised at the poses of every node (as the full problem's odometry
+    factors are), the keyframe problem's marginals, carried to the nodes between by the bridge,
+    are the dense inverse of the full problem's information matrix there: every pose block, the
+    landmark blocks, and the keyframe problem's blocks of consecutive keys. Along the odometry's
+    own dead reckoning too, where the chain is linearised by default."""
     rng = np.random.default_rng(5)
     n = 40
     controls = _chain_controls(rng, n)
     keys = np.array([0, 7, 8, 20, 33, 40])  # sightings only from these: the nodes between are chain only
-    poses = [np.zeros(3)]
+    reckoned = [np.zeros(3)]
     for k in range(n):
-        poses.append(motion(poses[-1], controls.v[k], controls.omega[k], controls.dt[k]))
-    poses = np.array(poses)
+        reckoned.append(motion(reckoned[-1], controls.v[k], controls.omega[k], controls.dt[k]))
+    reckoned = np.array(reckoned)
     lms = rng.uniform(-3.0, 3.0, (3, 2))
     rows = []
     for node in keys[1:]:
         for j, m in enumerate(lms):
-            r, b = observe(poses[node], m)
+            r, b = observe(reckoned[node], m)
             rows.append((node, j, r + rng.normal(0, R_STD), b + rng.normal(0, B_STD)))
     node, lid, rng_, brg = (np.array(c) for c in zip(*rows))
     stds = np.full(len(node), R_STD), np.full(len(node), B_STD)
     prior = ((0.0, 0.0, 0.0), (1e-3, 1e-3, 1e-3))
     full = Problem(*prior, controls, Sightings(node, lid, rng_, brg, *stds), [0, 1, 2], lms)
-    d, u, _, B, C, _ = full.system(poses, lms, odometry_information(controls))
-    full_inv = np.linalg.inv(_dense(d, u, B, C))
-
-    chain = _Chain(controls, keys)
-    increments, covs = chain.factors()
     key_sightings = Sightings(np.searchsorted(keys, node), lid, rng_, brg, *stds)
-    kp = Problem(*prior, None, key_sightings, [0, 1, 2], lms, increments)
-    d, u, bp, B, C, bl = kp.system(poses[keys], lms, np.linalg.inv(covs))
-    *_, (chol, Y, S) = solve_normal_equations(d, u, bp, B, C, bl)
-    key_covs, lm_covs, cross = marginal_covariances(d, u, chol, Y, S, cross=True)
-    key_inv = np.linalg.inv(_dense(d, u, B, C))
-    for k in range(len(keys) - 1):
-        np.testing.assert_allclose(cross[k], key_inv[3 * k:3 * k + 3, 3 * k + 3:3 * k + 6], rtol=1e-7, atol=1e-14)
-
-    node_covs = chain.marginals(poses[keys], key_covs, cross)
-    for j in range(n + 1):
-        block = full_inv[3 * j:3 * j + 3, 3 * j:3 * j + 3]
-        np.testing.assert_allclose(node_covs[j], block, rtol=1e-6, atol=1e-9 * np.abs(block).max())
-    for j in range(len(lms)):
-        i = 3 * (n + 1) + 2 * j
-        np.testing.assert_allclose(lm_covs[j], full_inv[i:i + 2, i:i + 2], rtol=1e-6)
+    bent = reckoned + rng.normal(0, [0.05, 0.05, 0.05], reckoned.shape)
+    for poses, chain in ((bent, _Chain(controls, keys, at=bent)), (reckoned, _Chain(controls, keys))):
+        d, u, _, B, C, _ = full.system(poses, lms, odometry_information(controls))
+        full_inv = np.linalg.inv(_dense(d, u, B, C))
+        increments, covs = chain.factors()
+        kp = Problem(*prior, None, key_sightings, [0, 1, 2], lms, increments)
+        d, u, bp, B, C, bl = kp.system(poses[keys], lms, np.linalg.inv(covs))
+        *_, (chol, Y, S) = solve_normal_equations(d, u, bp, B, C, bl)
+        key_covs, lm_covs, cross = marginal_covariances(d, u, chol, Y, S, cross=True)
+        key_inv = np.linalg.inv(_dense(d, u, B, C))
+        for k in range(len(keys) - 1):
+            np.testing.assert_allclose(cross[k], key_inv[3 * k:3 * k + 3, 3 * k + 3:3 * k + 6], rtol=1e-7,
+                                       atol=1e-14)
+        node_covs = chain.marginals(poses[keys], key_covs, cross)
+        for j in range(n + 1):
+            block = full_inv[3 * j:3 * j + 3, 3 * j:3 * j + 3]
+            np.testing.assert_allclose(node_covs[j], block, rtol=1e-6, atol=1e-9 * np.abs(block).max())
+        for j in range(len(lms)):
+            i = 3 * (n + 1) + 2 * j
+            np.testing.assert_allclose(lm_covs[j], full_inv[i:i + 2, i:i + 2], rtol=1e-6)
 
 
 def test_levenberg_marquardt_keeps_gauss_newtons_pace_on_stiff_odometry():
