@@ -5,8 +5,8 @@ from the filter's estimates, as ``zslam smooth`` does it: the CPU seconds of ``z
 solve (keyframes, then the nodes between bridged, then the marginals of every node), of the
 full problem (an odometry factor per control, converged to a 1e-8 relative decrease: the smoother
 before keyframes),
-and of GTSAM's Levenberg-Marquardt on the same keyframe graph and sightings (benchmarks/anchors.py;
-the `bench` extra), all in this run; and how far the keyframe answer is from the full one (the
+and of GTSAM's Levenberg-Marquardt on the smoother's own keyframe problem and the sightings it kept
+(benchmarks/anchors.py; the `bench` extra), all in this run; and how far the keyframe answer is from the full one (the
 aligned ATE against Vicon where there is truth, and the largest position difference).
 
 Scaling (``--scaling``): seconds per Levenberg-Marquardt iteration of the full problem against
