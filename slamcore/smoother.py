@@ -165,10 +165,8 @@ class _Chain:
         self.keys = np.asarray(keys, dtype=int)
         q = step_covariance(controls, pose_noise_std)
         if at is None:
-            before, self.after = segment_poses(np.stack(motion_increment(controls.v, controls.omega, controls.dt), 1),
-                                               self.keys)
-        else:
-            before, self.after = relative_to_segments(np.asarray(at, dtype=float), self.keys)
+            at = dead_reckoning(np.stack(motion_increment(controls.v, controls.omega, controls.dt), 1))
+        before, self.after = segment_poses(np.asarray(at, dtype=float), self.keys)
         self.after[:, 2] = wrap_angles(self.after[:, 2])
         th, p_next = before[:, 2], self.after[:, :2]
         M = np.zeros((len(q), 3, 3))
@@ -284,36 +282,26 @@ def _mul(a: np.ndarray, b: np.ndarray, transpose_b: bool = False) -> np.ndarray:
                      for i in range(3)])
 
 
-def relative_to_segments(poses: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Like :func:`segment_poses`, for given poses of every node (N+1, 3): each step's start and
-    end node in the frame of its segment's start key."""
-    steps = np.arange(len(poses) - 1)
-    start = poses[keys[np.repeat(np.arange(len(keys) - 1), np.diff(keys))]]
-    ca, sa = np.cos(start[:, 2]), np.sin(start[:, 2])
-
-    def local(nodes):
-        d = poses[nodes, :2] - start[:, :2]
-        return np.stack([ca * d[:, 0] + sa * d[:, 1], -sa * d[:, 0] + ca * d[:, 1],
-                         wrap_angles(poses[nodes, 2] - start[:, 2])], 1)
-
-    return local(steps), local(steps + 1)
-
-
-def segment_poses(increments: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Dead reckoning within segments: for each step, the poses (N, 3) it starts and ends at, in
-    the frame of the key node its segment starts from (headings not wrapped)."""
+def dead_reckoning(increments: np.ndarray) -> np.ndarray:
+    """The poses (N+1, 3) the increments (N, 3) compose to from the origin (headings not wrapped)."""
     dx, dy, dth = increments.T
     heading = np.concatenate([[0.0], np.cumsum(dth)])
     c, s = np.cos(heading[:-1]), np.sin(heading[:-1])
     pos = np.concatenate([np.zeros((1, 2)), np.cumsum(np.stack([c * dx - s * dy, s * dx + c * dy], 1), 0)])
-    start = keys[np.repeat(np.arange(len(keys) - 1), np.diff(keys))]  # each step's segment start
-    ca, sa = np.cos(heading[start]), np.sin(heading[start])
+    return np.concatenate([pos, heading[:, None]], 1)
+
+
+def segment_poses(poses: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each step, the poses (N, 3) of the node it starts from and of the node it ends at, in
+    the frame of the key its segment starts from (headings not wrapped), given every node's pose."""
+    start = poses[keys[np.repeat(np.arange(len(keys) - 1), np.diff(keys))]]  # each step's segment start
+    ca, sa = np.cos(start[:, 2]), np.sin(start[:, 2])
 
     def local(nodes):
-        d = pos[nodes] - pos[start]
-        return np.stack([ca * d[:, 0] + sa * d[:, 1], -sa * d[:, 0] + ca * d[:, 1], heading[nodes] - heading[start]], 1)
+        d = poses[nodes, :2] - start[:, :2]
+        return np.stack([ca * d[:, 0] + sa * d[:, 1], -sa * d[:, 0] + ca * d[:, 1], poses[nodes, 2] - start[:, 2]], 1)
 
-    steps = np.arange(len(dx))
+    steps = np.arange(len(poses) - 1)
     return local(steps), local(steps + 1)
 
 
