@@ -554,8 +554,7 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
                                   sightings.bearing, sightings.range_std, sightings.bearing_std)
         key_prob = Problem(prior_pose, prior_std, None, key_sightings, ids, landmarks, increments)
         key_prob.active = prob.active.copy()
-        w_key = np.linalg.inv(cov)
-        key_poses, landmarks, converged = _solve_gated(key_prob, poses[keys], landmarks, w_key, gate,
+        key_poses, landmarks, converged = _solve_gated(key_prob, poses[keys], landmarks, np.linalg.inv(cov), gate,
                                                        max_iterations, max_gate_rounds, count, relative_decrease)
         poses = chain.bridge(key_poses)
         prob.active = key_prob.active
