@@ -6,7 +6,8 @@ solve (keyframes, then the nodes between bridged, then the marginals of every no
 full problem (an odometry factor per control, converged to a 1e-8 relative decrease: the smoother
 before keyframes),
 and of GTSAM's Levenberg-Marquardt on the smoother's own keyframe problem and the sightings it kept
-(benchmarks/anchors.py; the `bench` extra), all in this run; and how far the keyframe answer is from the full one (the
+(benchmarks/anchors.py; the `bench` extra), all in this run (the two keyframe solvers' the best of
+``REPEATS`` runs each); and how far the keyframe answer is from the full one (the
 aligned ATE against Vicon where there is truth, and the largest position difference).
 
 Scaling (``--scaling``): seconds per Levenberg-Marquardt iteration of the full problem against
@@ -19,6 +20,7 @@ import argparse
 import copy
 import json
 import logging
+import math
 import pathlib
 import tempfile
 import time
@@ -32,6 +34,18 @@ from slamcore.smoother import Sightings, smooth
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 V_STD, W_STD, R_STD, B_STD, DT = 0.05, 0.03, 0.05, 0.01, 0.05
+REPEATS = 3  # the keyframe solvers' times are the best of this many runs, ours and GTSAM's alike
+
+
+def best_of(repeats: int, solve):
+    """The least CPU time of ``repeats`` calls of ``solve()`` (the first also pays for the
+    process's heap growing), and the last call's result."""
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.process_time()
+        result = solve()
+        best = min(best, time.process_time() - t0)
+    return best, result
 
 
 def real_run(log: pathlib.Path, truth: np.ndarray | None) -> dict:
@@ -45,18 +59,18 @@ def real_run(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     problem = SmoothingProblem(inputs, [kd for *_, released in steps for kd in released])
     out = {"poses": len(problem.init_poses), "sightings": len(problem.sightings.node)}
     solved = {}
-    for label, keyframes, tolerance in (("smoother", True, 1e-6), ("full_problem", False, 1e-8)):
-        t0 = time.process_time()
-        solved[label] = problem.solve(keyframes=keyframes, relative_decrease=tolerance)
-        out[f"{label}_cpu_s"] = round(time.process_time() - t0, 3)
+    for label, keyframes, tolerance, repeats in (("smoother", True, 1e-6, REPEATS), ("full_problem", False, 1e-8, 1)):
+        seconds, solved[label] = best_of(repeats, lambda k=keyframes, t=tolerance: problem.solve(
+            keyframes=k, relative_decrease=t))
+        out[f"{label}_cpu_s"] = round(seconds, 3)
         out[f"{label}_iterations"] = solved[label].iterations
     ours = solved["smoother"]
     inliers = copy.copy(problem)
     keep = ~ours.outliers
     inliers.sightings = Sightings(*(getattr(problem.sightings, f)[keep] for f in Sightings.__dataclass_fields__))
-    t0 = time.process_time()
-    *_, gtsam_iterations = batch_lm(inliers, problem.init_poses, problem.mapped, False)
-    out["gtsam_keyframe_lm_cpu_s"] = round(time.process_time() - t0, 3)
+    seconds, (*_, gtsam_iterations) = best_of(REPEATS, lambda: batch_lm(inliers, problem.init_poses, problem.mapped,
+                                                                        False))
+    out["gtsam_keyframe_lm_cpu_s"] = round(seconds, 3)
     out["gtsam_keyframe_lm_iterations"] = gtsam_iterations
     out["smoother_over_gtsam_cpu"] = round(out["smoother_cpu_s"] / out["gtsam_keyframe_lm_cpu_s"], 2)
     a, b = ours.poses[:, :2], solved["full_problem"].poses[:, :2]

@@ -37,7 +37,13 @@ from scipy.sparse.linalg import splu
 
 from slamcore.angles import wrap_angles
 from slamcore.consistency import chi2_quantile
-from slamcore.models import motion_increment, motion_jacobians, range_bearing_jacobian
+from slamcore.models import (
+    motion_increment,
+    motion_jacobian_entries,
+    motion_jacobians,
+    propagate_pose_covariance,
+    range_bearing_jacobian,
+)
 
 # Per-step floor of the odometry noise: a unicycle step's control noise is rank 2 (no sideways
 # motion at all, nothing at all while stopped), which an information matrix cannot invert.
@@ -115,23 +121,44 @@ def _apply(m: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def step_covariance(controls: Controls, pose_noise_std=None) -> np.ndarray:
     """Covariance (N, 3, 3) of each control's step, in the frame of the pose it starts from (so it
-    does not depend on the estimate): the control noise through ``F_u``, the floor above and the
-    optional additive pose noise (taken as the same in every direction)."""
-    fu = control_jacobian(controls)
-    m = np.stack([controls.v_std ** 2, controls.omega_std ** 2], axis=1)
-    q = (fu * m[:, None, :]) @ np.transpose(fu, (0, 2, 1))
-    xy = np.square(SLIP * controls.v_std * controls.dt) + MIN_STD ** 2
-    q[:, 0, 0] += xy
-    q[:, 1, 1] += xy
-    q[:, 2, 2] += MIN_STD ** 2
-    if pose_noise_std is not None:
-        q[:, np.arange(3), np.arange(3)] += np.square(np.asarray(pose_noise_std, dtype=float))
-    return q
+    does not depend on the estimate): the control noise through ``F_u`` (the filter's
+    :func:`slamcore.models.propagate_pose_covariance` from a zero covariance), the floor above
+    and the optional additive pose noise (taken as the same in every direction)."""
+    c = controls
+    _, _, *fu = motion_jacobian_entries(0.0, c.v, c.omega, c.dt)
+    pose_var = None if pose_noise_std is None else np.square(np.asarray(pose_noise_std, dtype=float))
+    q = np.array(propagate_pose_covariance([[0.0] * 3] * 3, 0.0, 0.0, fu, c.dt, c.v_std ** 2, c.omega_std ** 2,
+                                           pose_var), dtype=float)
+    xy = np.square(SLIP * c.v_std * c.dt) + MIN_STD ** 2
+    q[0, 0] += xy
+    q[1, 1] += xy
+    q[2, 2] += MIN_STD ** 2
+    return np.moveaxis(q, -1, 0)
 
 
-def odometry_information(controls: Controls, pose_noise_std=None) -> np.ndarray:
-    """Inverse covariance (N, 3, 3) of each odometry residual (:func:`step_covariance`)."""
-    return np.linalg.inv(step_covariance(controls, pose_noise_std))
+def odometry_information(controls: Controls, pose_noise_std=None, step_cov: np.ndarray | None = None) -> np.ndarray:
+    """Inverse covariance (N, 3, 3) of each odometry residual (``step_cov``, by default
+    :func:`step_covariance`)."""
+    return _inverse_spd(step_covariance(controls, pose_noise_std) if step_cov is None else step_cov)
+
+
+def _inverse_spd(m: np.ndarray) -> np.ndarray:
+    """Inverses of symmetric positive definite 3 x 3 matrices (n, 3, 3), through their Cholesky
+    factors written out entry by entry (stable, and many times faster than a stacked LAPACK call)."""
+    a = _entries(m)
+    l00 = np.sqrt(a[0, 0])
+    l10, l20 = a[1, 0] / l00, a[2, 0] / l00
+    l11 = np.sqrt(a[1, 1] - l10 * l10)
+    l21 = (a[2, 1] - l20 * l10) / l11
+    l22 = np.sqrt(a[2, 2] - l20 * l20 - l21 * l21)
+    i00, i11, i22 = 1.0 / l00, 1.0 / l11, 1.0 / l22  # L^-1, lower triangular
+    i10 = -l10 * i00 * i11
+    i21 = -l21 * i11 * i22
+    i20 = -(l20 * i00 + l21 * i10) * i22
+    d01, d02, d12 = i10 * i11 + i20 * i21, i20 * i22, i21 * i22  # m^-1 = L^-T L^-1
+    out = np.array([[i00 * i00 + i10 * i10 + i20 * i20, d01, d02], [d01, i11 * i11 + i21 * i21, d12],
+                    [d02, d12, i22 * i22]])
+    return np.moveaxis(out, -1, 0)
 
 
 def keyframe_odometry(controls: Controls, keys: np.ndarray, pose_noise_std=None) -> tuple[np.ndarray, np.ndarray]:
@@ -157,78 +184,82 @@ class _Chain:
     [[R(theta_i), J (p_j - p_(i+1))], [0, 0, 1]]`` (J: a quarter turn), so the covariance of
     nodes j and k (both after step i) is sum_i G_i(j) Q_i G_i(k)^T. Writing G_i(j) = M_i + u_j
     e_3^T with u_j = (J p_j, 0), that is three running sums per segment (of M Q M^T, M Q e_3 and
-    Q_33), all vectorised over the steps."""
+    Q_33), all vectorised over the steps. Per-step quantities are kept as (3, 3, steps) and (3,
+    steps) arrays (:func:`_entries`), one vector operation per matrix entry: stacked 3 x 3
+    products in NumPy cost several times as much."""
 
-    def __init__(self, controls: Controls, keys: np.ndarray, pose_noise_std=None, at: np.ndarray | None = None):
+    def __init__(self, controls: Controls, keys: np.ndarray, pose_noise_std=None, at: np.ndarray | None = None,
+                 step_cov: np.ndarray | None = None):
         """The chain linearised along its own dead reckoning from each key, or ``at`` the given
-        poses of every node (N+1, 3), where a full problem's odometry factors would be."""
+        poses of every node (N+1, 3), where a full problem's odometry factors would be;
+        ``step_cov``: :func:`step_covariance` of the controls, if already at hand."""
         self.keys = np.asarray(keys, dtype=int)
-        q = step_covariance(controls, pose_noise_std)
+        q = _entries(step_covariance(controls, pose_noise_std) if step_cov is None else step_cov)
         if at is None:
             at = dead_reckoning(np.stack(motion_increment(controls.v, controls.omega, controls.dt), 1))
         before, self.after = segment_poses(np.asarray(at, dtype=float), self.keys)
         self.after[:, 2] = wrap_angles(self.after[:, 2])
-        th, p_next = before[:, 2], self.after[:, :2]
-        M = np.zeros((len(q), 3, 3))
-        M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1] = np.cos(th), -np.sin(th), np.sin(th), np.cos(th)
-        M[:, 0, 2], M[:, 1, 2], M[:, 2, 2] = p_next[:, 1], -p_next[:, 0], 1.0  # -J p_(i+1)
-        mq = M @ q
+        th, px, py = before[:, 2], self.after[:, 0], self.after[:, 1]
+        c, s, zero = np.cos(th), np.sin(th), np.zeros(len(th))
+        mq = _mul(np.array([[c, -s, py], [s, c, -px], [zero, zero, zero + 1.0]]), q)  # M Q; M's last row is e_3
+        mqm = np.array([[mq[i, 0] * c - mq[i, 1] * s + mq[i, 2] * py, mq[i, 0] * s + mq[i, 1] * c - mq[i, 2] * px,
+                         mq[i, 2]] for i in range(3)])  # (M Q) M^T
         self.seg = np.repeat(np.arange(len(self.keys) - 1), np.diff(self.keys))  # the segment of each step
-        # running sums over each segment's steps up to and including step i
-        sums = [mq @ _t(M), mq[:, :, 2], q[:, 2, 2]]
-        self.sums = []
-        for x in sums:
-            total = np.cumsum(x, axis=0)
-            before_segment = np.concatenate([np.zeros((1,) + x.shape[1:]), total])[self.keys[:-1]]
-            self.sums.append(total - before_segment[self.seg])
+        self.s1, self.s2, self.s3 = (self._segment_sums(x) for x in (mqm, mq[:, 2], q[2, 2]))
+        self.u = np.array([-py, px, zero])  # u_j of each step's end node
+        self.last = self.keys[1:] - 1  # each segment's last step, whose end is the segment's end key
+
+    def _segment_sums(self, x: np.ndarray) -> np.ndarray:
+        """Running sums of x (..., steps) over each segment's steps up to and including each step:
+        one running sum, less each segment's total at the next one's start, so that it stays at
+        a segment's size (a difference of two sums over the whole run loses digits that the
+        stiff directions of a standing robot's steps need)."""
+        x = x.copy()
+        x[..., self.keys[1:-1]] -= np.add.reduceat(x, self.keys[:-1], axis=-1)[..., :-1]
+        return np.cumsum(x, axis=-1)
+
+    def _covariances(self, steps: np.ndarray | None = None, end: bool = False) -> np.ndarray:
+        """For the nodes at the end of ``steps`` (default all) (3, 3, len(steps)): the covariance
+        of each with itself, or (``end``) with its segment's end key, in the segment's start frame."""
+        steps = slice(None) if steps is None else steps
+        s1, s2, s3, uj = self.s1[..., steps], self.s2[:, steps], self.s3[steps], self.u[:, steps]
+        uk = self.u[:, self.last[self.seg[steps]]] if end else uj
+        return s1 + s2[:, None] * uk[None] + uj[:, None] * (s2 + s3 * uk)[None]
+
+    def _end_covariances(self) -> np.ndarray:
+        """Each segment's end key's covariance (segments, 3, 3), in the segment's start frame."""
+        own = np.moveaxis(self._covariances(self.last), -1, 0)
+        return 0.5 * (own + _t(own))
 
     def factors(self) -> tuple[np.ndarray, np.ndarray]:
         """Each segment composed into one factor: its end key's relative pose and covariance."""
-        last = self.keys[1:] - 1  # each segment's last step, whose end is the segment's end key
-        return self.after[last], self.covariance_with_end(last)[0]
-
-    def covariance_with_end(self, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """For the nodes at the end of ``steps``: the covariance of each with itself and with its
-        segment's end key (both (len(steps), 3, 3), in the segment's start frame)."""
-        s1, s2, s3 = (x[steps] for x in self.sums)
-        end = self.after[self.keys[1:] - 1][self.seg[steps]]
-
-        def u(p):
-            return np.stack([-p[:, 1], p[:, 0], np.zeros(len(p))], 1)
-
-        uj, ub = u(self.after[steps]), u(end)
-
-        def cov(ua, ub_):
-            return (s1 + s2[:, :, None] * ub_[:, None, :] + ua[:, :, None] * s2[:, None, :]
-                    + s3[:, None, None] * (ua[:, :, None] * ub_[:, None, :]))
-
-        own = cov(uj, uj)
-        return 0.5 * (own + _t(own)), cov(uj, ub)
+        return self.after[self.last], self._end_covariances()
 
     def _given_keys(self, key_poses: np.ndarray):
-        """Each node's relative pose (N, 3) in its segment's start frame given the key poses (the
-        chain's conditional mean), with what the covariances need: the end key's relative pose
-        per segment, C_jb C_bb^-1 per step and the conditional covariance per step."""
-        keys, seg = self.keys, self.seg
-        own_end, _ = self.covariance_with_end(keys[1:] - 1)
+        """The end key's relative pose per segment (observed in its start key's frame), the
+        inverse of its covariance in the chain, and each node's relative pose (N, 3) given both
+        keys (the chain's conditional mean: the dead reckoning plus C_jb C_bb^-1 times the end's
+        mismatch)."""
         a, b = key_poses[:-1], key_poses[1:]
         ca, sa = np.cos(a[:, 2]), np.sin(a[:, 2])
         d = b[:, :2] - a[:, :2]
         observed = np.stack([ca * d[:, 0] + sa * d[:, 1], -sa * d[:, 0] + ca * d[:, 1], b[:, 2] - a[:, 2]], 1)
-        miss = observed - self.after[keys[1:] - 1]
+        miss = observed - self.after[self.last]
         miss[:, 2] = wrap_angles(miss[:, 2])
-        weight = np.linalg.solve(own_end, miss[:, :, None])[:, :, 0]  # Sigma_bb^-1 miss, per segment
-        own, with_end = self.covariance_with_end(np.arange(len(seg)))
-        rel = self.after + _apply(with_end, weight[seg])
-        gain = with_end @ np.linalg.inv(own_end)[seg]  # C_jb C_bb^-1
-        return rel, observed, gain, own - gain @ _t(with_end)
+        end_inv = np.linalg.inv(self._end_covariances())
+        w = _apply(end_inv, miss)[self.seg].T  # C_bb^-1 miss, per step (3, N)
+        # C_jb w, with C_jb = s1 + s2 u_b^T + u_j (s2 + s3 u_b)^T
+        s1, s2, s3, uj = self.s1, self.s2, self.s3, self.u
+        ub_w = np.einsum("in,in->n", self.u[:, self.last[self.seg]], w)
+        shift = np.einsum("ikn,kn->in", s1, w) + s2 * ub_w + uj * (np.einsum("in,in->n", s2, w) + s3 * ub_w)
+        return observed, end_inv, self.after + shift.T
 
     def bridge(self, key_poses: np.ndarray) -> np.ndarray:
         """Every node's pose (N+1, 3) given the key poses: the mean of the odometry chain between
         each two keys conditioned on both (to first order): the odometry integrated from the
         start key, plus its covariance with the end key times the end's mismatch."""
         keys, seg = self.keys, self.seg
-        rel = self._given_keys(key_poses)[0]
+        rel = self._given_keys(key_poses)[-1]
         start = key_poses[seg]
         c, s = np.cos(start[:, 2]), np.sin(start[:, 2])
         out = np.empty((len(seg) + 1, 3))
@@ -240,34 +271,57 @@ class _Chain:
 
     def marginals(self, key_poses: np.ndarray, key_covs: np.ndarray, key_cross: np.ndarray) -> np.ndarray:
         """Every node's marginal covariance (N+1, 3, 3) from the keys' (``key_covs``, and
-        ``key_cross`` [k] = Cov(key k, key k+1)): a node between keys a and b is the bridge
-        x_j = a (+) rel_j(a, b), so its covariance is the chain's conditional covariance given
-        both (rotated into the world) plus M Cov(a, b) M^T, M the bridge's Jacobian (3 x 6).
-        Worked on (3, 3, nodes) arrays, one vector operation per matrix entry: stacked 3 x 3
-        products in NumPy cost several times as much."""
+        ``key_cross`` [k] = Cov(key k, key k+1)).
+
+        A node between keys a and b is the bridge x_j = a (+) rel_j(a, b): its covariance is the
+        chain's conditional covariance given both, C_j - D_j B^-1 D_j^T (C_j its own, D_j its
+        covariance with b's relative pose, B b's), rotated into the world, plus M K M^T with K
+        the keys' joint covariance and M = [L_j + R G O_a, R G O_b] the bridge's Jacobian (R =
+        R(theta_a), L_j the lever of a (+) rel at fixed rel, G = D_j B^-1, O_a and O_b the
+        Jacobians of b's relative pose). With L_j = R L'_j R^T, L'_j = I + l_j e_3^T and l_j =
+        J rel_j, that is R (C_j + D_j W D_j^T + L'_j K'_aa L'_j^T + L'_j V D_j^T + (L'_j V
+        D_j^T)^T) R^T, where per segment W = B^-1 (O K O^T) B^-1 - B^-1, V = R^T (K_aa O_a^T +
+        K_ab O_b^T) B^-1 and K'_aa = R^T K_aa R: a few 3 x 3 products per node."""
         keys, seg = self.keys, self.seg
-        rel, observed, gain, conditional = self._given_keys(key_poses)
+        observed, end_inv, rel = self._given_keys(key_poses)
         th = key_poses[:-1, 2]
-        c, s = np.cos(th)[seg], np.sin(th)[seg]
-        zero, one = np.zeros(len(seg)), np.ones(len(seg))
-        ra = np.array([[c, -s, zero], [s, c, zero], [zero, zero, one]])  # blockdiag(R(theta_a), 1)
-        ox, oy = observed[seg, 0], observed[seg, 1]
-        # d observed / d a and d observed / d b (observed: b in a's frame)
-        obs_a = np.array([[-c, -s, oy], [s, -c, -ox], [zero, zero, -one]])
-        obs_b = np.array([[c, s, zero], [-s, c, zero], [zero, zero, one]])
-        lever = np.array([[one, zero, -s * rel[:, 0] - c * rel[:, 1]],  # d (a (+) rel) / d a, rel held
-                          [zero, one, c * rel[:, 0] - s * rel[:, 1]], [zero, zero, one]])
-        rg = _mul(ra, _entries(gain))
-        ma, mb = lever + _mul(rg, obs_a), _mul(rg, obs_b)
-        kaa, kbb, cab = (_entries(x)[:, :, idx] for x, idx in ((key_covs, seg), (key_covs, seg + 1), (key_cross, seg)))
-        cross = _mul(_mul(ma, cab), mb, transpose_b=True)
-        cov = (_mul(_mul(ra, _entries(conditional)), ra, transpose_b=True) + _mul(_mul(ma, kaa), ma, transpose_b=True)
-               + _mul(_mul(mb, kbb), mb, transpose_b=True) + cross + cross.transpose(1, 0, 2))
+        c, s = np.cos(th), np.sin(th)
+        zero, one = np.zeros(len(th)), np.ones(len(th))
+        ra = np.stack([np.stack([c, -s, zero], 1), np.stack([s, c, zero], 1), np.stack([zero, zero, one], 1)], 1)
+        ox, oy = observed[:, 0], observed[:, 1]
+        # d observed / d a and d observed / d b (observed: b in a's frame), per segment
+        obs_a = np.stack([np.stack([-c, -s, oy], 1), np.stack([s, -c, -ox], 1), np.stack([zero, zero, -one], 1)], 1)
+        obs_b = _t(ra)
+        kaa, kbb, kab = key_covs[:-1], key_covs[1:], key_cross
+        koa = kaa @ _t(obs_a) + kab @ _t(obs_b)  # [K_aa K_ab] O^T
+        oko = obs_a @ koa + obs_b @ (_t(kab) @ _t(obs_a) + kbb @ _t(obs_b))  # O K O^T
+        w = end_inv @ oko @ end_inv - end_inv
+        v = _t(ra) @ koa @ end_inv
+        k_aa = _t(ra) @ kaa @ ra
+        # per node after a step: C_j + D W D^T + L' K'_aa L'^T + L' V D^T + (L' V D^T)^T
+        with_end = self._covariances(end=True)
+        w, v, k_aa = (_entries(x)[..., seg] for x in (w, v, k_aa))
+        lev = np.array([-rel[:, 1], rel[:, 0], np.zeros(len(seg))])  # l = J rel
+        lvd = _mul(v, with_end, transpose_b=True)
+        lvd[:2] += lev[:2, None] * lvd[2][None]
+        k3 = k_aa[:, 2]
+        lkl = k_aa + lev[:, None] * (k3 + k_aa[2, 2] * lev)[None] + k3[:, None] * lev[None]  # L' K'_aa L'^T
+        inner = self._covariances() + _mul(_mul(with_end, w), with_end, transpose_b=True) + 2.0 * lvd + lkl
+        inner = 0.5 * (inner + inner.transpose(1, 0, 2))  # lvd's part: L' V D^T + (L' V D^T)^T
         out = np.empty((len(seg) + 1, 3, 3))
         out[0] = key_covs[0]
-        out[1:] = np.moveaxis(0.5 * (cov + cov.transpose(1, 0, 2)), -1, 0)
+        out[1:] = np.moveaxis(_rotated(inner, c[seg], s[seg]), -1, 0)
         out[keys] = key_covs
         return out
+
+
+def _rotated(m: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """R m R^T for symmetric (3, 3, n) m and R = blockdiag([[c, -s], [s, c]], 1), entry by entry."""
+    (a, b, e), (_, d, f), (_, _, g) = m
+    ra0, ra1 = c * a - s * b, c * b - s * d  # first row of R m's upper left block
+    rb0, rb1 = s * a + c * b, s * b + c * d  # its second row
+    x01, x02, x12 = ra0 * s + ra1 * c, c * e - s * f, s * e + c * f
+    return np.array([[ra0 * c - ra1 * s, x01, x02], [x01, rb0 * s + rb1 * c, x12], [x02, x12, g]])
 
 
 def _entries(m: np.ndarray) -> np.ndarray:
@@ -535,7 +589,8 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
     if trusted is not None:
         prob.active = np.asarray(trusted, dtype=bool).copy()
     poses = np.array(init_poses, dtype=float)
-    w_odom = odometry_information(controls, pose_noise_std)
+    step_cov = step_covariance(controls, pose_noise_std)
+    w_odom = odometry_information(controls, step_cov=step_cov)
     initial_cost = prob.cost(poses, landmarks, w_odom)
     gate = chi2_quantile(gate_prob) if gate_prob is not None else math.inf
     iterations = 0
@@ -548,7 +603,7 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
 
     if keyframes and prob.n > 2:
         keys = keyframe_nodes(prob.n, sightings.node)
-        chain = _Chain(controls, keys, pose_noise_std)
+        chain = _Chain(controls, keys, step_cov=step_cov)
         increments, cov = chain.factors()
         key_sightings = Sightings(np.searchsorted(keys, sightings.node), sightings.landmark_id, sightings.range,
                                   sightings.bearing, sightings.range_std, sightings.bearing_std)
@@ -559,7 +614,7 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
         poses = chain.bridge(key_poses)
         prob.active = key_prob.active
         # the marginals where the full problem's would be taken: the chain linearised at the solution
-        at_solution = _Chain(controls, keys, pose_noise_std, at=poses)
+        at_solution = _Chain(controls, keys, at=poses, step_cov=step_cov)
         diag, upper, bp, B, C, bl = key_prob.system(key_poses, landmarks, np.linalg.inv(at_solution.factors()[1]))
         *_, (chol, Y, S) = solve_normal_equations(diag, upper, bp, B, C, bl)
         key_covs, lm_covs, key_cross = marginal_covariances(diag, upper, chol, Y, S, cross=True)
