@@ -21,6 +21,7 @@ from slamcore.models import compose_odometry, inverse_observation, motion
 from slamcore.smoother import LANDMARK_PRIOR_STD, keyframe_nodes, keyframe_odometry
 
 HUBER_K = 1.345
+MAX_ITERATIONS = 1000  # batch LM's limit: high enough that the anchor converges on every run
 COVARIANCE_FLOOR = 1e-6  # m^2, rad^2 on the diagonal: a robot standing still has an exact lateral
 # position, which iSAM2's Cholesky refuses as indeterminate; 1 mm / 1 mrad per keyframe changes no figure
 
@@ -142,10 +143,17 @@ def isam2_causal(problem, huber: bool = True) -> np.ndarray:
     return out
 
 
-def batch_lm(problem, init_poses: np.ndarray, init_landmarks: dict, huber: bool = True):
+def batch_lm(problem, init_poses: np.ndarray, init_landmarks: dict, huber: bool = True,
+             diagonal_damping: bool = False):
     """GTSAM's Levenberg-Marquardt on the smoother's keyframe problem from the given start (poses
     per node, landmarks by id; each landmark also has the smoother's wide prior there):
-    (keyframe nodes, their poses, landmarks by id, iterations)."""
+    (keyframe nodes, their poses, landmarks by id, iterations). By default with GTSAM's own
+    damping (lambda I), its fastest on MRCLAM 6 (robot 4: 5 iterations, 36 with Marquardt's); with
+    ``diagonal_damping``, damping in proportion to each variable's information (Marquardt's, as
+    the smoother's), which converges where lambda I stalls: a robot standing still (odometry a
+    micrometre tight) beside poses a metre loose. On MRCLAM 9 robot 3, lambda I had not converged
+    after 100 iterations (map 0.052 m against the smoother's 0.036 m); Marquardt's converges in 117
+    to the smoother's answer (map 0.0358 m, poses 5 mm RMS apart)."""
     kg = KeyframeGraph(problem, huber, smoother_factors=True)
     g = kg.gtsam
     graph, values = g.NonlinearFactorGraph(), g.Values()
@@ -163,9 +171,10 @@ def batch_lm(problem, init_poses: np.ndarray, init_landmarks: dict, huber: bool 
         values.insert(kg.L(lid), g.Point2(*xy))
         graph.add(g.PriorFactorPoint2(kg.L(lid), g.Point2(*xy), wide))
     params = g.LevenbergMarquardtParams()
-    params.setMaxIterations(100)
+    params.setMaxIterations(MAX_ITERATIONS)
     params.setRelativeErrorTol(1e-9)  # run to convergence: the anchor must not stop early
     params.setAbsoluteErrorTol(1e-9)
+    params.setDiagonalDamping(diagonal_damping)
     opt = g.LevenbergMarquardtOptimizer(graph, values, params)
     result = opt.optimize()
     poses = np.array([[(p := result.atPose2(kg.X(kf))).x(), p.y(), p.theta()] for kf in kg.keyframes])

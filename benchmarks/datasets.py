@@ -133,7 +133,8 @@ def causal_anchor(log: pathlib.Path, truth: np.ndarray | None) -> tuple[dict, np
 
 def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     """``zslam smooth``'s solution beside GTSAM's Levenberg-Marquardt on the smoother's own
-    keyframe problem (benchmarks/anchors.py), both from the filter's estimates: on the sightings
+    keyframe problem (benchmarks/anchors.py, with Marquardt's damping so that it converges on
+    every run), both from the filter's estimates: on the sightings
     the smoother kept (plain least squares: the smoother's final objective, so the two answers
     should agree), and on all of them under a Huber kernel (k = 1.345). Scored at the keyframes
     (aligned ATE where there is truth) and by the map against the landmark truth; the relative
@@ -158,7 +159,7 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     raw = {}  # unrounded scores
     for label, prob, huber in (("gtsam_lm", inliers, False), ("gtsam_lm_huber", problem, True)):
         t0 = time.process_time()
-        kfs, poses, lms, iterations = batch_lm(prob, problem.init_poses, problem.mapped, huber)
+        kfs, poses, lms, iterations = batch_lm(prob, problem.init_poses, problem.mapped, huber, diagonal_damping=True)
         out[f"{label}_cpu_s"] = round(time.process_time() - t0, 2)
         out[f"{label}_iterations"] = iterations
         map_rmse = map_score(lms, true_lms)["map_aligned_rmse_m"]
