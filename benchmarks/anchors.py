@@ -144,10 +144,13 @@ def isam2_causal(problem, huber: bool = True) -> np.ndarray:
 
 
 def batch_lm(problem, init_poses: np.ndarray, init_landmarks: dict, huber: bool = True,
-             diagonal_damping: bool = False):
+             diagonal_damping: bool = False, also_at: tuple | None = None):
     """GTSAM's Levenberg-Marquardt on the smoother's keyframe problem from the given start (poses
     per node, landmarks by id; each landmark also has the smoother's wide prior there):
-    (keyframe nodes, their poses, landmarks by id, iterations). By default with GTSAM's own
+    (keyframe nodes, their poses, landmarks by id, iterations, errors). ``errors`` holds GTSAM's
+    objective (half the sum of squared normalised residuals) at its solution, and at ``also_at``
+    = (poses per node, landmarks by id) if given: another solver's answer on the same objective,
+    so that where the two end in different minima it says which is the lower. By default with GTSAM's own
     damping (lambda I), its fastest on MRCLAM 6 (robot 4: 5 iterations, 36 with Marquardt's); with
     ``diagonal_damping``, damping in proportion to each variable's information (Marquardt's, as
     the smoother's), which converges where lambda I stalls: a robot standing still (odometry a
@@ -177,6 +180,14 @@ def batch_lm(problem, init_poses: np.ndarray, init_landmarks: dict, huber: bool 
     params.setDiagonalDamping(diagonal_damping)
     opt = g.LevenbergMarquardtOptimizer(graph, values, params)
     result = opt.optimize()
+    errors = {"final": graph.error(result), "also_at": None}
+    if also_at is not None:
+        other = g.Values()
+        for kf in kg.keyframes:
+            other.insert(kg.X(kf), g.Pose2(*also_at[0][kf]))
+        for lid in init_landmarks:
+            other.insert(kg.L(lid), g.Point2(*also_at[1][lid]))
+        errors["also_at"] = graph.error(other)
     poses = np.array([[(p := result.atPose2(kg.X(kf))).x(), p.y(), p.theta()] for kf in kg.keyframes])
     return (np.array(kg.keyframes), poses, {lid: tuple(result.atPoint2(kg.L(lid))) for lid in init_landmarks},
-            opt.iterations())
+            opt.iterations(), errors)

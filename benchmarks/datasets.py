@@ -138,7 +138,8 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     the smoother kept (plain least squares: the smoother's final objective, so the two answers
     should agree), and on all of them under a Huber kernel (k = 1.345). Scored at the keyframes
     (aligned ATE where there is truth) and by the map against the landmark truth; the relative
-    differences of the smoother's scores from GTSAM's plain LM are what the 1% target reads."""
+    differences of the smoother's scores from GTSAM's plain LM are what the 1% target reads. Where
+    the two end in different minima, GTSAM's objective at both answers says which is the lower."""
     import copy
 
     from slamcore.smoother import Sightings
@@ -157,11 +158,16 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     stamps = np.array([p.stamp_ns for p in problem.filter_poses], dtype=float)
     stamp_of_node = dict(zip(problem.node_of_pose, stamps))  # the last filter estimate at each node
     raw = {}  # unrounded scores
+    ours_lms = dict(zip(ours.landmark_ids, map(tuple, ours.landmarks)))
     for label, prob, huber in (("gtsam_lm", inliers, False), ("gtsam_lm_huber", problem, True)):
         t0 = time.process_time()
-        kfs, poses, lms, iterations = batch_lm(prob, problem.init_poses, problem.mapped, huber, diagonal_damping=True)
+        kfs, poses, lms, iterations, errors = batch_lm(prob, problem.init_poses, problem.mapped, huber,
+                                                       diagonal_damping=True, also_at=(ours.poses, ours_lms))
         out[f"{label}_cpu_s"] = round(time.process_time() - t0, 2)
         out[f"{label}_iterations"] = iterations
+        if not huber:  # the smoother's final objective: which of the two minima is the lower
+            out["gtsam_lm_objective"] = round(errors["final"], 3)
+            out["smoother_on_gtsam_lm_objective"] = round(errors["also_at"], 3)
         map_rmse = map_score(lms, true_lms)["map_aligned_rmse_m"]
         out[f"{label}_map_aligned_rmse_m"] = round(map_rmse, 4)
         raw[f"{label}_map"] = map_rmse
@@ -174,7 +180,7 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
                 ate = rmse(xy[inside] @ R.T + tr - gt)
                 out[f"{name}_ate_aligned_rmse_m"] = round(ate, 4)
                 raw[name] = ate
-    ours_map = map_score(dict(zip(ours.landmark_ids, map(tuple, ours.landmarks))), true_lms)["map_aligned_rmse_m"]
+    ours_map = map_score(ours_lms, true_lms)["map_aligned_rmse_m"]
     out["smoother_map_aligned_rmse_m"] = round(ours_map, 4)
     out["smoother_vs_gtsam_lm_map_relative_difference"] = round(ours_map / raw["gtsam_lm_map"] - 1.0, 4)
     if truth is not None:
@@ -290,6 +296,9 @@ def summary(rows: list[dict]) -> dict:
     out["runs_smoother_within_1pct_of_gtsam_lm"] = sum(
         abs(r["smoother_vs_gtsam_lm_map_relative_difference"]) <= 0.01
         and abs(r.get("smoother_vs_gtsam_lm_ate_relative_difference", 0.0)) <= 0.01 for r in rows)
+    # where they differ by more: whose minimum of that objective (GTSAM's own) is the lower
+    out["runs_smoother_objective_at_most_gtsam_lm"] = sum(
+        r["smoother_on_gtsam_lm_objective"] <= r["gtsam_lm_objective"] * (1 + 1e-6) for r in rows)
     out["runs_compared_with_gtsam_lm"] = len(rows)
     for ds in sorted({r["dataset"] for r in rows} - {"MRCLAM6"}):
         sel = [r for r in rows if r["dataset"] == ds]

@@ -68,7 +68,7 @@ def real_run(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     inliers = copy.copy(problem)
     keep = ~ours.outliers
     inliers.sightings = Sightings(*(getattr(problem.sightings, f)[keep] for f in Sightings.__dataclass_fields__))
-    seconds, (*_, gtsam_iterations) = best_of(REPEATS, lambda: batch_lm(inliers, problem.init_poses, problem.mapped,
+    seconds, (*_, gtsam_iterations, _) = best_of(REPEATS, lambda: batch_lm(inliers, problem.init_poses, problem.mapped,
                                                                         False))
     out["gtsam_keyframe_lm_cpu_s"] = round(seconds, 3)
     out["gtsam_keyframe_lm_iterations"] = gtsam_iterations
