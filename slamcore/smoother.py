@@ -208,6 +208,7 @@ class _Chain:
         self.s1, self.s2, self.s3 = (self._segment_sums(x) for x in (mqm, mq[:, 2], q[2, 2]))
         self.u = np.array([-py, px, zero])  # u_j of each step's end node
         self.last = self.keys[1:] - 1  # each segment's last step, whose end is the segment's end key
+        self.u_end = self.u[:, self.last][:, self.seg]  # u of each step's segment end key
 
     def _segment_sums(self, x: np.ndarray) -> np.ndarray:
         """Running sums of x (..., steps) over each segment's steps up to and including each step:
@@ -223,7 +224,7 @@ class _Chain:
         of each with itself, or (``end``) with its segment's end key, in the segment's start frame."""
         steps = slice(None) if steps is None else steps
         s1, s2, s3, uj = self.s1[..., steps], self.s2[:, steps], self.s3[steps], self.u[:, steps]
-        uk = self.u[:, self.last[self.seg[steps]]] if end else uj
+        uk = self.u_end[:, steps] if end else uj
         return s1 + s2[:, None] * uk[None] + uj[:, None] * (s2 + s3 * uk)[None]
 
     def _end_covariances(self) -> np.ndarray:
@@ -250,7 +251,7 @@ class _Chain:
         w = _apply(end_inv, miss)[self.seg].T  # C_bb^-1 miss, per step (3, N)
         # C_jb w, with C_jb = s1 + s2 u_b^T + u_j (s2 + s3 u_b)^T
         s1, s2, s3, uj = self.s1, self.s2, self.s3, self.u
-        ub_w = np.einsum("in,in->n", self.u[:, self.last[self.seg]], w)
+        ub_w = np.einsum("in,in->n", self.u_end, w)
         shift = np.einsum("ikn,kn->in", s1, w) + s2 * ub_w + uj * (np.einsum("in,in->n", s2, w) + s3 * ub_w)
         return observed, end_inv, self.after + shift.T
 
