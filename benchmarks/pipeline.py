@@ -35,7 +35,8 @@ from zslam.info import summarize
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 WAKE_PROBE = """
-import sys, time
+import signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)  # a background job starts with SIGINT ignored
 late = []
 try:
     while True:
@@ -53,7 +54,13 @@ def start_wake_probe() -> subprocess.Popen:
 
 def stop_wake_probe(probe: subprocess.Popen) -> dict:
     probe.send_signal(signal.SIGINT)
-    p50, p99, over5 = map(float, probe.communicate(timeout=10)[0].split())
+    try:
+        out = probe.communicate(timeout=10)[0]
+    except subprocess.TimeoutExpired:
+        probe.kill()
+        probe.wait()
+        raise RuntimeError("the wake-up probe did not stop on SIGINT") from None
+    p50, p99, over5 = map(float, out.split())
     return {"os_wake_late_p50_ms": round(p50, 3), "os_wake_late_p99_ms": round(p99, 3),
             "os_wakes_over_5ms_late": round(over5, 4)}
 
@@ -108,10 +115,12 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
     finally:
         proc.terminate()
         proc.wait()
-        baseline = stop_wake_probe(probe) if probe else {}
-        sub.undeclare()
-        pubs.undeclare()
-        session.close()
+        try:
+            baseline = stop_wake_probe(probe) if probe else {}
+        finally:
+            sub.undeclare()
+            pubs.undeclare()
+            session.close()
     lat = np.array([(received[s] - sent[s]) * 1e3 for s in sent if s in received])
     return {"rate_x_realtime": rate if rate else "flat out", "express": express, "scans": len(sent),
             "estimates_for_scans": len(lat),
