@@ -56,6 +56,30 @@ def test_the_motion_model_on_arrays_agrees_with_it_on_floats():
         np.testing.assert_allclose([dx[k], dy[k], dth[k]], motion((0.0, 0.0, 0.0), v[k], w[k], dt[k]), atol=1e-12)
 
 
+def test_the_step_covariance_is_the_control_noise_through_f_u_and_its_information_its_inverse():
+    """Each step's covariance is F_u diag(v_var, omega_var) F_u^T plus the floors and the pose
+    noise, from the stacked Jacobians; the odometry information inverts it, also for a robot
+    standing still, whose steps are only the micrometre floor tight (eigenvalues 1e12 apart)."""
+    rng = np.random.default_rng(4)
+    n = 40
+    still = np.arange(n) % 4 == 0
+    v, w = np.where(still, 0.0, rng.uniform(-1, 2, n)), np.where(still, 0.0, rng.uniform(-2, 2, n))
+    v_std, w_std = np.where(still, 0.0, rng.uniform(0.01, 0.1, n)), np.where(still, 0.0, rng.uniform(0.01, 0.1, n))
+    controls = Controls(v, w, rng.uniform(1e-3, 0.2, n), v_std, w_std)
+    fu = motion_jacobians(np.zeros((n, 3)), v, w, controls.dt)[1]
+    for noise in (None, (0.01, 0.02, 0.003)):
+        q = step_covariance(controls, noise)
+        info = odometry_information(controls, noise)
+        for k in range(n):
+            expect = fu[k] @ np.diag([v_std[k] ** 2, w_std[k] ** 2]) @ fu[k].T
+            xy = (smoother.SLIP * v_std[k] * controls.dt[k]) ** 2 + smoother.MIN_STD ** 2
+            expect += np.diag(np.array([xy, xy, smoother.MIN_STD ** 2]) + (np.square(noise) if noise else 0.0))
+            np.testing.assert_allclose(q[k], expect, rtol=1e-12, atol=1e-30)
+            # the inverse, in the matrix's own metric (relative to its smallest eigenvalue)
+            np.testing.assert_allclose(info[k] @ q[k], np.eye(3), atol=1e-9)
+            np.testing.assert_allclose(info[k], info[k].T, rtol=1e-12)
+
+
 def _random_problem(rng, n_controls=6, n_landmarks=2):
     controls = Controls(rng.uniform(0.2, 1.0, n_controls), rng.uniform(-0.8, 0.8, n_controls),
                         rng.uniform(0.05, 0.3, n_controls), np.full(n_controls, V_STD), np.full(n_controls, W_STD))
