@@ -15,15 +15,26 @@ GTSAM's batch Levenberg-Marquardt solves the smoother's own problem: its keyfram
 answers and costs can be compared on one objective.
 """
 
+import copy
+
 import numpy as np
 
 from slamcore.models import compose_odometry, inverse_observation, motion
-from slamcore.smoother import LANDMARK_PRIOR_STD, keyframe_nodes, keyframe_odometry
+from slamcore.smoother import LANDMARK_PRIOR_STD, Sightings, keyframe_nodes, keyframe_odometry
 
 HUBER_K = 1.345
 MAX_ITERATIONS = 1000  # batch LM's limit: high enough that the anchor converges on every run
 COVARIANCE_FLOOR = 1e-6  # m^2, rad^2 on the diagonal: a robot standing still has an exact lateral
 # position, which iSAM2's Cholesky refuses as indeterminate; 1 mm / 1 mrad per keyframe changes no figure
+
+
+def without_outliers(problem, outliers: np.ndarray):
+    """A copy of a :class:`zslam.smooth.SmoothingProblem` with only the sightings the smoother
+    kept (``outliers``: its :attr:`SmoothedRun.outliers`)."""
+    kept = copy.copy(problem)
+    keep = ~outliers
+    kept.sightings = Sightings(*(getattr(problem.sightings, f)[keep] for f in Sightings.__dataclass_fields__))
+    return kept
 
 
 class KeyframeGraph:

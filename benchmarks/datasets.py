@@ -22,7 +22,7 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from benchmarks.anchors import batch_lm, isam2_causal
+from benchmarks.anchors import batch_lm, isam2_causal, without_outliers
 from nodes.estimator import filter_config
 from schemas import FilterStats, Keys, LandmarkLayout, MapEstimate, PoseEstimate, decode
 from schemas.errors import ZslamError
@@ -140,10 +140,6 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     (aligned ATE where there is truth) and by the map against the landmark truth; the relative
     differences of the smoother's scores from GTSAM's plain LM are what the 1% target reads. Where
     the two end in different minima, GTSAM's objective at both answers says which is the lower."""
-    import copy
-
-    from slamcore.smoother import Sightings
-
     inputs = ReplayInputs(log)
     steps = list(feed(estimator_logic(inputs), inputs, inputs.events, None))
     problem = SmoothingProblem(inputs, [kd for *_, released in steps for kd in released])
@@ -152,9 +148,7 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     out = {"smoother_cpu_s": round(time.process_time() - t0, 2)}
     layout = next(decode(LandmarkLayout, data) for suffix, _, _, data in inputs.truth if suffix == "truth/landmarks")
     true_lms = {lm.id: (lm.x, lm.y) for lm in layout.landmarks}
-    inliers = copy.copy(problem)
-    keep = ~ours.outliers
-    inliers.sightings = Sightings(*(getattr(problem.sightings, f)[keep] for f in Sightings.__dataclass_fields__))
+    inliers = without_outliers(problem, ours.outliers)
     stamps = np.array([p.stamp_ns for p in problem.filter_poses], dtype=float)
     stamp_of_node = dict(zip(problem.node_of_pose, stamps))  # the last filter estimate at each node
     raw = {}  # unrounded scores
@@ -162,7 +156,8 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     for label, prob, huber in (("gtsam_lm", inliers, False), ("gtsam_lm_huber", problem, True)):
         t0 = time.process_time()
         kfs, poses, lms, iterations, errors = batch_lm(prob, problem.init_poses, problem.mapped, huber,
-                                                       diagonal_damping=True, also_at=(ours.poses, ours_lms))
+                                                       diagonal_damping=True,
+                                                       also_at=None if huber else (ours.poses, ours_lms))
         out[f"{label}_cpu_s"] = round(time.process_time() - t0, 2)
         out[f"{label}_iterations"] = iterations
         if not huber:  # the smoother's final objective: which of the two minima is the lower

@@ -17,7 +17,6 @@ Usage: python -m benchmarks.smoother --json [--robots 1 2 3 4 5] [--no-victoria-
 """
 
 import argparse
-import copy
 import json
 import logging
 import math
@@ -29,7 +28,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from slamcore.simulation import sightings_of, simulated_run
-from slamcore.smoother import Sightings, smooth
+from slamcore.smoother import smooth
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -49,7 +48,7 @@ def best_of(repeats: int, solve):
 
 
 def real_run(log: pathlib.Path, truth: np.ndarray | None) -> dict:
-    from benchmarks.anchors import batch_lm
+    from benchmarks.anchors import batch_lm, without_outliers
     from zslam.evaluate import align_se2, rmse, truth_at
     from zslam.replay import ReplayInputs, estimator_logic, feed
     from zslam.smooth import SmoothingProblem
@@ -65,9 +64,7 @@ def real_run(log: pathlib.Path, truth: np.ndarray | None) -> dict:
         out[f"{label}_cpu_s"] = round(seconds, 3)
         out[f"{label}_iterations"] = solved[label].iterations
     ours = solved["smoother"]
-    inliers = copy.copy(problem)
-    keep = ~ours.outliers
-    inliers.sightings = Sightings(*(getattr(problem.sightings, f)[keep] for f in Sightings.__dataclass_fields__))
+    inliers = without_outliers(problem, ours.outliers)
     seconds, (*_, gtsam_iterations, _) = best_of(REPEATS, lambda: batch_lm(inliers, problem.init_poses, problem.mapped,
                                                                         False))
     out["gtsam_keyframe_lm_cpu_s"] = round(seconds, 3)
