@@ -193,7 +193,8 @@ def trajectory_difference(a: Evaluation, b_xy: np.ndarray) -> float:
 
 
 def without_truth(rep: dict, prefix: str) -> dict:
-    keep = ("map_aligned_rmse_m", "map_max_error_m", "nis_per_dof_mean", "nis_within_95_percent",
+    keep = ("map_aligned_rmse_m", "map_max_error_m", "map_labels_at_another_landmark",
+            "map_aligned_rmse_without_those_labels_m", "nis_per_dof_mean", "nis_within_95_percent",
             "sightings_rejected", "rejected_fraction")
     return {f"{prefix}{k}": round(rep[k], 4) if isinstance(rep[k], float) else rep[k] for k in keep if k in rep}
 
@@ -303,6 +304,15 @@ def summary(rows: list[dict]) -> dict:
         out[f"{ds}_mean_smoother_map_aligned_rmse_m"] = round(float(np.mean([r["smoother_map_aligned_rmse_m"]
                                                                                 for r in sel])), 4)
         out[f"{ds}_robots_filter_map_at_most_0.20m"] = sum(r["filter_map_aligned_rmse_m"] <= 0.20 for r in sel)
+        # the same where the truth file itself has labels exchanged (dataset 1: 11 and 17), which
+        # every estimator puts at each other's surveyed position: scored without those labels
+        swapped = [r for r in sel if "filter_map_aligned_rmse_without_those_labels_m" in r]
+        if swapped:
+            out[f"{ds}_filter_labels_at_another_landmark"] = sorted(
+                {int(i) for r in swapped for i in r["filter_map_labels_at_another_landmark"]})
+            out[f"{ds}_robots_filter_map_at_most_0.20m_without_those_labels"] = sum(
+                r.get("filter_map_aligned_rmse_without_those_labels_m", r["filter_map_aligned_rmse_m"]) <= 0.20
+                for r in sel)
         out[f"{ds}_robots_filter_nis_per_dof_in_0.5_2"] = sum(0.5 <= r["filter_nis_per_dof_mean"] <= 2 for r in sel)
     return out
 

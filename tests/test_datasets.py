@@ -311,4 +311,11 @@ def test_map_score_is_invariant_to_the_gauge_and_names_swapped_labels():
     swapped = map_score(est, truth)
     assert swapped["map_labels_at_another_landmark"] == {"11": 17, "17": 11}
     assert swapped["map_max_error_m"] > 1.0
+    # the others, aligned again without the two: the noise alone, while the RMSE of all stays
+    rest = {i: xy for i, xy in est.items() if i not in (11, 17)}
+    others = [noise[i] for i in rest]
+    expected_rest = np.sqrt(np.mean([np.sum((n - np.mean(others, axis=0)) ** 2) for n in others]))
+    assert swapped["map_aligned_rmse_without_those_labels_m"] == pytest.approx(expected_rest, rel=0.1)
+    assert swapped["map_aligned_rmse_m"] > 5 * swapped["map_aligned_rmse_without_those_labels_m"]
+    assert "map_aligned_rmse_without_those_labels_m" not in score
     assert map_score({6: (0.0, 0.0)}, truth) == {}

@@ -67,7 +67,9 @@ def map_score(estimated: dict, truth: dict) -> dict:
     """A map (id -> (x, y)) against the landmark truth after the map's own best rigid alignment
     (no pose truth needed): RMSE, the largest error, each landmark's error, and the labels whose
     estimate lies at another true landmark (swapped ids: in the association or in the truth file,
-    not a mapping error; named so a reader can tell). Empty with fewer than two common ids."""
+    not a mapping error; named so a reader can tell). With such labels, also the RMSE of the
+    others, aligned again without them (beside the RMSE of all, never instead of it). Empty with
+    fewer than two common ids."""
     ids = sorted(set(estimated) & set(truth))
     if len(ids) < 2:
         return {}
@@ -88,6 +90,9 @@ def map_score(estimated: dict, truth: dict) -> dict:
             swapped[str(i)] = all_ids[k]
     if swapped:
         out["map_labels_at_another_landmark"] = swapped
+        rest = {i: estimated[i] for i in ids if str(i) not in swapped}
+        if len(rest) >= 2:
+            out["map_aligned_rmse_without_those_labels_m"] = map_score(rest, truth)["map_aligned_rmse_m"]
     return out
 
 
