@@ -318,13 +318,14 @@ def run(args) -> int:
         return 0
     reports = [_flat(rep) for rep in reports]
     keys = list(dict.fromkeys(k for rep in reports for k in rep))
+    first = max([36, *(len(k) + 1 for k in keys)])  # the names' column: as wide as the longest
     if len(reports) == 1:
         for k in keys:
-            print(f"{k:<36} {_cell(reports[0][k])}")
+            print(f"{k:<{first}} {_cell(reports[0][k])}")
         return 0
     names = [pathlib.Path(p).name for p in args.log]
     columns = [[name, *(_cell(rep.get(k, "-")) for k in keys)] for name, rep in zip(names, reports)]
     widths = [max(len(c) for c in col) + 2 for col in columns]
     for row, k in enumerate(["", *keys]):
-        print(f"{k:<36}" + "".join(f"{col[row]:>{w}}" for col, w in zip(columns, widths)))
+        print(f"{k:<{first}}" + "".join(f"{col[row]:>{w}}" for col, w in zip(columns, widths)))
     return 0
