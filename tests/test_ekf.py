@@ -462,6 +462,39 @@ def test_the_default_estimator_stays_consistent_with_landmarks_on_the_path():
     assert np.mean([r["default"]["map_nees"] for r in out]) < 1.25 * dof
 
 
+@pytest.mark.xfail(strict=True, reason="issue 16: a lost robot is not relocalised yet; re-mapping rebuilds the map "
+                   "around its pose instead (README, the dataset-9 paths)")
+def test_a_robot_whose_heading_slips_is_relocalised_against_its_map_not_the_map_rebuilt_around_it():
+    """Midway round the ring the true heading slips by 1 rad, which no odometry reports (the
+    dataset-9 robots turn faster than their calibration knows). The map is right and the robot is
+    lost: the estimate should find the robot again in the map's frame, not move the map into the
+    lost pose's frame by re-mapping each landmark whose sightings the gate then rejects."""
+    from slamcore.mapping import RejectionStreaks
+    from slamcore.simulation import Command, RobotSim, SensorModel, ring_world, simulate_scan
+    from zslam.evaluate import align_se2
+
+    rng = np.random.default_rng(0)
+    landmarks = ring_world(rng)
+    cfg = filter_config(Estimator(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02))
+    start, dt, slip_at, steps = (0.0, -5.0, 0.0), 0.1, 600, 1400
+    robot = RobotSim(start, [Command(1e9, 1.0, 0.2)], False, cfg.v_std, cfg.omega_std, rng)
+    sensor = SensorModel(max_range=6.0, fov=math.pi, range_std=cfg.range_std, bearing_std=cfg.bearing_std)
+    ekf, streaks = EkfSlam(cfg, start), RejectionStreaks(Estimator().remap_after_rejections)
+    errors = []
+    for k in range(steps):
+        v, w = robot.step(k * dt, dt)
+        if k == slip_at:
+            robot.pose[2] += 1.0
+        scan = simulate_scan(sensor, robot.pose, landmarks, range(len(landmarks)), rng)
+        ekf.predict(v, w, dt)
+        for lid in streaks.due(ekf.update([Observation(r, b, lid) for r, b, lid, _ in scan])):
+            ekf.remove_landmark(lid)  # as the estimator does (nodes.estimator, remap_after_rejections)
+        errors.append(math.dist(ekf.pose[:2], robot.pose[:2]))
+    R, _ = align_se2(ekf.mean[3:].reshape(-1, 2), landmarks[ekf.landmark_ids])
+    assert abs(math.degrees(math.atan2(R[1, 0], R[0, 0]))) < 5.0  # the map stays in its frame
+    assert np.sqrt(np.mean(np.square(errors[slip_at + 200:]))) < 0.3  # and the robot is found in it
+
+
 @pytest.mark.slow
 def test_first_estimate_jacobians_stay_consistent_where_the_standard_ekf_grows_overconfident():
     runs, steps = 30, 200
