@@ -73,11 +73,7 @@ def map_score(estimated: dict, truth: dict) -> dict:
     ids = sorted(set(estimated) & set(truth))
     if len(ids) < 2:
         return {}
-    m = np.array([estimated[i] for i in ids], dtype=float)
-    g = np.array([truth[i] for i in ids], dtype=float)
-    R, t = align_se2(m, g)
-    aligned = m @ R.T + t
-    err = np.hypot(*(aligned - g).T)
+    aligned, err = _aligned_errors(estimated, truth, ids)
     out = {"map_aligned_rmse_m": float(np.sqrt(np.mean(err * err))), "map_max_error_m": float(err.max()),
            "map_errors_m": {str(i): round(float(e), 4) for i, e in zip(ids, err)}}
     all_ids = list(truth)
@@ -90,10 +86,20 @@ def map_score(estimated: dict, truth: dict) -> dict:
             swapped[str(i)] = all_ids[k]
     if swapped:
         out["map_labels_at_another_landmark"] = swapped
-        rest = {i: estimated[i] for i in ids if str(i) not in swapped}
+        rest = [i for i in ids if str(i) not in swapped]
         if len(rest) >= 2:
-            out["map_aligned_rmse_without_those_labels_m"] = map_score(rest, truth)["map_aligned_rmse_m"]
+            rest_err = _aligned_errors(estimated, truth, rest)[1]
+            out["map_aligned_rmse_without_those_labels_m"] = float(np.sqrt(np.mean(rest_err * rest_err)))
     return out
+
+
+def _aligned_errors(estimated: dict, truth: dict, ids: list) -> tuple[np.ndarray, np.ndarray]:
+    """The estimates of ``ids`` after their best rigid alignment to the truth, and each one's error."""
+    m = np.array([estimated[i] for i in ids], dtype=float)
+    g = np.array([truth[i] for i in ids], dtype=float)
+    R, t = align_se2(m, g)
+    aligned = m @ R.T + t
+    return aligned, np.hypot(*(aligned - g).T)
 
 
 def truth_at(t: np.ndarray, truth: np.ndarray) -> np.ndarray:
