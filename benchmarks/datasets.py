@@ -42,7 +42,8 @@ def run(res, tmp: pathlib.Path, name: str) -> tuple[dict, pathlib.Path]:
     write_import(res, src, Keys("zslam"), name, "benchmarks/datasets.py")
     t0 = time.perf_counter()
     out = replay_in_process(ReplayInputs(src), est)
-    return {"events": out["events"], "replay_s": round(time.perf_counter() - t0, 2)}, est
+    return {"events": out["events"], "replay_s": round(time.perf_counter() - t0, 2),
+            "filter_landmarks_remapped": out["landmarks_remapped"], "filter_relocalised": out["relocalised"]}, est
 
 
 def smoothed(tmp: pathlib.Path, name: str) -> dict:

@@ -41,7 +41,8 @@ from schemas.scenario import Estimator as EstimatorConfig
 from schemas.scenario import estimator_method
 from slamcore import EkfSlam, FilterConfig, Observation, UpdateResult
 from slamcore.fastslam import FastSlam2, ParticleConfig, UnknownAssociation
-from slamcore.mapping import ManagedMap, MapPolicy, RejectionStreaks
+from slamcore.mapping import ManagedMap, MapPolicy
+from slamcore.relocalise import MapUpkeep
 
 log = logging.getLogger("zslam.estimator")
 
@@ -97,9 +98,10 @@ class EstimatorLogic:
         self.ekf = None if self.particles is not None else EkfSlam(filter_config(cfg), initial_pose)
         self.managed = None if cfg.association == "known" or self.ekf is None else ManagedMap(self.ekf, MapPolicy(
             association=cfg.association, provisional_lifetime=cfg.provisional_lifetime, **map_management(cfg)))
-        self.streaks = (RejectionStreaks(cfg.remap_after_rejections)
-                        if cfg.association == "known" and cfg.remap_after_rejections > 0 else None)
-        self.remapped = 0
+        self.upkeep = (MapUpkeep(cfg.remap_after_rejections, cfg.relocalise_window if self.ekf is not None else 0,
+                                 cfg.gate_prob, cfg.pose_noise_std)
+                       if cfg.association == "known" and cfg.remap_after_rejections > 0 else None)
+        self.remapped = self.relocalised = 0
         self.buffer = ReorderBuffer(INPUT_STREAMS)
         self.sequencers = {s: StreamSequencer() for s in INPUT_STREAMS}
         self.consumed = {s: 0 for s in INPUT_STREAMS}
@@ -371,10 +373,12 @@ class EstimatorLogic:
                 self.prepared_used += 1
                 _, _, step, data = prepared
                 self.ekf.apply_predict(step)
+                self._predicted(msg)
                 pose = self._pose_message(msg.stamp_ns, step.pose, step.pose_cov)
             else:
                 try:
                     self.filter.predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
+                    self._predicted(msg)
                 except np.linalg.LinAlgError as err:
                     self.drops.drop(self.keys.odom, "not applied: the prediction is not finite",
                                     f"seq {msg.seq} stamp {msg.stamp_ns}: {err}")
@@ -402,6 +406,12 @@ class EstimatorLogic:
             out.append(self._emit(self.keys.estimate_map, self._map_message()))
             self._next_map_ns = msg.stamp_ns + self._map_period_ns
         return out
+
+    def _predicted(self, msg) -> None:
+        if self.upkeep is not None:
+            cfg = self.cfg
+            self.upkeep.odometry(msg.v, msg.omega, msg.dt, cfg.v_std if msg.v_std is None else msg.v_std,
+                                 cfg.omega_std if msg.omega_std is None else msg.omega_std)
 
     def _update(self, msg):
         """The scan update, or, if the filter has become numerically unusable (a covariance that
@@ -447,14 +457,30 @@ class EstimatorLogic:
                 fresh.add(o.landmark_id)
             obs.append(Observation(o.range, o.bearing, o.landmark_id, o.range_std, o.bearing_std))
         res = self.filter.update(obs, msg.range_std, msg.bearing_std)
-        if self.streaks is not None:
-            for lid in self.streaks.due(res):
-                self.filter.remove_landmark(lid)
-                self.remapped += 1
-                self.log.info("landmark %d: sightings rejected %d scans in a row, re-mapped from its next one "
-                              "(scan seq %d)", lid, self.streaks.after, msg.seq)
+        if self.upkeep is not None:
+            self._keep_map(msg, obs, res)
         rejected = set(res.rejected)
         return res, [None if a in rejected else a for a in assoc], 0
+
+    def _keep_map(self, msg, obs, res) -> None:
+        """Known association: re-map landmarks rejected scan after scan, or relocalise a lost robot."""
+        r_std = self.cfg.range_std if msg.range_std is None else msg.range_std
+        b_std = self.cfg.bearing_std if msg.bearing_std is None else msg.bearing_std
+        done = self.upkeep.after_scan(self.filter, obs, res, r_std * r_std, b_std * b_std)
+        after = self.upkeep.streaks.after
+        for lid in done.remapped:
+            self.remapped += 1
+            self.log.info("landmark %d: sightings rejected %d scans in a row, re-mapped from its next one "
+                          "(scan seq %d)", lid, after, msg.seq)
+        if done.fix is not None:
+            self.relocalised += 1
+            x, y, th = done.fix.pose.tolist()
+            self.log.info("robot lost (its pose disagreed with every landmark of its last scans): relocalised at "
+                          "(%.3f, %.3f, %.3f) from %d landmarks, chi2 %.1f on %d dof (scan seq %d)",
+                          x, y, th, done.fix.landmarks, done.fix.chi2, done.fix.dof, msg.seq)
+        if done.waiting:
+            self.log.debug("landmarks %s rejected %d scans in a row while the robot looks lost: kept (scan seq %d)",
+                           done.waiting, after, msg.seq)
 
     def _published_ids(self) -> list[int]:
         return self.managed.landmark_ids if self.managed is not None else self.filter.landmark_ids
@@ -915,5 +941,6 @@ def _diag(logic: EstimatorLogic, step_us: list[float], final: bool = False, quer
         "prepared_steps_used": logic.prepared_used,
         "prepared_steps_discarded": logic.prepared_discarded,
         "landmarks_remapped": logic.remapped,
+        "relocalised": logic.relocalised,
         "state_queries": queries or {},
     })

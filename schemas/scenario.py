@@ -119,6 +119,10 @@ class Estimator(Strict):
     # known association: a landmark whose sightings are gated out this many scans in a row is
     # re-mapped from its next sighting (slamcore.mapping.RejectionStreaks); 0: never
     remap_after_rejections: int = 3
+    # known association, ekf/fej/oc: when the filter's pose disagrees with the other landmarks too
+    # (a lost robot), the last this many scans with sightings relocalise it against the map instead
+    # of re-mapping (slamcore.relocalise.MapUpkeep); 0: never
+    relocalise_window: int = 40
     # unknown association (nn, jcbb): the gate beyond which an observation founds a new landmark,
     # sightings to promote a provisional landmark, and misses (predicted visible, not seen) to drop it
     new_landmark_gate_prob: float = 0.9999999
@@ -176,6 +180,8 @@ class Scenario(Strict):
             problems.append("estimator.resample_threshold must be in [0, 1]")
         if self.estimator.remap_after_rejections < 0:
             problems.append("estimator.remap_after_rejections must be >= 0")
+        if self.estimator.relocalise_window < 0 or self.estimator.relocalise_window == 1:
+            problems.append("estimator.relocalise_window must be 0 (off) or at least 2")
         if not 0.0 <= self.estimator.constrain_when_first_estimate_off < math.inf:
             problems.append("estimator.constrain_when_first_estimate_off must be >= 0")
         lim = self.estimator.limits

@@ -205,6 +205,12 @@ class _Covariance:
         if n > 3:
             self._motion = motion.copy() if self._motion is None else motion @ self._motion
 
+    def reset_pose(self, n: int, pose_cov: np.ndarray) -> None:
+        """A new pose block, uncorrelated with the landmarks."""
+        self._motion = None
+        self.buf[:3, :3] = pose_cov
+        self.buf[3:n, :3] = 0.0
+
     def append(self, n: int, rows: np.ndarray, block: np.ndarray) -> None:
         """Two new rows at index n: their covariance with the first n (2 x n) and their own block."""
         self._settle(n)
@@ -316,6 +322,12 @@ class EkfSlam:
         s = self._slot[landmark_id]
         return self._mean[s : s + 2].copy(), self._block(s, 2)
 
+    def landmarks_joint(self, landmark_ids) -> tuple[np.ndarray, np.ndarray]:
+        """Means (k, 2) and joint covariance (2k, 2k) of the given landmarks, in that order."""
+        slots = np.array([self._slot[i] + j for i in landmark_ids for j in (0, 1)], dtype=int)
+        cov = self._P.columns(self._n, slots)[slots]
+        return self._mean[slots].reshape(-1, 2).copy(), cov
+
     def _block(self, s: int, size: int) -> np.ndarray:
         return self._P.block(s, size)
 
@@ -341,6 +353,22 @@ class EkfSlam:
         for lid, slot in self._slot.items():
             if slot > s:
                 self._slot[lid] = slot - 2
+
+    def relocalise(self, pose, pose_cov) -> None:
+        """Put the robot at ``pose`` with covariance ``pose_cov``, fixed against the map from
+        outside the filter (slamcore.relocalise), and drop its correlation with the map, which
+        belonged to the pose it had lost; the map stays as it is."""
+        pose = np.asarray(pose, dtype=float)
+        pose_cov = np.asarray(pose_cov, dtype=float)
+        if pose.shape != (3,) or pose_cov.shape != (3, 3) or not (np.all(np.isfinite(pose))
+                                                                    and np.all(np.isfinite(pose_cov))):
+            raise ValueError("relocalise needs a finite pose (3,) and covariance (3, 3)")
+        self._version += 1
+        n = self._n
+        self._P.reset_pose(n, 0.5 * (pose_cov + pose_cov.T))
+        self._mean[:2] = pose[:2]
+        self._mean[2] = wrap_angle(pose[2])
+        self._predicted_xy[:] = pose[:2]
 
     def landmark_covariances(self) -> np.ndarray:
         """(N, 3) array of [cxx, cxy, cyy] of every landmark, in slot order."""

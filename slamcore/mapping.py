@@ -127,6 +127,10 @@ class RejectionStreaks:
         self.after = after
         self.streak: dict[int, int] = {}
 
+    def clear(self) -> None:
+        """Forget every streak (the sightings were rejected for the pose, not the landmarks)."""
+        self.streak.clear()
+
     def due(self, result: UpdateResult) -> list[int]:
         """Count one scan's outcome; the ids now due for re-mapping (their streaks restart)."""
         for lid in result.accepted:

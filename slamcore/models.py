@@ -211,3 +211,22 @@ def compose_odometry(v, omega, dt, v_std, omega_std, pose_noise_std=None) -> tup
         cov = fx @ cov @ fx.T + process_noise(fu, float(v_std[k]), float(omega_std[k]), pose_noise_std)
         pose = motion(pose, float(v[k]), float(omega[k]), float(dt[k]))
     return pose, cov
+
+
+def compose_poses(a, b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``a (+) b``: the pose ``b``, given in the frame of ``a``, in the frame ``a`` is given in; with
+    the Jacobians to ``a`` and to ``b`` (3x3 each). Heading not wrapped."""
+    c, s = math.cos(float(a[2])), math.sin(float(a[2]))
+    bx, by = float(b[0]), float(b[1])
+    pose = np.array([a[0] + c * bx - s * by, a[1] + s * bx + c * by, a[2] + b[2]], dtype=float)
+    ja = np.array([[1.0, 0.0, -s * bx - c * by], [0.0, 1.0, c * bx - s * by], [0.0, 0.0, 1.0]])
+    jb = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return pose, ja, jb
+
+
+def invert_pose(p) -> tuple[np.ndarray, np.ndarray]:
+    """``p^-1`` (the frame ``p`` is given in, seen from ``p``) and its Jacobian to ``p``."""
+    c, s = math.cos(float(p[2])), math.sin(float(p[2]))
+    x, y = float(p[0]), float(p[1])
+    u, v = -c * x - s * y, s * x - c * y
+    return np.array([u, v, -float(p[2])]), np.array([[-c, -s, v], [s, -c, -u], [0.0, 0.0, -1.0]])

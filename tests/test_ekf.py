@@ -9,7 +9,7 @@ from nodes.estimator import filter_config
 from schemas.scenario import Estimator
 from slamcore import EkfSlam, FilterConfig, Observation, motion, observe
 from slamcore.angles import wrap_angle
-from slamcore.consistency import chi2_bounds, nees, pose_error, ring_run
+from slamcore.consistency import chi2_bounds, chi2_quantile, nees, pose_error, ring_run
 from slamcore.ekf import _constrain_observability
 from tests import seed_reference as seed
 
@@ -462,37 +462,41 @@ def test_the_default_estimator_stays_consistent_with_landmarks_on_the_path():
     assert np.mean([r["default"]["map_nees"] for r in out]) < 1.25 * dof
 
 
-@pytest.mark.xfail(strict=True, reason="issue 16: a lost robot is not relocalised yet; re-mapping rebuilds the map "
-                   "around its pose instead (README, the dataset-9 paths)")
-def test_a_robot_whose_heading_slips_is_relocalised_against_its_map_not_the_map_rebuilt_around_it():
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_robot_whose_heading_slips_is_relocalised_against_its_map_not_the_map_rebuilt_around_it(seed):
     """Midway round the ring the true heading slips by 1 rad, which no odometry reports (the
     dataset-9 robots turn faster than their calibration knows). The map is right and the robot is
     lost: the estimate should find the robot again in the map's frame, not move the map into the
-    lost pose's frame by re-mapping each landmark whose sightings the gate then rejects."""
-    from slamcore.mapping import RejectionStreaks
-    from slamcore.simulation import Command, RobotSim, SensorModel, ring_world, simulate_scan
+    lost pose's frame by re-mapping each landmark whose sightings the gate then rejects (which
+    turns this map 54 degrees and leaves the path metres off, as it did on dataset 9)."""
+    from slamcore.relocalise import MapUpkeep
+    from tests.helpers import slipping_ring
     from zslam.evaluate import align_se2
 
-    rng = np.random.default_rng(0)
-    landmarks = ring_world(rng)
-    cfg = filter_config(Estimator(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02))
-    start, dt, slip_at, steps = (0.0, -5.0, 0.0), 0.1, 600, 1400
-    robot = RobotSim(start, [Command(1e9, 1.0, 0.2)], False, cfg.v_std, cfg.omega_std, rng)
-    sensor = SensorModel(max_range=6.0, fov=math.pi, range_std=cfg.range_std, bearing_std=cfg.bearing_std)
-    ekf, streaks = EkfSlam(cfg, start), RejectionStreaks(Estimator().remap_after_rejections)
-    errors = []
-    for k in range(steps):
-        v, w = robot.step(k * dt, dt)
-        if k == slip_at:
-            robot.pose[2] += 1.0
-        scan = simulate_scan(sensor, robot.pose, landmarks, range(len(landmarks)), rng)
+    est = Estimator(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02)
+    cfg = filter_config(est)
+    slip_at = 600
+    landmarks, start, run = slipping_ring(seed, est, slip=1.0, slip_at=slip_at)
+    ekf = EkfSlam(cfg, start)
+    upkeep = MapUpkeep(est.remap_after_rejections, est.relocalise_window, cfg.gate_prob)  # as nodes.estimator
+    errors, fixes, remapped = [], [], 0
+    for k, (v, w, dt, scan, truth) in enumerate(run):
         ekf.predict(v, w, dt)
-        for lid in streaks.due(ekf.update([Observation(r, b, lid) for r, b, lid, _ in scan])):
-            ekf.remove_landmark(lid)  # as the estimator does (nodes.estimator, remap_after_rejections)
-        errors.append(math.dist(ekf.pose[:2], robot.pose[:2]))
+        upkeep.odometry(v, w, dt, cfg.v_std, cfg.omega_std)
+        obs = [Observation(r, b, lid) for r, b, lid, _ in scan]
+        done = upkeep.after_scan(ekf, obs, ekf.update(obs), cfg.range_std ** 2, cfg.bearing_std ** 2)
+        remapped += len(done.remapped)
+        if done.fix is not None:
+            fixes.append((k, done.fix, truth))
+        errors.append(math.dist(ekf.pose[:2], truth[:2]))
     R, _ = align_se2(ekf.mean[3:].reshape(-1, 2), landmarks[ekf.landmark_ids])
     assert abs(math.degrees(math.atan2(R[1, 0], R[0, 0]))) < 5.0  # the map stays in its frame
     assert np.sqrt(np.mean(np.square(errors[slip_at + 200:]))) < 0.3  # and the robot is found in it
+    assert remapped == 0 and len(fixes) == 1
+    (k, fix, truth), = fixes
+    assert slip_at < k < slip_at + 20  # found within two seconds
+    error = np.r_[fix.pose[:2] - truth[:2], wrap_angle(fix.pose[2] - truth[2])]
+    assert nees(error, fix.cov) < chi2_quantile(0.999, 3)  # where it is, within the fix's own covariance
 
 
 @pytest.mark.slow

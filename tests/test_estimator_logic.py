@@ -584,3 +584,29 @@ def test_a_resume_takes_the_newest_checkpoint_the_recorder_covers_and_continues_
     logic.finish()
     assert published == reference[len(reference) - len(published):]
     assert len(published) > len(reference) // 2 and logic.drops.total == 0
+
+
+def test_a_robot_lost_by_a_heading_slip_is_relocalised_logged_and_counted_not_its_map_remapped(caplog):
+    """The estimator as a whole on the slipping ring (tests/test_ekf.py tests the filter's side):
+    one relocalisation, logged with where and from what, no landmark re-mapped, the pose found."""
+    from tests.helpers import slipping_ring
+
+    cfg = small_scenario().estimator
+    cfg.v_std, cfg.omega_std, cfg.range_std, cfg.bearing_std = 0.05, 0.02, 0.1, 0.02
+    _, start, run = slipping_ring(0, cfg, slip=1.0, slip_at=300, steps=500)
+    logic = EstimatorLogic(cfg, KEYS, initial_pose=start)
+    out = []
+    with caplog.at_level("INFO", logger="zslam.estimator"):
+        for k, (v, w, dt, scan, _) in enumerate(run):
+            stamp = (k + 1) * 100_000_000
+            out += logic.on_input(KEYS.odom, encode(Odometry(stamp_ns=stamp, seq=k, v=float(v), omega=float(w), dt=dt)))
+            out += logic.on_input(KEYS.scan, encode(RangeBearingScan(stamp_ns=stamp, seq=k, observations=[
+                RangeBearing(range=float(r), bearing=float(b), landmark_id=int(lid)) for r, b, lid, _ in scan])))
+        out += logic.finish()
+    assert (logic.relocalised, logic.remapped) == (1, 0)
+    found = [r.getMessage() for r in caplog.records if "relocalised" in r.getMessage()]
+    assert len(found) == 1 and "robot lost" in found[0] and "landmarks, chi2" in found[0]
+    est = last(out, KEYS.estimate_pose, PoseEstimate)
+    truth = run[-1][4]
+    assert math.hypot(est.x - truth[0], est.y - truth[1]) < 0.3
+    assert abs(math.remainder(est.theta - truth[2], math.tau)) < 0.05

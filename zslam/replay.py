@@ -195,7 +195,7 @@ def replay_in_process(inputs: ReplayInputs, out_path, command_line: str = "", ji
     finally:
         rec.finish()
     return {"events": len(order), "seconds": time.perf_counter() - t0, "drops": logic.drops.counts,
-            "problems": logic.problems()}
+            "problems": logic.problems(), "landmarks_remapped": logic.remapped, "relocalised": logic.relocalised}
 
 
 async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, command_line: str = "",

@@ -1,0 +1,190 @@
+"""Relocalising a lost robot against its map (slamcore.relocalise): the pose algebra, the fix and
+its covariance against seeded Monte-Carlo runs, and the verdicts between re-mapping, relocalising
+and waiting."""
+
+import math
+
+import numpy as np
+import pytest
+
+from slamcore import EkfSlam, FilterConfig, Observation, motion, observe
+from slamcore.angles import wrap_angle
+from slamcore.consistency import chi2_bounds, nees
+from slamcore.models import compose_odometry, compose_poses, invert_pose
+from slamcore.relocalise import MapUpkeep, Relocaliser
+
+LANDMARKS = np.array([[4.0, 1.0], [2.0, 5.0], [-3.0, 4.0], [-4.0, -2.0], [1.0, -4.0], [6.0, -3.0]])
+V_STD, W_STD, R_STD, B_STD = 0.05, 0.02, 0.1, 0.02
+
+
+def numeric_jacobian(f, x, eps=1e-6):
+    x = np.asarray(x, dtype=float)
+    cols = []
+    for i in range(len(x)):
+        dx = np.zeros_like(x)
+        dx[i] = eps
+        cols.append((f(x + dx) - f(x - dx)) / (2 * eps))
+    return np.stack(cols, axis=1)
+
+
+def test_pose_composition_and_inversion_have_the_jacobians_of_their_numerical_derivatives():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        a, b = rng.normal(size=3) * [2, 2, 2], rng.normal(size=3) * [2, 2, 2]
+        pose, ja, jb = compose_poses(a, b)
+        np.testing.assert_allclose(ja, numeric_jacobian(lambda x: compose_poses(x, b)[0], a), atol=1e-8)
+        np.testing.assert_allclose(jb, numeric_jacobian(lambda x: compose_poses(a, x)[0], b), atol=1e-8)
+        inv, j = invert_pose(a)
+        np.testing.assert_allclose(j, numeric_jacobian(lambda x: invert_pose(x)[0], a), atol=1e-8)
+        back, _, _ = compose_poses(a, inv)
+        np.testing.assert_allclose([back[0], back[1], wrap_angle(back[2])], 0.0, atol=1e-12)
+        # composing with b and then b^-1 returns to a
+        there, _, _ = compose_poses(pose, invert_pose(b)[0])
+        np.testing.assert_allclose([*there[:2], wrap_angle(there[2] - a[2])], [*a[:2], 0.0], atol=1e-12)
+
+
+def test_each_scan_pose_relative_to_now_is_the_inverse_of_the_odometry_composed_since_it():
+    reloc = Relocaliser(window=5)
+    rng = np.random.default_rng(1)
+    controls = []
+    for k in range(5):
+        for _ in range(k + 2):  # an uneven number of steps between scans
+            c = (float(rng.uniform(0.2, 1.0)), float(rng.uniform(-0.5, 0.5)), 0.1, V_STD, W_STD)
+            reloc.odometry(*c)
+            controls.append(c)
+        reloc.scan([Observation(3.0, 0.1, 0)], R_STD ** 2, B_STD ** 2)
+        controls.append(None)  # where the scan was
+    for c in [(0.5, 0.3, 0.1, V_STD, W_STD)] * 3:  # and steps after the last one
+        reloc.odometry(*c)
+        controls.append(c)
+    d, joint = reloc._relative_poses()
+    scan_at = [i for i, c in enumerate(controls) if c is None]
+    for j, at in enumerate(scan_at):
+        since = [c for c in controls[at:] if c is not None]
+        v, w, dt, sv, sw = (np.array(x) for x in zip(*since))
+        ahead, cov = compose_odometry(v, w, dt, sv, sw)
+        back, jinv = invert_pose(ahead)
+        np.testing.assert_allclose(d[j], back, atol=1e-12)
+        np.testing.assert_allclose(joint[3 * j:3 * j + 3, 3 * j:3 * j + 3], jinv @ cov @ jinv.T, atol=1e-12)
+    # the joint covariance, cross terms included: the scan poses' Jacobian to every control, numerically
+    steps = [c for c in controls if c is not None]
+
+    def scan_poses(u):
+        poses, pose = [], np.zeros(3)
+        it = iter(u.reshape(-1, 2))
+        for c in controls:
+            if c is None:
+                poses.append(pose)
+            else:
+                pose = motion(pose, *next(it), c[2])
+        inv, _ = invert_pose(pose)
+        return np.concatenate([compose_poses(inv, p)[0] for p in poses])
+
+    J = numeric_jacobian(scan_poses, np.array([c[:2] for c in steps]).ravel())
+    Q = np.diag([x for c in steps for x in (c[3] ** 2, c[4] ** 2)])
+    np.testing.assert_allclose(joint, J @ Q @ J.T, atol=1e-9)
+
+
+def lost_robot_window(rng, window=10, truth_start=(0.0, 0.0, 0.3), odometry_noise=True, landmarks=LANDMARKS):
+    """A robot driving an arc through LANDMARKS, sighting each within 7 m every step; returns the
+    relocaliser after ``window`` scans and the true pose now."""
+    reloc = Relocaliser(window=window)
+    pose = np.array(truth_start)
+    for _ in range(window):
+        v, w = 0.8, 0.25
+        tv = v + (rng.normal(0, V_STD) if odometry_noise else 0.0)
+        tw = w + (rng.normal(0, W_STD) if odometry_noise else 0.0)
+        pose = motion(pose, tv, tw, 0.1)
+        reloc.odometry(v, w, 0.1, V_STD, W_STD)
+        obs = []
+        for lid, m in enumerate(landmarks):
+            r, b = observe(pose, m)
+            if r < 7.0:
+                obs.append(Observation(r + rng.normal(0, R_STD), wrap_angle(b + rng.normal(0, B_STD)), lid))
+        reloc.scan(obs, R_STD ** 2, B_STD ** 2)
+    return reloc, pose
+
+
+def filter_with_map(pose, landmarks=LANDMARKS, map_std=1e-3, pose_std=0.01):
+    n = len(landmarks)
+    mean = np.r_[pose, landmarks.ravel()]
+    cov = np.diag(np.r_[[pose_std ** 2] * 3, [map_std ** 2] * (2 * n)])
+    return EkfSlam.from_prior(FilterConfig(range_std=R_STD, bearing_std=B_STD), mean, cov, range(n))
+
+
+@pytest.mark.parametrize("slip", [0.5, 2.0, -3.0])
+def test_a_lost_robot_is_found_at_its_true_pose_within_the_fix_covariance(slip):
+    """Seeded Monte-Carlo: a filter sure of a pose 1 m and ``slip`` rad off; the window's fix is
+    where the robot is, and its error's NEES averages to the 3-dof chi-square band."""
+    runs = 100
+    rng = np.random.default_rng(7)
+    scores = []
+    for _ in range(runs):
+        reloc, truth = lost_robot_window(rng)
+        lost = np.r_[truth[:2] + [1.0, 0.0], wrap_angle(truth[2] + slip)]
+        verdict = reloc.assess(filter_with_map(lost), due=[0], recent=3)
+        assert verdict.action == "relocalise"
+        fix = verdict.fix
+        scores.append(nees(np.r_[fix.pose[:2] - truth[:2], wrap_angle(fix.pose[2] - truth[2])], fix.cov))
+    lo, hi = chi2_bounds(3, runs)
+    assert lo <= np.mean(scores) <= hi, np.mean(scores)
+
+
+def test_a_misplaced_landmark_is_remapped_when_the_pose_agrees_with_the_others():
+    rng = np.random.default_rng(11)
+    reloc, truth = lost_robot_window(rng)
+    moved = LANDMARKS.copy()
+    moved[0] += [1.0, 0.5]  # landmark 0 is wrong in the map, the pose is right
+    assert reloc.assess(filter_with_map(truth, moved), due=[0], recent=3).action == "remap"
+
+
+def test_a_lost_robot_waits_a_window_for_a_fix_before_falling_back_to_remapping():
+    """Sightings no pose explains (the map is wrong everywhere): no fix, so the landmarks are kept
+    for a window's worth of assessments, then re-mapped, and the wait starts again."""
+    rng = np.random.default_rng(5)
+    reloc, truth = lost_robot_window(rng, window=6)
+    wrong = LANDMARKS + rng.normal(0, 1.5, LANDMARKS.shape)
+    ekf = filter_with_map(truth, wrong)
+    actions = [reloc.assess(ekf, due=[0], recent=3).action for _ in range(8)]
+    assert actions == ["wait"] * 6 + ["remap", "wait"]
+
+
+def test_with_one_landmark_in_the_window_nothing_can_be_fixed_so_it_is_remapped_at_once():
+    rng = np.random.default_rng(2)
+    one = LANDMARKS[:1]
+    reloc, truth = lost_robot_window(rng, landmarks=one)
+    lost = np.r_[truth[:2], truth[2] + 1.0]
+    assert reloc.assess(filter_with_map(lost, one), due=[0], recent=3).action == "remap"
+
+
+def test_relocalising_moves_the_robot_and_keeps_the_map():
+    rng = np.random.default_rng(4)
+    ekf = filter_with_map(np.zeros(3))
+    for _ in range(5):  # correlate robot and map
+        ekf.predict(0.5, 0.1, 0.1)
+        ekf.update([Observation(*observe(ekf.pose, m), lid) for lid, m in enumerate(LANDMARKS)])
+    mean, cov = ekf.mean.copy(), ekf.cov
+    new_cov = np.diag([0.01, 0.02, 0.003])
+    ekf.relocalise([1.0, 2.0, 7.0], new_cov)
+    np.testing.assert_allclose(ekf.pose, [1.0, 2.0, wrap_angle(7.0)])
+    np.testing.assert_array_equal(ekf.mean[3:], mean[3:])
+    after = ekf.cov
+    np.testing.assert_allclose(after[:3, :3], new_cov)
+    np.testing.assert_array_equal(after[3:, :3], 0.0)
+    np.testing.assert_array_equal(after[3:, 3:], cov[3:, 3:])
+    for bad in (([1.0, 2.0], new_cov), ([1.0, math.nan, 0.0], new_cov), ([0.0, 0.0, 0.0], np.eye(2))):
+        with pytest.raises(ValueError, match="finite pose"):
+            ekf.relocalise(*bad)
+    del rng
+
+
+def test_map_upkeep_without_a_window_remaps_as_the_rejection_streaks_say():
+    ekf = filter_with_map(np.zeros(3))
+    upkeep = MapUpkeep(remap_after=2)
+    seen = [Observation(9.0, 0.0, 0)]  # landmark 0 is at 4.1 m: rejected
+    results = []
+    for _ in range(3):
+        upkeep.odometry(0.0, 0.0, 0.1, V_STD, W_STD)
+        results.append(upkeep.after_scan(ekf, seen, ekf.update(seen), R_STD ** 2, B_STD ** 2).remapped)
+    assert results == [[], [0], []]  # removed after two rejections; the third sighting maps it afresh
+    assert ekf.has_landmark(0) and ekf.landmark(0)[0] == pytest.approx([9.0, 0.0], abs=1e-9)
