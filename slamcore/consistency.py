@@ -78,3 +78,32 @@ def ring_run(seed: int, steps: int, configs: dict, dt: float = 0.1) -> dict:
         out[name]["map_nees"] = float(e @ np.linalg.solve(f.cov[3:, 3:], e))
         out[name]["map_dof"] = len(e)
     return out
+
+
+def lost_robot_run(seed: int, config, remap_after: int, window: int, **slipping) -> dict:
+    """One seeded run of :func:`~slamcore.simulation.slipping_ring` (``slipping``: its slip,
+    slip_at, steps, turn_scale) through an EKF with the estimator's map upkeep
+    (:class:`~slamcore.relocalise.MapUpkeep`: re-mapping after ``remap_after`` rejections,
+    relocalising from ``window`` scans, 0: never). The position error at every step, the fixes
+    (step, Fix, true pose), the landmarks re-mapped, and the final map with the true one."""
+    from slamcore.ekf import EkfSlam, Observation
+    from slamcore.relocalise import MapUpkeep
+    from slamcore.simulation import slipping_ring
+
+    cfg = config
+    landmarks, start, run = slipping_ring(np.random.default_rng(seed), cfg.v_std, cfg.omega_std, cfg.range_std,
+                                          cfg.bearing_std, **slipping)
+    ekf = EkfSlam(cfg, start)
+    upkeep = MapUpkeep(remap_after, window, cfg.gate_prob, cfg.pose_noise_std)
+    errors, fixes, remapped = np.empty(len(run)), [], 0
+    for k, (v, w, dt, scan, truth) in enumerate(run):
+        ekf.predict(v, w, dt)
+        upkeep.odometry(v, w, dt, cfg.v_std, cfg.omega_std)
+        obs = [Observation(r, b, lid) for r, b, lid, _ in scan]
+        done = upkeep.after_scan(ekf, obs, ekf.update(obs), cfg.range_std ** 2, cfg.bearing_std ** 2)
+        remapped += len(done.remapped)
+        if done.fix is not None:
+            fixes.append((k, done.fix, truth))
+        errors[k] = math.dist(ekf.pose[:2], truth[:2])
+    return {"errors": errors, "fixes": fixes, "remapped": remapped,
+            "map": ekf.mean[3:].reshape(-1, 2).copy(), "true_map": landmarks[ekf.landmark_ids]}

@@ -154,3 +154,27 @@ def sightings_of(rows, r_std: float, b_std: float) -> Sightings:
     s = np.array(rows, dtype=float).reshape(-1, 4)
     return Sightings(s[:, 0].astype(int), s[:, 1].astype(int), s[:, 2], s[:, 3],
                      np.full(len(s), r_std), np.full(len(s), b_std))
+
+
+def slipping_ring(rng: np.random.Generator, v_std: float, omega_std: float, range_std: float, bearing_std: float,
+                  slip: float = 1.0, slip_at: int = 600, steps: int = 1400, turn_scale: float = 1.0,
+                  dt: float = 0.1):
+    """A robot circling the :func:`ring_world` (1 m/s, 0.2 rad/s) seen by a 6 m, 180-degree sensor,
+    whose true heading slips by ``slip`` rad at step ``slip_at`` and whose odometry reports
+    ``turn_scale`` times its true turn rate from then on, neither of which the odometry says:
+    (landmarks, start pose, steps), each step (v, omega, dt, scan rows (range, bearing, id,
+    visible), the true pose after it)."""
+    landmarks = ring_world(rng)
+    start = (0.0, -5.0, 0.0)
+    robot = RobotSim(start, [Command(1e9, 1.0, 0.2)], False, v_std, omega_std, rng)
+    sensor = SensorModel(max_range=6.0, fov=math.pi, range_std=range_std, bearing_std=bearing_std)
+    out = []
+    for k in range(steps):
+        v, w = robot.step(k * dt, dt)
+        if k == slip_at:
+            robot.pose[2] += slip
+        if k >= slip_at:
+            w *= turn_scale
+        out.append((v, w, dt, simulate_scan(sensor, robot.pose, landmarks, range(len(landmarks)), rng),
+                    robot.pose.copy()))
+    return landmarks, start, out

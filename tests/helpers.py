@@ -45,28 +45,3 @@ def small_scenario(**overrides) -> object:
 
 
 
-
-def slipping_ring(seed: int, est, slip: float = 1.0, slip_at: int = 600, steps: int = 1400, dt: float = 0.1):
-    """A robot circling the ring world (slamcore.simulation.ring_world) whose true heading slips by
-    ``slip`` rad at step ``slip_at``, which its odometry does not report: (landmarks, start, steps),
-    each step (v, omega, dt, scan rows (range, bearing, id, visible), true pose after it), with the
-    noise of the estimator settings ``est``."""
-    import math
-
-    import numpy as np
-
-    from slamcore.simulation import Command, RobotSim, SensorModel, ring_world, simulate_scan
-
-    rng = np.random.default_rng(seed)
-    landmarks = ring_world(rng)
-    start = (0.0, -5.0, 0.0)
-    robot = RobotSim(start, [Command(1e9, 1.0, 0.2)], False, est.v_std, est.omega_std, rng)
-    sensor = SensorModel(max_range=6.0, fov=math.pi, range_std=est.range_std, bearing_std=est.bearing_std)
-    out = []
-    for k in range(steps):
-        v, w = robot.step(k * dt, dt)
-        if k == slip_at:
-            robot.pose[2] += slip
-        out.append((v, w, dt, simulate_scan(sensor, robot.pose, landmarks, range(len(landmarks)), rng),
-                    robot.pose.copy()))
-    return landmarks, start, out

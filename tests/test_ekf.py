@@ -469,31 +469,18 @@ def test_a_robot_whose_heading_slips_is_relocalised_against_its_map_not_the_map_
     lost: the estimate should find the robot again in the map's frame, not move the map into the
     lost pose's frame by re-mapping each landmark whose sightings the gate then rejects (which
     turns this map 54 degrees and leaves the path metres off, as it did on dataset 9)."""
-    from slamcore.relocalise import MapUpkeep
-    from tests.helpers import slipping_ring
+    from slamcore.consistency import lost_robot_run
     from zslam.evaluate import align_se2
 
     est = Estimator(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02)
-    cfg = filter_config(est)
     slip_at = 600
-    landmarks, start, run = slipping_ring(seed, est, slip=1.0, slip_at=slip_at)
-    ekf = EkfSlam(cfg, start)
-    upkeep = MapUpkeep(est.remap_after_rejections, est.relocalise_window, cfg.gate_prob)  # as nodes.estimator
-    errors, fixes, remapped = [], [], 0
-    for k, (v, w, dt, scan, truth) in enumerate(run):
-        ekf.predict(v, w, dt)
-        upkeep.odometry(v, w, dt, cfg.v_std, cfg.omega_std)
-        obs = [Observation(r, b, lid) for r, b, lid, _ in scan]
-        done = upkeep.after_scan(ekf, obs, ekf.update(obs), cfg.range_std ** 2, cfg.bearing_std ** 2)
-        remapped += len(done.remapped)
-        if done.fix is not None:
-            fixes.append((k, done.fix, truth))
-        errors.append(math.dist(ekf.pose[:2], truth[:2]))
-    R, _ = align_se2(ekf.mean[3:].reshape(-1, 2), landmarks[ekf.landmark_ids])
+    out = lost_robot_run(seed, filter_config(est), est.remap_after_rejections, est.relocalise_window,
+                         slip=1.0, slip_at=slip_at)  # the estimator's settings
+    R, _ = align_se2(out["map"], out["true_map"])
     assert abs(math.degrees(math.atan2(R[1, 0], R[0, 0]))) < 5.0  # the map stays in its frame
-    assert np.sqrt(np.mean(np.square(errors[slip_at + 200:]))) < 0.3  # and the robot is found in it
-    assert remapped == 0 and len(fixes) == 1
-    (k, fix, truth), = fixes
+    assert np.sqrt(np.mean(np.square(out["errors"][slip_at + 200:]))) < 0.3  # and the robot is found in it
+    assert out["remapped"] == 0 and len(out["fixes"]) == 1
+    (k, fix, truth), = out["fixes"]
     assert slip_at < k < slip_at + 20  # found within two seconds
     error = np.r_[fix.pose[:2] - truth[:2], wrap_angle(fix.pose[2] - truth[2])]
     assert nees(error, fix.cov) < chi2_quantile(0.999, 3)  # where it is, within the fix's own covariance

@@ -589,11 +589,12 @@ def test_a_resume_takes_the_newest_checkpoint_the_recorder_covers_and_continues_
 def test_a_robot_lost_by_a_heading_slip_is_relocalised_logged_and_counted_not_its_map_remapped(caplog):
     """The estimator as a whole on the slipping ring (tests/test_ekf.py tests the filter's side):
     one relocalisation, logged with where and from what, no landmark re-mapped, the pose found."""
-    from tests.helpers import slipping_ring
+    from slamcore.simulation import slipping_ring
 
     cfg = small_scenario().estimator
     cfg.v_std, cfg.omega_std, cfg.range_std, cfg.bearing_std = 0.05, 0.02, 0.1, 0.02
-    _, start, run = slipping_ring(0, cfg, slip=1.0, slip_at=300, steps=500)
+    _, start, run = slipping_ring(np.random.default_rng(0), cfg.v_std, cfg.omega_std, cfg.range_std,
+                                  cfg.bearing_std, slip=1.0, slip_at=300, steps=500)
     logic = EstimatorLogic(cfg, KEYS, initial_pose=start)
     out = []
     with caplog.at_level("INFO", logger="zslam.estimator"):
