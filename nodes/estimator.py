@@ -99,8 +99,9 @@ class EstimatorLogic:
         self.managed = None if cfg.association == "known" or self.ekf is None else ManagedMap(self.ekf, MapPolicy(
             association=cfg.association, provisional_lifetime=cfg.provisional_lifetime, **map_management(cfg)))
         self.upkeep = (MapUpkeep(cfg.remap_after_rejections, cfg.relocalise_window if self.ekf is not None else 0,
-                                 cfg.gate_prob, cfg.pose_noise_std)
+                                 filter_config(cfg))
                        if cfg.association == "known" and cfg.remap_after_rejections > 0 else None)
+        self._odometry_sink = self.upkeep.odometry_sink if self.upkeep is not None else None
         self.remapped = self.relocalised = 0
         self.buffer = ReorderBuffer(INPUT_STREAMS)
         self.sequencers = {s: StreamSequencer() for s in INPUT_STREAMS}
@@ -373,12 +374,14 @@ class EstimatorLogic:
                 self.prepared_used += 1
                 _, _, step, data = prepared
                 self.ekf.apply_predict(step)
-                self._predicted(msg)
+                if self._odometry_sink is not None:
+                    self._odometry_sink((msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std))
                 pose = self._pose_message(msg.stamp_ns, step.pose, step.pose_cov)
             else:
                 try:
                     self.filter.predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
-                    self._predicted(msg)
+                    if self._odometry_sink is not None:
+                        self._odometry_sink((msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std))
                 except np.linalg.LinAlgError as err:
                     self.drops.drop(self.keys.odom, "not applied: the prediction is not finite",
                                     f"seq {msg.seq} stamp {msg.stamp_ns}: {err}")
@@ -406,12 +409,6 @@ class EstimatorLogic:
             out.append(self._emit(self.keys.estimate_map, self._map_message()))
             self._next_map_ns = msg.stamp_ns + self._map_period_ns
         return out
-
-    def _predicted(self, msg) -> None:
-        if self.upkeep is not None:
-            cfg = self.cfg
-            self.upkeep.odometry(msg.v, msg.omega, msg.dt, cfg.v_std if msg.v_std is None else msg.v_std,
-                                 cfg.omega_std if msg.omega_std is None else msg.omega_std)
 
     def _update(self, msg):
         """The scan update, or, if the filter has become numerically unusable (a covariance that

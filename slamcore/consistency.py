@@ -94,11 +94,11 @@ def lost_robot_run(seed: int, config, remap_after: int, window: int, **slipping)
     landmarks, start, run = slipping_ring(np.random.default_rng(seed), cfg.v_std, cfg.omega_std, cfg.range_std,
                                           cfg.bearing_std, **slipping)
     ekf = EkfSlam(cfg, start)
-    upkeep = MapUpkeep(remap_after, window, cfg.gate_prob, cfg.pose_noise_std)
+    upkeep = MapUpkeep(remap_after, window, cfg)
     errors, fixes, remapped = np.empty(len(run)), [], 0
     for k, (v, w, dt, scan, truth) in enumerate(run):
         ekf.predict(v, w, dt)
-        upkeep.odometry(v, w, dt, cfg.v_std, cfg.omega_std)
+        upkeep.odometry(v, w, dt)
         obs = [Observation(r, b, lid) for r, b, lid, _ in scan]
         done = upkeep.after_scan(ekf, obs, ekf.update(obs), cfg.range_std ** 2, cfg.bearing_std ** 2)
         remapped += len(done.remapped)

@@ -21,7 +21,7 @@ import numpy as np
 
 from slamcore.angles import wrap_angle, wrap_angles
 from slamcore.consistency import chi2_quantile
-from slamcore.ekf import EkfSlam, Observation, UpdateResult
+from slamcore.ekf import EkfSlam, FilterConfig, Observation, UpdateResult
 from slamcore.mapping import RejectionStreaks
 from slamcore.models import compose_odometry, compose_poses, invert_pose
 
@@ -124,8 +124,8 @@ class Relocaliser:
     what is wrong when a robot is lost (on MRCLAM dataset 9 most two-landmark fixes were tens of
     degrees off; those from three or more were within a few)."""
 
-    def __init__(self, window: int, gate_prob: float = 0.999, pose_noise_std=None, headings: int = 72,
-                 min_landmarks: int = 3, max_steps: int = 5_000):
+    def __init__(self, window: int, v_std: float, omega_std: float, gate_prob: float = 0.999, pose_noise_std=None,
+                 headings: int = 72, min_landmarks: int = 3, max_steps: int = 5_000):
         if window < 2:
             raise ValueError("window must be at least 2 scans")
         self.window = window
@@ -133,32 +133,33 @@ class Relocaliser:
         self.pose_noise_std = pose_noise_std
         self.headings = headings
         self.min_landmarks = min_landmarks
-        self.max_steps = max_steps
+        self.v_std, self.omega_std = v_std, omega_std
         self._scans: deque = deque()  # (controls since the previous scan kept, sightings)
-        self._pending: list = []  # controls since the last scan kept
+        self._pending: deque = deque(maxlen=max_steps)  # controls since the last scan kept
         self._waited = 0  # scans assessed "wait" since the last verdict of another kind
 
-    def odometry(self, v: float, omega: float, dt: float, v_std: float, omega_std: float) -> None:
-        """One odometry step, as the filter predicted with it."""
-        self._pending.append((v, omega, dt, v_std, omega_std))
-        if len(self._pending) > self.max_steps:  # so long blind that older scans say nothing now
-            self._scans.clear()
-            self._pending = self._pending[-1:]
+    @property
+    def odometry_sink(self):
+        """Takes each odometry step the filter predicted with, as a tuple (v, omega, dt, v_std,
+        omega_std), the stds None for the defaults given: one C-level append per step."""
+        return self._pending.append
 
     def scan(self, observations: list[Observation], r_var: float, b_var: float) -> None:
         """One scan's sightings (after the filter's update with them)."""
+        if len(self._pending) == self._pending.maxlen:  # so long blind that older steps were
+            self._scans.clear()  # dropped: the scans kept can no longer be related to now
         sightings = [(o.range, o.bearing, o.landmark_id, *o.variances(r_var, b_var)) for o in observations]
         if not sightings:
             return
-        self._scans.append((self._pending, sightings))
-        self._pending = []
+        self._scans.append((list(self._pending), sightings))
+        self._pending.clear()
         if len(self._scans) > self.window:
             self._scans.popleft()
 
     def clear(self) -> None:
         """Forget the window (after a fix: its sightings were taken from the pose that was lost)."""
         self._scans.clear()
-        self._pending = []
+        self._pending.clear()
         self._waited = 0
 
     def _relative_poses(self) -> tuple[np.ndarray, np.ndarray]:
@@ -169,8 +170,10 @@ class Relocaliser:
         def composed(controls):
             if not controls:
                 return np.zeros(3), np.zeros((3, 3))
-            v, w, dt, sv, sw = (np.array(c) for c in zip(*controls))
-            return compose_odometry(v, w, dt, sv, sw, self.pose_noise_std)
+            v, w, dt, sv, sw = zip(*controls)
+            sv = [self.v_std if s is None else s for s in sv]
+            sw = [self.omega_std if s is None else s for s in sw]
+            return compose_odometry(*map(np.array, (v, w, dt, sv, sw)), self.pose_noise_std)
 
         scans = list(self._scans)
         n = len(scans)
@@ -325,14 +328,20 @@ class MapUpkeep:
     not, the robot is lost, and with ``window`` (at least 2 scans, EKF only; 0: off) it is
     relocalised against the map instead (:class:`Relocaliser`)."""
 
-    def __init__(self, remap_after: int, window: int = 0, gate_prob: float | None = 0.999, pose_noise_std=None):
+    def __init__(self, remap_after: int, window: int = 0, config: FilterConfig | None = None):
+        """``config``: the filter's noise and gate, needed with a ``window``."""
         self.streaks = RejectionStreaks(remap_after)
-        self.relocaliser = (Relocaliser(window, 0.999 if gate_prob is None else gate_prob, pose_noise_std)
-                            if window else None)
+        self.relocaliser = None
+        if window:
+            cfg = config
+            self.relocaliser = Relocaliser(window, cfg.v_std, cfg.omega_std,
+                                           0.999 if cfg.gate_prob is None else cfg.gate_prob, cfg.pose_noise_std)
+        self.odometry_sink = self.relocaliser.odometry_sink if self.relocaliser is not None else None
 
-    def odometry(self, v: float, omega: float, dt: float, v_std: float, omega_std: float) -> None:
-        if self.relocaliser is not None:
-            self.relocaliser.odometry(v, omega, dt, v_std, omega_std)
+    def odometry(self, v: float, omega: float, dt: float, v_std=None, omega_std=None) -> None:
+        """One odometry step the filter predicted with (stds None: the config's)."""
+        if self.odometry_sink is not None:
+            self.odometry_sink((v, omega, dt, v_std, omega_std))
 
     def after_scan(self, filt, observations: list[Observation], result: UpdateResult,
                    r_var: float, b_var: float) -> Upkeep:

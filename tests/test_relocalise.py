@@ -44,18 +44,18 @@ def test_pose_composition_and_inversion_have_the_jacobians_of_their_numerical_de
 
 
 def test_each_scan_pose_relative_to_now_is_the_inverse_of_the_odometry_composed_since_it():
-    reloc = Relocaliser(window=5)
+    reloc = Relocaliser(5, V_STD, W_STD)
     rng = np.random.default_rng(1)
     controls = []
     for k in range(5):
         for _ in range(k + 2):  # an uneven number of steps between scans
             c = (float(rng.uniform(0.2, 1.0)), float(rng.uniform(-0.5, 0.5)), 0.1, V_STD, W_STD)
-            reloc.odometry(*c)
+            reloc.odometry_sink(c)
             controls.append(c)
         reloc.scan([Observation(3.0, 0.1, 0)], R_STD ** 2, B_STD ** 2)
         controls.append(None)  # where the scan was
     for c in [(0.5, 0.3, 0.1, V_STD, W_STD)] * 3:  # and steps after the last one
-        reloc.odometry(*c)
+        reloc.odometry_sink(c)
         controls.append(c)
     d, joint = reloc._relative_poses()
     scan_at = [i for i, c in enumerate(controls) if c is None]
@@ -88,14 +88,14 @@ def test_each_scan_pose_relative_to_now_is_the_inverse_of_the_odometry_composed_
 def lost_robot_window(rng, window=10, truth_start=(0.0, 0.0, 0.3), odometry_noise=True, landmarks=LANDMARKS):
     """A robot driving an arc through LANDMARKS, sighting each within 7 m every step; returns the
     relocaliser after ``window`` scans and the true pose now."""
-    reloc = Relocaliser(window=window)
+    reloc = Relocaliser(window, V_STD, W_STD)
     pose = np.array(truth_start)
     for _ in range(window):
         v, w = 0.8, 0.25
         tv = v + (rng.normal(0, V_STD) if odometry_noise else 0.0)
         tw = w + (rng.normal(0, W_STD) if odometry_noise else 0.0)
         pose = motion(pose, tv, tw, 0.1)
-        reloc.odometry(v, w, 0.1, V_STD, W_STD)
+        reloc.odometry_sink((v, w, 0.1, None, None))  # the stds the relocaliser was given
         obs = []
         for lid, m in enumerate(landmarks):
             r, b = observe(pose, m)
@@ -184,7 +184,21 @@ def test_map_upkeep_without_a_window_remaps_as_the_rejection_streaks_say():
     seen = [Observation(9.0, 0.0, 0)]  # landmark 0 is at 4.1 m: rejected
     results = []
     for _ in range(3):
-        upkeep.odometry(0.0, 0.0, 0.1, V_STD, W_STD)
+        upkeep.odometry(0.0, 0.0, 0.1)
         results.append(upkeep.after_scan(ekf, seen, ekf.update(seen), R_STD ** 2, B_STD ** 2).remapped)
     assert results == [[], [0], []]  # removed after two rejections; the third sighting maps it afresh
     assert ekf.has_landmark(0) and ekf.landmark(0)[0] == pytest.approx([9.0, 0.0], abs=1e-9)
+
+
+def test_odometry_beyond_what_the_window_holds_drops_the_scans_it_can_no_longer_relate_to_now():
+    reloc = Relocaliser(4, V_STD, W_STD, max_steps=10)
+    seen = [Observation(3.0, 0.1, 0)]
+    for steps in (3, 3, 10, 2):  # the third gap fills the bound: older steps may have been dropped
+        for _ in range(steps):
+            reloc.odometry_sink((0.5, 0.1, 0.1, None, None))
+        reloc.scan(seen, R_STD ** 2, B_STD ** 2)
+    d, _ = reloc._relative_poses()
+    assert len(d) == 2  # the scan after the long gap and the one after it
+    np.testing.assert_allclose(d[1], 0.0)
+    ahead, _ = compose_odometry(*(np.full(2, x) for x in (0.5, 0.1, 0.1, V_STD, W_STD)))
+    np.testing.assert_allclose(d[0], invert_pose(ahead)[0], atol=1e-12)
