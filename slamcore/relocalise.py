@@ -18,6 +18,7 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from slamcore.angles import wrap_angle, wrap_angles
 from slamcore.consistency import chi2_quantile
@@ -211,6 +212,14 @@ class Relocaliser:
         return _Window(flat, scan_of, d, d_cov, ekf)
 
     def assess(self, ekf: EkfSlam, due: list[int], recent: int) -> Verdict:
+        """:meth:`_assess` with one BLAS thread. LAPACK's LU and Cholesky factorisations round
+        differently with the number of threads (OpenBLAS splits them from about 120 rows, which
+        a window's stacked sightings reach), so the fix would depend on the process it is made
+        in: a replay in-process would differ from the same replay over Zenoh in the last bits."""
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._assess(ekf, due, recent)
+
+    def _assess(self, ekf: EkfSlam, due: list[int], recent: int) -> Verdict:
         """What to do about landmarks ``due`` for re-mapping, rejected in the last ``recent`` scans.
 
         If other landmarks sighted in those scans agree with the filter's pose, the due ones are

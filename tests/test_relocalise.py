@@ -202,3 +202,20 @@ def test_odometry_beyond_what_the_window_holds_drops_the_scans_it_can_no_longer_
     np.testing.assert_allclose(d[1], 0.0)
     ahead, _ = compose_odometry(*(np.full(2, x) for x in (0.5, 0.1, 0.1, V_STD, W_STD)))
     np.testing.assert_allclose(d[0], invert_pose(ahead)[0], atol=1e-12)
+
+
+def test_a_fix_does_not_depend_on_the_number_of_blas_threads_of_the_process_it_is_made_in():
+    """A replay in-process (BLAS threads as the machine has) and over Zenoh (one BLAS thread per
+    node) must give the same bytes; LAPACK's factorisations of a window's stacked sightings round
+    differently with the thread count unless the relocaliser pins it."""
+    from threadpoolctl import threadpool_limits
+
+    reloc, truth = lost_robot_window(np.random.default_rng(8), window=40)
+    lost = np.r_[truth[:2] + [1.0, 0.0], wrap_angle(truth[2] + 1.0)]
+    fixes = []
+    for threads in (1, 2):
+        with threadpool_limits(limits=threads, user_api="blas"):
+            fixes.append(reloc.assess(filter_with_map(lost), due=[0], recent=3).fix)
+    assert fixes[0] is not None
+    np.testing.assert_array_equal(fixes[0].pose, fixes[1].pose)
+    np.testing.assert_array_equal(fixes[0].cov, fixes[1].cov)
