@@ -34,6 +34,7 @@ from schemas import (
     decode,
     encode,
 )
+from schemas.scenario import parse_scenario
 from tests.conftest import descendants, kill_tree, snapshot, still_running
 from tests.helpers import SMALL_SCENARIO, record_run, small_scenario
 from zslam.diff import compare
@@ -464,6 +465,43 @@ def test_fastslam2_replays_identically_in_process_and_over_zenoh_and_eval_compar
     reports = [json.loads(line) for line in res.stdout.splitlines()]
     assert [r["estimator"] for r in reports] == ["fej", "fastslam2 (30 particles)"]
     assert all(r["ate_aligned_rmse_m"] < 0.3 for r in reports)
+
+
+LOST_SCENARIO = """
+name = "lost"
+seed = 1
+duration = 60.0
+rate_hz = 10.0
+[world.random]
+count = 25
+area = [-6.0, -6.0, 6.0, 6.0]
+min_separation = 1.5
+[robot]
+initial_pose = [0.0, -4.0, 0.0]
+commands = [{ duration = 1000.0, v = 1.0, omega = 0.25 }]
+[odometry]
+v_std = 0.05
+omega_std = 0.25
+declare_noise = false
+[estimator]
+omega_std = 0.01
+"""
+
+
+def test_a_run_the_estimator_keeps_relocalising_replays_byte_identical_in_process_and_over_zenoh(ns, tmp_path):
+    """The odometry's turn noise is 25 times what the estimator believes, so the robot is lost
+    and relocalised again and again: the fixes, the waits and the re-maps give the same bytes in
+    every path (tests/test_relocalise.py checks the BLAS-thread side on a larger window)."""
+    scenario = parse_scenario(LOST_SCENARIO)
+    src = tmp_path / "lost.mcap"
+    record_run(src, scenario, Keys(ns), {"scenario_toml": LOST_SCENARIO})
+    logic, _ = run_estimator(scenario, Keys(ns), generate_inputs(scenario, Keys(ns)))
+    assert logic.relocalised >= 5
+    for out, extra in (("in.mcap", ("--in-process",)), ("zenoh.mcap", ())):
+        res = _replay(src, tmp_path / out, *extra)
+        assert res.returncode == 0, res.stderr
+    assert compare(tmp_path / "in.mcap", tmp_path / "zenoh.mcap") is None
+    assert compare(src, tmp_path / "in.mcap") is None  # and equal to the recorded estimates
 
 
 def test_a_killed_launcher_leaves_no_node_running_and_the_log_readable(ns, tmp_path):
