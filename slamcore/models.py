@@ -215,11 +215,17 @@ def compose_odometry(v, omega, dt, v_std, omega_std, pose_noise_std=None) -> tup
 
 def compose_poses(a, b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``a (+) b``: the pose ``b``, given in the frame of ``a``, in the frame ``a`` is given in; with
-    the Jacobians to ``a`` and to ``b`` (3x3 each). Heading not wrapped."""
+    the Jacobians to ``a`` and to ``b`` (3x3 each). Headings not wrapped. ``b`` may be a stack
+    (k, 3) of poses: the result and the Jacobians to ``a`` are then stacks too, the Jacobian to
+    ``b`` (a rotation) is the same for all."""
     c, s = math.cos(float(a[2])), math.sin(float(a[2]))
-    bx, by = float(b[0]), float(b[1])
-    pose = np.array([a[0] + c * bx - s * by, a[1] + s * bx + c * by, a[2] + b[2]], dtype=float)
-    ja = np.array([[1.0, 0.0, -s * bx - c * by], [0.0, 1.0, c * bx - s * by], [0.0, 0.0, 1.0]])
+    b = np.asarray(b, dtype=float)
+    bx, by = b[..., 0], b[..., 1]
+    pose = np.stack([a[0] + c * bx - s * by, a[1] + s * bx + c * by, a[2] + b[..., 2]], axis=-1)
+    ja = np.zeros(b.shape[:-1] + (3, 3))
+    ja[..., 0, 0] = ja[..., 1, 1] = ja[..., 2, 2] = 1.0
+    ja[..., 0, 2] = -s * bx - c * by
+    ja[..., 1, 2] = c * bx - s * by
     jb = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return pose, ja, jb
 

@@ -21,10 +21,10 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from slamcore.angles import wrap_angle, wrap_angles
-from slamcore.consistency import chi2_quantile
+from slamcore.consistency import chi2_quantile, nees
 from slamcore.ekf import EkfSlam, FilterConfig, Observation, UpdateResult
 from slamcore.mapping import RejectionStreaks
-from slamcore.models import compose_odometry, compose_poses, invert_pose
+from slamcore.models import compose_odometry, compose_poses, invert_pose, range_bearing_entries
 
 
 @dataclass(frozen=True)
@@ -73,29 +73,21 @@ class _Window:
 
     def residuals(self, x, pose_cov=None):
         """Stacked innovations (2k,), their joint covariance (2k, 2k) and Jacobian to ``x`` (2k, 3)."""
-        c, s = math.cos(x[2]), math.sin(x[2])
-        d = self.d
-        px = x[0] + c * d[:, 0] - s * d[:, 1]
-        py = x[1] + s * d[:, 0] + c * d[:, 1]
-        th = x[2] + d[:, 2]
-        dx, dy = self.m[:, 0] - px, self.m[:, 1] - py
-        q = np.maximum(dx * dx + dy * dy, 1e-12)
-        r = np.sqrt(q)
+        poses, ja, jb = compose_poses(x, self.d)  # each sighting's scan pose
+        dx, dy = self.m[:, 0] - poses[:, 0], self.m[:, 1] - poses[:, 1]
+        r, j00, j01, j10, j11 = range_bearing_entries(dx, dy)
         k = len(r)
-        nu = np.stack([self.z[:, 0] - r, wrap_angles(self.z[:, 1] - (np.arctan2(dy, dx) - th))], 1).ravel()
+        nu = np.stack([self.z[:, 0] - r, wrap_angles(self.z[:, 1] - (np.arctan2(dy, dx) - poses[:, 2]))], 1).ravel()
         hm = np.empty((k, 2, 2))  # to the landmark; to the scan pose's position it is -hm
-        hm[:, 0, 0], hm[:, 0, 1], hm[:, 1, 0], hm[:, 1, 1] = dx / r, dy / r, -dy / q, dx / q
+        hm[:, 0, 0], hm[:, 0, 1], hm[:, 1, 0], hm[:, 1, 1] = j00, j01, j10, j11
         hp = np.zeros((k, 2, 3))
         hp[:, :, :2] = -hm
         hp[:, 1, 2] = -1.0
-        ja = np.tile(np.eye(3), (k, 1, 1))
-        ja[:, 0, 2] = -s * d[:, 0] - c * d[:, 1]
-        ja[:, 1, 2] = c * d[:, 0] - s * d[:, 1]
         jx = (hp @ ja).reshape(2 * k, 3)
         rows = np.arange(2 * k)
         hd = np.zeros((2 * k, self.d_joint.shape[0]))
         cols = 3 * np.repeat(self.scan_of, 2)[:, None] + np.arange(3)
-        hd[rows[:, None], cols] = (hp @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])).reshape(2 * k, 3)
+        hd[rows[:, None], cols] = (hp @ jb).reshape(2 * k, 3)
         hl = np.zeros((2 * k, self.m_joint.shape[0]))
         cols = 2 * np.repeat(self.mark_of, 2)[:, None] + np.arange(2)
         hl[rows[:, None], cols] = hm.reshape(2 * k, 2)
@@ -111,7 +103,7 @@ def _chi2(nu, cov, keep=None) -> float:
     if keep is not None:
         rows = np.repeat(keep, 2)
         nu, cov = nu[rows], cov[np.ix_(rows, rows)]
-    return float(nu @ np.linalg.solve(cov, nu))
+    return nees(nu, cov)
 
 
 class Relocaliser:

@@ -44,4 +44,3 @@ def small_scenario(**overrides) -> object:
     return scenario
 
 
-
