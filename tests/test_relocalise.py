@@ -38,6 +38,13 @@ def test_pose_composition_and_inversion_have_the_jacobians_of_their_numerical_de
         np.testing.assert_allclose(j, numeric_jacobian(lambda x: invert_pose(x)[0], a), atol=1e-8)
         back, _, _ = compose_poses(a, inv)
         np.testing.assert_allclose([back[0], back[1], wrap_angle(back[2])], 0.0, atol=1e-12)
+        stack = rng.normal(size=(4, 3))  # a stack of poses composes row by row
+        poses, jas, jb_stack = compose_poses(a, stack)
+        for row, p_row, ja_row in zip(stack, poses, jas):
+            p1, ja1, jb1 = compose_poses(a, row)
+            np.testing.assert_array_equal(p_row, p1)
+            np.testing.assert_array_equal(ja_row, ja1)
+            np.testing.assert_array_equal(jb_stack, jb1)
         # composing with b and then b^-1 returns to a
         there, _, _ = compose_poses(pose, invert_pose(b)[0])
         np.testing.assert_allclose([*there[:2], wrap_angle(there[2] - a[2])], [*a[:2], 0.0], atol=1e-12)
