@@ -21,7 +21,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from slamcore.angles import wrap_angle, wrap_angles
-from slamcore.consistency import chi2_quantile, nees
+from slamcore.consistency import chi2_quantile, nees, pose_error
 from slamcore.ekf import EkfSlam, FilterConfig, Observation, UpdateResult
 from slamcore.mapping import RejectionStreaks
 from slamcore.models import compose_odometry, compose_poses, invert_pose, range_bearing_entries
@@ -264,8 +264,7 @@ class Relocaliser:
         passing.sort(key=lambda f: f[1])
         x, chi2, cov = passing[0]
         for other, _, _ in passing[1:]:
-            e = np.r_[other[:2] - x[:2], wrap_angle(other[2] - x[2])]
-            if e @ np.linalg.solve(cov, e) > chi2_quantile(self.gate_prob, 3):
+            if nees(pose_error(other, x), cov) > chi2_quantile(self.gate_prob, 3):
                 return None  # two places fit: ambiguous
         return Fix(np.r_[x[:2], wrap_angle(x[2])], cov, chi2, dof, distinct)
 

@@ -482,8 +482,8 @@ def test_a_robot_whose_heading_slips_is_relocalised_against_its_map_not_the_map_
     assert out["remapped"] == 0 and len(out["fixes"]) == 1
     (k, fix, truth), = out["fixes"]
     assert slip_at < k < slip_at + 20  # found within two seconds
-    error = np.r_[fix.pose[:2] - truth[:2], wrap_angle(fix.pose[2] - truth[2])]
-    assert nees(error, fix.cov) < chi2_quantile(0.999, 3)  # where it is, within the fix's own covariance
+    # where it is, within the fix's own covariance
+    assert nees(pose_error(fix.pose, truth), fix.cov) < chi2_quantile(0.999, 3)
 
 
 @pytest.mark.slow

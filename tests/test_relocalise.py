@@ -9,7 +9,7 @@ import pytest
 
 from slamcore import EkfSlam, FilterConfig, Observation, motion, observe
 from slamcore.angles import wrap_angle
-from slamcore.consistency import chi2_bounds, nees
+from slamcore.consistency import chi2_bounds, nees, pose_error
 from slamcore.models import compose_odometry, compose_poses, invert_pose
 from slamcore.relocalise import MapUpkeep, Relocaliser
 
@@ -132,7 +132,7 @@ def test_a_lost_robot_is_found_at_its_true_pose_within_the_fix_covariance(slip):
         verdict = reloc.assess(filter_with_map(lost), due=[0], recent=3)
         assert verdict.action == "relocalise"
         fix = verdict.fix
-        scores.append(nees(np.r_[fix.pose[:2] - truth[:2], wrap_angle(fix.pose[2] - truth[2])], fix.cov))
+        scores.append(nees(pose_error(fix.pose, truth), fix.cov))
     lo, hi = chi2_bounds(3, runs)
     assert lo <= np.mean(scores) <= hi, np.mean(scores)
 
