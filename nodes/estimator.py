@@ -62,6 +62,8 @@ def filter_config(cfg: EstimatorConfig) -> FilterConfig:
         first_estimate_jacobians=estimator_method(cfg) in ("fej", "oc"),
         observability_constrained=estimator_method(cfg) == "oc",
         constrain_when_first_estimate_off=cfg.constrain_when_first_estimate_off,
+        turn_bias_std=cfg.turn_bias_std,
+        turn_bias_walk=cfg.turn_bias_walk,
     )
 
 
@@ -102,6 +104,7 @@ class EstimatorLogic:
                                  filter_config(cfg))
                        if cfg.association == "known" and cfg.remap_after_rejections > 0 else None)
         self._odometry_sink = self.upkeep.odometry_sink if self.upkeep is not None else None
+        self._turn_bias = self.ekf is not None and cfg.turn_bias_std is not None
         self.remapped = self.relocalised = 0
         self.buffer = ReorderBuffer(INPUT_STREAMS)
         self.sequencers = {s: StreamSequencer() for s in INPUT_STREAMS}
@@ -375,13 +378,14 @@ class EstimatorLogic:
                 _, _, step, data = prepared
                 self.ekf.apply_predict(step)
                 if self._odometry_sink is not None:
-                    self._odometry_sink((msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std))
+                    self._odometry_sink((msg.v, self._turn_rate(msg.omega), msg.dt, msg.v_std, msg.omega_std))
                 pose = self._pose_message(msg.stamp_ns, step.pose, step.pose_cov)
             else:
                 try:
+                    omega = self._turn_rate(msg.omega)  # before the predict: the bias it turns with
                     self.filter.predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
                     if self._odometry_sink is not None:
-                        self._odometry_sink((msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std))
+                        self._odometry_sink((msg.v, omega, msg.dt, msg.v_std, msg.omega_std))
                 except np.linalg.LinAlgError as err:
                     self.drops.drop(self.keys.odom, "not applied: the prediction is not finite",
                                     f"seq {msg.seq} stamp {msg.stamp_ns}: {err}")
@@ -409,6 +413,11 @@ class EstimatorLogic:
             out.append(self._emit(self.keys.estimate_map, self._map_message()))
             self._next_map_ns = msg.stamp_ns + self._map_period_ns
         return out
+
+    def _turn_rate(self, omega: float) -> float:
+        """An odometry turn rate as the filter applies it: with its estimated turn-rate bias, if
+        it has one (what the relocaliser composes its window's odometry from)."""
+        return omega + self.ekf.turn_bias if self._turn_bias else omega
 
     def _update(self, msg):
         """The scan update, or, if the filter has become numerically unusable (a covariance that
@@ -497,7 +506,7 @@ class EstimatorLogic:
             ids, means, covs = self.particles.landmarks()
             pts, covs = means.tolist(), covs[:, [0, 0, 1], [0, 1, 1]].tolist()
         else:
-            ids, pts, covs = self.ekf.landmark_ids, self.ekf.mean[3:].reshape(-1, 2).tolist(), \
+            ids, pts, covs = self.ekf.landmark_ids, self.ekf.landmark_means.tolist(), \
                 self.ekf.landmark_covariances().tolist()
         published = set(self._published_ids())
         lms = [LandmarkEstimate(id=lid, x=p[0], y=p[1], covariance=c)
@@ -511,7 +520,7 @@ class EstimatorLogic:
         if self.particles is not None:
             mean, cov, ids = self.particles.state()
         else:
-            mean, cov, ids = self.ekf.mean, self.ekf.cov, self.ekf.landmark_ids
+            (mean, cov), ids = self.ekf.slam_state(), self.ekf.landmark_ids
         return StateSnapshot(stamp_ns=self.stamp_ns, seq=self._seq[key] - 1,
                              mean=mean.tolist(), covariance=cov.ravel().tolist(), landmark_ids=ids)
 

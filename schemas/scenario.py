@@ -123,6 +123,10 @@ class Estimator(Strict):
     # (a lost robot), the last this many scans with sightings relocalise it against the map instead
     # of re-mapping (slamcore.relocalise.MapUpkeep); 0: never
     relocalise_window: int = 40
+    # ekf/fej/oc: estimate a turn-rate bias of the odometry (the robot turns at omega + b) as a
+    # state with this prior 1-sigma [rad/s], drifting by turn_bias_walk [rad/s per sqrt(s)]; unset: no state
+    turn_bias_std: float | None = None
+    turn_bias_walk: float = 0.0
     # unknown association (nn, jcbb): the gate beyond which an observation founds a new landmark,
     # sightings to promote a provisional landmark, and misses (predicted visible, not seen) to drop it
     new_landmark_gate_prob: float = 0.9999999
@@ -184,6 +188,13 @@ class Scenario(Strict):
             problems.append("estimator.relocalise_window must be 0 (off) or at least 2")
         if not 0.0 <= self.estimator.constrain_when_first_estimate_off < math.inf:
             problems.append("estimator.constrain_when_first_estimate_off must be >= 0")
+        bias_std, walk = self.estimator.turn_bias_std, self.estimator.turn_bias_walk
+        if bias_std is not None and not 0.0 < bias_std < math.inf:
+            problems.append("estimator.turn_bias_std must be > 0 (or unset)")
+        if not 0.0 <= walk < math.inf:
+            problems.append("estimator.turn_bias_walk must be >= 0")
+        if bias_std is not None and estimator_method(self.estimator) == "fastslam2":
+            problems.append("estimator.turn_bias_std is for ekf, fej and oc (fastslam2 has no such state)")
         lim = self.estimator.limits
         if lim.input_queue < 1 or lim.max_pending_queries < 1:
             problems.append("estimator.limits.input_queue and max_pending_queries must be >= 1")

@@ -45,9 +45,8 @@ def predict_all(ekf, r_var: float, b_var: float) -> Predictions:
     n_lm = len(ids)
     if n_lm == 0:
         return Predictions([], np.zeros((0, 2)), np.zeros((0, 2, 5)), np.zeros((0, 2, 2)), np.zeros((0, 2), int), ekf)
-    mean = ekf.mean
-    pose = mean[:3]
-    lm = mean[3:].reshape(-1, 2)
+    pose = ekf.pose
+    lm = ekf.landmark_means
     d = lm - pose[:2]
     zhat = np.stack([np.hypot(d[:, 0], d[:, 1]), wrap_angles(np.arctan2(d[:, 1], d[:, 0]) - pose[2])], axis=1)
     hm = range_bearing_jacobian(d)
@@ -56,7 +55,7 @@ def predict_all(ekf, r_var: float, b_var: float) -> Predictions:
     H[:, 1, 2] = -1.0
     H[:, :, 3:] = hm
     # per-landmark joint covariance of (robot, landmark): [[Prr, Prl], [Plr, Pll]]
-    slots = 3 + 2 * np.arange(n_lm)
+    slots = ekf.n - 2 * n_lm + 2 * np.arange(n_lm)  # the landmarks follow the robot block
     Prr = ekf.pose_cov
     robot_cols = ekf.robot_columns()  # n x 3
     Plr = np.stack([robot_cols[slots], robot_cols[slots + 1]], axis=1)  # N x 2 x 3

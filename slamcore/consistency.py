@@ -74,8 +74,9 @@ def ring_run(seed: int, steps: int, configs: dict, dt: float = 0.1) -> dict:
             out[name]["nees"][k] = nees(e, f.pose_cov)
             out[name]["err"][k] = math.hypot(e[0], e[1])
     for name, f in filters.items():
-        e = f.mean[3:] - lms[f.landmark_ids].ravel()
-        out[name]["map_nees"] = float(e @ np.linalg.solve(f.cov[3:, 3:], e))
+        mean, cov = f.slam_state()
+        e = mean[3:] - lms[f.landmark_ids].ravel()
+        out[name]["map_nees"] = float(e @ np.linalg.solve(cov[3:, 3:], e))
         out[name]["map_dof"] = len(e)
     return out
 
@@ -106,4 +107,4 @@ def lost_robot_run(seed: int, config, remap_after: int, window: int, **slipping)
             fixes.append((k, done.fix, truth))
         errors[k] = math.dist(ekf.pose[:2], truth[:2])
     return {"errors": errors, "fixes": fixes, "remapped": remapped,
-            "map": ekf.mean[3:].reshape(-1, 2).copy(), "true_map": landmarks[ekf.landmark_ids]}
+            "map": ekf.landmark_means, "true_map": landmarks[ekf.landmark_ids]}

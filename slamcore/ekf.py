@@ -1,4 +1,6 @@
-"""EKF-SLAM over the augmented state ``[x, y, theta, m1x, m1y, ...]`` (world frame, SI, radians).
+"""EKF-SLAM over the augmented state ``[x, y, theta, m1x, m1y, ...]`` (world frame, SI, radians),
+or ``[x, y, theta, b, m1x, m1y, ...]`` with a turn-rate bias ``b`` of the odometry as a state
+(:attr:`FilterConfig.turn_bias_std`): the robot block is then 4 states, the landmarks follow it.
 
 The covariance lives in a preallocated buffer that grows by doubling; every operation works in
 place on its leading ``n x n`` block:
@@ -53,6 +55,10 @@ class FilterConfig:
     Jacobian that keeps the unobservable directions unobservable. FEJ's Jacobian at a landmark's
     first estimate is wrong in direction and scale when the robot passes close to a landmark that
     was first seen poorly; the OC-EKF's is not.
+    ``turn_bias_std`` (rad/s) adds a state ``b`` with that prior 1-sigma about 0: the robot turns
+    at ``omega + b`` for every odometry ``omega``, so a turn-rate error that persists (unequal
+    wheels, a calibration from another day) is estimated from the sightings instead of being
+    covered by white noise; ``turn_bias_walk`` (rad/s per sqrt(s)) lets it drift. None: no state.
     """
 
     v_std: float = 0.1
@@ -66,6 +72,13 @@ class FilterConfig:
     first_estimate_jacobians: bool = False
     observability_constrained: bool = False
     constrain_when_first_estimate_off: float = 0.0
+    turn_bias_std: float | None = None
+    turn_bias_walk: float = 0.0
+
+    @property
+    def robot_states(self) -> int:
+        """Size of the robot block: the pose, and the turn-rate bias if estimated."""
+        return 3 if self.turn_bias_std is None else 4
 
     @property
     def gate_threshold(self) -> float:
@@ -125,8 +138,9 @@ class PreparedPredict:
 
     pose: np.ndarray  # (3,) the new pose
     pose_cov: np.ndarray  # (3, 3) its covariance
-    motion: np.ndarray  # (3, 3) the motion Jacobian, which the landmark-robot covariance goes through
+    motion: np.ndarray  # (r, r) the robot block's Jacobian, which the landmark-robot covariance goes through
     version: int
+    robot_cov: np.ndarray | None = None  # (r, r) the robot block's covariance when r > 3 (else pose_cov)
 
 
 @dataclass
@@ -150,11 +164,13 @@ class _Covariance:
 
     Predicts are O(1): the landmark-pose cross covariance after predicts with motion Jacobians
     F1 .. Fk is ``cross F1^T .. Fk^T = cross (Fk .. F1)^T``, so the product of the Jacobians is
-    kept (``_motion``) and applied to the n x 3 block once, before anything reads or changes it."""
+    kept (``_motion``) and applied to the n x r block once, before anything reads or changes it
+    (r: the robot block, 3 or 4 states)."""
 
-    def __init__(self, size: int):
+    def __init__(self, size: int, robot: int = 3):
         self.buf = np.zeros((size, size))
-        self._motion: np.ndarray | None = None  # Fk .. F1 not yet applied to rows 3.. of columns 0..2
+        self.r = robot
+        self._motion: np.ndarray | None = None  # Fk .. F1 not yet applied to rows r.. of columns 0..r-1
 
     @property
     def capacity(self) -> int:
@@ -163,7 +179,8 @@ class _Covariance:
     def _settle(self, n: int) -> None:
         """Apply the pending motion to the landmark-pose cross covariance."""
         if self._motion is not None:
-            cross = self.buf[3:n, :3]
+            r = self.r
+            cross = self.buf[r:n, :r]
             cross[...] = cross @ self._motion.T
             self._motion = None
 
@@ -193,20 +210,23 @@ class _Covariance:
         return out
 
     def landmark_entries(self, n: int) -> np.ndarray:
-        """(N, 3) [cxx, cxy, cyy] of the 2x2 blocks from index 3 on."""
-        s = np.arange(3, n, 2)
+        """(N, 3) [cxx, cxy, cyy] of the 2x2 blocks after the robot block."""
+        s = np.arange(self.r, n, 2)
         P = self.buf
         return np.stack([P[s, s], P[s + 1, s], P[s + 1, s + 1]], axis=1)
 
-    def set_pose(self, n: int, pose_cov: np.ndarray, motion: np.ndarray) -> None:
-        """A predict: the new pose block, and the cross covariance to the landmarks (rows 3..n)
+    def set_pose(self, n: int, robot_cov: np.ndarray, motion: np.ndarray) -> None:
+        """A predict: the new robot block, and the cross covariance to the landmarks (rows r..n)
         multiplied on the right by ``motion^T`` (applied when next needed)."""
-        self.buf[:3, :3] = pose_cov
-        if n > 3:
+        r = self.r
+        self.buf[:r, :r] = robot_cov
+        if n > r:
             self._motion = motion.copy() if self._motion is None else motion @ self._motion
 
     def reset_pose(self, n: int, pose_cov: np.ndarray) -> None:
-        """A new pose block, uncorrelated with the landmarks."""
+        """A new pose block, uncorrelated with the rest of the state (a turn-rate bias keeps its
+        own variance and its correlation with the landmarks: the pending motion never changes
+        those)."""
         self._motion = None
         self.buf[:3, :3] = pose_cov
         self.buf[3:n, :3] = 0.0
@@ -247,13 +267,19 @@ class EkfSlam:
 
     def __init__(self, config: FilterConfig, initial_pose=(0.0, 0.0, 0.0), capacity: int = 32):
         self.config = config
-        size = max(3, 3 + 2 * capacity)
+        r = config.robot_states
+        size = r + 2 * max(0, capacity)
         self._mean = np.zeros(size)
-        self._P = _Covariance(size)
-        self._n = 3
+        self._P = _Covariance(size, r)
+        self._n = r
         self._mean[:3] = initial_pose
         self._mean[2] = wrap_angle(self._mean[2])
         self._P.buf[np.diag_indices(3)] = np.square(config.initial_pose_std)
+        if config.turn_bias_std is not None:
+            if not (math.isfinite(config.turn_bias_std) and config.turn_bias_std > 0
+                    and math.isfinite(config.turn_bias_walk) and config.turn_bias_walk >= 0):
+                raise ValueError("turn_bias_std must be positive and turn_bias_walk non-negative")
+            self._P.buf[3, 3] = config.turn_bias_std ** 2
         self._ids: list[int] = []
         self._slot: dict[int, int] = {}
         self._version = 0  # bumped by every change of the state
@@ -268,7 +294,8 @@ class EkfSlam:
         mean = np.asarray(mean, dtype=float)
         cov = np.asarray(cov, dtype=float)
         ids = [int(i) for i in landmark_ids]
-        n = 3 + 2 * len(ids)
+        r = config.robot_states
+        n = r + 2 * len(ids)
         if mean.shape != (n,) or cov.shape != (n, n):
             raise ValueError(f"prior of {len(ids)} landmarks needs mean ({n},) and cov ({n},{n})")
         ekf = cls(config, mean[:3], capacity=len(ids))
@@ -279,7 +306,7 @@ class EkfSlam:
         ekf._first[:n] = ekf._mean[:n]
         ekf._predicted_xy = ekf._mean[:2].copy()
         ekf._ids = ids
-        ekf._slot = {lid: 3 + 2 * k for k, lid in enumerate(ids)}
+        ekf._slot = {lid: r + 2 * k for k, lid in enumerate(ids)}
         if len(ekf._slot) != len(ids):
             raise ValueError("duplicate landmark id in prior")
         return ekf
@@ -287,8 +314,27 @@ class EkfSlam:
     # -- state access -----------------------------------------------------------------------
     @property
     def n(self) -> int:
-        """State dimension 3 + 2N."""
+        """State dimension r + 2N (r: :attr:`FilterConfig.robot_states`)."""
         return self._n
+
+    @property
+    def turn_bias(self) -> float:
+        """The estimated turn-rate bias (rad/s; 0.0 without that state)."""
+        return float(self._mean[3]) if self._P.r == 4 else 0.0
+
+    @property
+    def landmark_means(self) -> np.ndarray:
+        """(N, 2) landmark positions in slot order (a new array)."""
+        return self._mean[self._P.r : self._n].reshape(-1, 2).copy()
+
+    def slam_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and covariance of ``[x, y, theta, m1x, m1y, ...]``: the state without the
+        turn-rate bias, which is only the robot's (new arrays)."""
+        mean, cov = self.mean.copy(), self.cov
+        if self._P.r == 4:
+            keep = np.r_[0:3, 4:self._n]
+            return mean[keep], cov[np.ix_(keep, keep)]
+        return mean, cov
 
     @property
     def mean(self) -> np.ndarray:
@@ -332,11 +378,11 @@ class EkfSlam:
         return self._P.block(s, size)
 
     def robot_columns(self) -> np.ndarray:
-        """Full columns of P for the robot: n x 3."""
+        """Full columns of P for the pose: n x 3."""
         return self._columns([])
 
     def columns_for(self, slots) -> np.ndarray:
-        """Full columns of P for the robot and the given landmark slots: n x (3 + 2 len(slots))."""
+        """Full columns of P for the pose and the given landmark slots: n x (3 + 2 len(slots))."""
         return self._columns(list(slots))
 
     def remove_landmark(self, landmark_id: int) -> None:
@@ -375,7 +421,7 @@ class EkfSlam:
         return self._P.landmark_entries(self._n)
 
     def _columns(self, slots) -> np.ndarray:
-        """Full columns of P for the robot and the given landmark slots: n x (3 + 2 len(slots))."""
+        """Full columns of P for the pose and the given landmark slots: n x (3 + 2 len(slots))."""
         return self._P.columns(self._n, np.array([0, 1, 2, *(x for s in slots for x in (s, s + 1))]))
 
     # -- predict ------------------------------------------------------------------------------
@@ -395,6 +441,8 @@ class EkfSlam:
         """
         cfg = self.config
         pose = self._mean[:3]
+        if self._P.r == 4:
+            omega = omega + float(self._mean[3])
         new_pose = motion(pose, v, omega, dt)
         a, b, *u = motion_jacobian_entries(float(pose[2]), v, omega, dt)
         if cfg.first_estimate_jacobians:
@@ -403,11 +451,32 @@ class EkfSlam:
         sv = cfg.v_std if v_std is None else v_std
         sw = cfg.omega_std if omega_std is None else omega_std
         pose_var = None if cfg.pose_noise_std is None else [s * s for s in cfg.pose_noise_std]
+        if self._P.r == 4:
+            return self._prepare_with_bias(new_pose, a, b, u, dt, sv * sv, sw * sw, pose_var)
         prr = propagate_pose_covariance(self._P.buf[:3, :3].tolist(), a, b, u, dt, sv * sv, sw * sw, pose_var)
         if not math.isfinite(sum(new_pose.tolist()) + sum(prr[0]) + sum(prr[1]) + sum(prr[2])):
             raise np.linalg.LinAlgError("the predicted state is not finite")
         return PreparedPredict(new_pose, np.array(prr), np.array([[1.0, 0.0, a], [0.0, 1.0, b], [0.0, 0.0, 1.0]]),
                                self._version)
+
+    def _prepare_with_bias(self, new_pose, a, b, u, dt, v_var, omega_var, pose_var) -> "PreparedPredict":
+        """The predict of the 4-state robot block [x, y, theta, b]: the bias enters as the turn
+        rate does (its Jacobian is F_u's omega column), and it drifts by ``turn_bias_walk``."""
+        u00, u01, u10, u11 = u
+        F = np.array([[1.0, 0.0, a, u01], [0.0, 1.0, b, u11], [0.0, 0.0, 1.0, dt], [0.0, 0.0, 0.0, 1.0]])
+        Fu = np.array([[u00, u01], [u10, u11], [0.0, dt], [0.0, 0.0]])
+        P = self._P.block(0, 4)
+        Q = (Fu * (v_var, omega_var)) @ Fu.T
+        if pose_var is not None:
+            Q[0, 0] += pose_var[0]
+            Q[1, 1] += pose_var[1]
+            Q[2, 2] += pose_var[2]
+        Q[3, 3] += self.config.turn_bias_walk ** 2 * dt
+        robot_cov = F @ P @ F.T + Q
+        robot_cov = 0.5 * (robot_cov + robot_cov.T)
+        if not (np.all(np.isfinite(new_pose)) and np.all(np.isfinite(robot_cov))):
+            raise np.linalg.LinAlgError("the predicted state is not finite")
+        return PreparedPredict(new_pose, robot_cov[:3, :3].copy(), F, self._version, robot_cov)
 
     def apply_predict(self, prepared: "PreparedPredict") -> None:
         """Apply a prepared predict; refused if the state changed since it was prepared."""
@@ -417,7 +486,7 @@ class EkfSlam:
         self._version += 1
         self._mean[:3] = prepared.pose
         self._predicted_xy[:] = prepared.pose[:2]
-        self._P.set_pose(n, prepared.pose_cov, prepared.motion)
+        self._P.set_pose(n, prepared.pose_cov if prepared.robot_cov is None else prepared.robot_cov, prepared.motion)
 
     # -- update ---------------------------------------------------------------------------------
     def update(self, observations, range_std=None, bearing_std=None) -> UpdateResult:

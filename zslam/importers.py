@@ -362,6 +362,13 @@ def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam
     return res
 
 
+# The prior 1-sigma [rad/s] of the turn-rate bias an MRCLAM import's estimator keeps as a state
+# (estimator.turn_bias_std): what the calibration did not remove, or what changed since the day
+# it was fitted on. Chosen on dataset 6 against iSAM2's causal estimate (0.01, 0.02 and 0.05
+# tried; 0.02 put every robot within 1.1x of it), judged on datasets 1, 4 and 9.
+MRCLAM_TURN_BIAS_STD = 0.02
+
+
 def _scenario_toml(name: str, start, cal: dict, gate_prob: float = 0.999) -> str:
     return f"""# written by zslam import: estimator settings for this dataset
 name = "{name}"
@@ -376,6 +383,7 @@ range_std = {float(cal['range_std'])!r}
 bearing_std = {float(cal['bearing_std'])!r}
 initial_pose_std = [0.01, 0.01, 0.01]
 gate_prob = {gate_prob!r}
+turn_bias_std = {MRCLAM_TURN_BIAS_STD!r}
 """
 
 
