@@ -82,10 +82,13 @@ def known_map_localisation(res) -> dict:
     cfg = filter_config(e)
     layout = next(m for k, m in res.messages if k.endswith("truth/landmarks"))
     ids = [lm.id for lm in layout.landmarks]
-    n = 3 + 2 * len(ids)
-    mean = np.r_[sc.robot.initial_pose, np.array([(lm.x, lm.y) for lm in layout.landmarks]).ravel()]
+    r = cfg.robot_states  # the pose, and a turn-rate bias (about 0) if the config estimates one
+    n = r + 2 * len(ids)
+    mean = np.r_[sc.robot.initial_pose, np.zeros(r - 3), np.array([(lm.x, lm.y) for lm in layout.landmarks]).ravel()]
     cov = np.eye(n) * 1e-6
     cov[:3, :3] = np.diag(np.square(e.initial_pose_std))
+    if e.turn_bias_std is not None:
+        cov[3, 3] = e.turn_bias_std ** 2
     ekf = EkfSlam.from_prior(cfg, mean, cov, ids)
     inputs = sorted(((m.stamp_ns, k.endswith("scan"), m) for k, m in res.messages if k.endswith(("/odom", "/scan"))),
                     key=lambda x: x[:2])

@@ -97,6 +97,9 @@ class EstimatorLogic:
         self.log = logger
         self.method = estimator_method(cfg)
         self.particles = particle_filter(cfg, initial_pose) if self.method == "fastslam2" else None
+        if self.particles is not None and cfg.turn_bias_std is not None:
+            self.log.info("estimator.turn_bias_std is not used by fastslam2: its particles have no turn-rate "
+                          "bias state")
         self.ekf = None if self.particles is not None else EkfSlam(filter_config(cfg), initial_pose)
         self.managed = None if cfg.association == "known" or self.ekf is None else ManagedMap(self.ekf, MapPolicy(
             association=cfg.association, provisional_lifetime=cfg.provisional_lifetime, **map_management(cfg)))
@@ -948,5 +951,7 @@ def _diag(logic: EstimatorLogic, step_us: list[float], final: bool = False, quer
         "prepared_steps_discarded": logic.prepared_discarded,
         "landmarks_remapped": logic.remapped,
         "relocalised": logic.relocalised,
+        "turn_bias_rad_s": logic.ekf.turn_bias if logic.ekf is not None and logic.cfg.turn_bias_std is not None
+        else None,
         "state_queries": queries or {},
     })

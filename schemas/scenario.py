@@ -124,7 +124,8 @@ class Estimator(Strict):
     # of re-mapping (slamcore.relocalise.MapUpkeep); 0: never
     relocalise_window: int = 40
     # ekf/fej/oc: estimate a turn-rate bias of the odometry (the robot turns at omega + b) as a
-    # state with this prior 1-sigma [rad/s], drifting by turn_bias_walk [rad/s per sqrt(s)]; unset: no state
+    # state with this prior 1-sigma [rad/s], drifting by turn_bias_walk [rad/s per sqrt(s)]; unset: no
+    # state (fastslam2 has none: its particles run without it, and say so when it is set)
     turn_bias_std: float | None = None
     turn_bias_walk: float = 0.0
     # unknown association (nn, jcbb): the gate beyond which an observation founds a new landmark,
@@ -193,8 +194,6 @@ class Scenario(Strict):
             problems.append("estimator.turn_bias_std must be > 0 (or unset)")
         if not 0.0 <= walk < math.inf:
             problems.append("estimator.turn_bias_walk must be >= 0")
-        if bias_std is not None and estimator_method(self.estimator) == "fastslam2":
-            problems.append("estimator.turn_bias_std is for ekf, fej and oc (fastslam2 has no such state)")
         lim = self.estimator.limits
         if lim.input_queue < 1 or lim.max_pending_queries < 1:
             problems.append("estimator.limits.input_queue and max_pending_queries must be >= 1")

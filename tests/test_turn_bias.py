@@ -147,9 +147,16 @@ def test_a_bad_turn_bias_setting_is_refused(std, walk):
         parse_scenario(SMALL_SCENARIO + f"[estimator]\nturn_bias_std = {std}\nturn_bias_walk = {walk}\n")
 
 
-def test_fastslam2_has_no_turn_bias_state_and_says_so():
-    with pytest.raises(ValueError, match="fastslam2 has no such state"):
-        parse_scenario(SMALL_SCENARIO + '[estimator]\nmethod = "fastslam2"\nturn_bias_std = 0.02\n')
+def test_fastslam2_has_no_turn_bias_state_and_says_so(caplog):
+    """A log imported with the state (MRCLAM) replays with ``--method fastslam2`` too: the
+    particles run as they would without the setting, and the estimator says it is not used."""
+    fastslam = SMALL_SCENARIO + '[estimator]\nmethod = "fastslam2"\nparticles = 20\n'
+    with_bias, without = parse_scenario(fastslam + "turn_bias_std = 0.02\n"), parse_scenario(fastslam)
+    inputs = generate_inputs(without, KEYS)
+    with caplog.at_level("INFO"):
+        _, out = run_estimator(with_bias, KEYS, inputs)
+    assert "turn_bias_std is not used by fastslam2" in caplog.text
+    assert out == run_estimator(without, KEYS, inputs)[1]
 
 
 def _bias_runs(bias: float, runs: int, steps: int):
