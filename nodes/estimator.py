@@ -107,7 +107,6 @@ class EstimatorLogic:
                                  filter_config(cfg))
                        if cfg.association == "known" and cfg.remap_after_rejections > 0 else None)
         self._odometry_sink = self.upkeep.odometry_sink if self.upkeep is not None else None
-        self._turn_bias = self.ekf is not None and cfg.turn_bias_std is not None
         self.remapped = self.relocalised = 0
         self.buffer = ReorderBuffer(INPUT_STREAMS)
         self.sequencers = {s: StreamSequencer() for s in INPUT_STREAMS}
@@ -381,11 +380,12 @@ class EstimatorLogic:
                 _, _, step, data = prepared
                 self.ekf.apply_predict(step)
                 if self._odometry_sink is not None:
-                    self._odometry_sink((msg.v, self._turn_rate(msg.omega), msg.dt, msg.v_std, msg.omega_std))
+                    self._odometry_sink((msg.v, self.ekf.turn_rate(msg.omega), msg.dt, msg.v_std, msg.omega_std))
                 pose = self._pose_message(msg.stamp_ns, step.pose, step.pose_cov)
             else:
                 try:
-                    omega = self._turn_rate(msg.omega)  # before the predict: the bias it turns with
+                    # the turn rate the filter applies (before the predict: the bias it turns with)
+                    omega = self.ekf.turn_rate(msg.omega) if self.ekf is not None else msg.omega
                     self.filter.predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
                     if self._odometry_sink is not None:
                         self._odometry_sink((msg.v, omega, msg.dt, msg.v_std, msg.omega_std))
@@ -416,11 +416,6 @@ class EstimatorLogic:
             out.append(self._emit(self.keys.estimate_map, self._map_message()))
             self._next_map_ns = msg.stamp_ns + self._map_period_ns
         return out
-
-    def _turn_rate(self, omega: float) -> float:
-        """An odometry turn rate as the filter applies it: with its estimated turn-rate bias, if
-        it has one (what the relocaliser composes its window's odometry from)."""
-        return omega + self.ekf.turn_bias if self._turn_bias else omega
 
     def _update(self, msg):
         """The scan update, or, if the filter has become numerically unusable (a covariance that
@@ -951,7 +946,7 @@ def _diag(logic: EstimatorLogic, step_us: list[float], final: bool = False, quer
         "prepared_steps_discarded": logic.prepared_discarded,
         "landmarks_remapped": logic.remapped,
         "relocalised": logic.relocalised,
-        "turn_bias_rad_s": logic.ekf.turn_bias if logic.ekf is not None and logic.cfg.turn_bias_std is not None
-        else None,
+        "turn_bias_rad_s": (logic.ekf.turn_bias if logic.ekf is not None and logic.ekf.config.turn_bias_std is not None
+                            else None),
         "state_queries": queries or {},
     })

@@ -322,6 +322,11 @@ class EkfSlam:
         """The estimated turn-rate bias (rad/s; 0.0 without that state)."""
         return float(self._mean[3]) if self._P.r == 4 else 0.0
 
+    def turn_rate(self, omega: float) -> float:
+        """An odometry turn rate as the robot is believed to turn: ``omega + b`` with the
+        turn-rate bias state, else ``omega`` itself."""
+        return omega + float(self._mean[3]) if self._P.r == 4 else omega
+
     @property
     def landmark_means(self) -> np.ndarray:
         """(N, 2) landmark positions in slot order (a new array)."""
@@ -441,8 +446,7 @@ class EkfSlam:
         """
         cfg = self.config
         pose = self._mean[:3]
-        if self._P.r == 4:
-            omega = omega + float(self._mean[3])
+        omega = self.turn_rate(omega)
         new_pose = motion(pose, v, omega, dt)
         a, b, *u = motion_jacobian_entries(float(pose[2]), v, omega, dt)
         if cfg.first_estimate_jacobians:
