@@ -32,6 +32,7 @@ from slamcore.models import (
     inverse_observation,
     motion,
     motion_jacobian_entries,
+    process_noise,
     propagate_pose_covariance,
     range_bearing_entries,
 )
@@ -456,26 +457,23 @@ class EkfSlam:
         sw = cfg.omega_std if omega_std is None else omega_std
         pose_var = None if cfg.pose_noise_std is None else [s * s for s in cfg.pose_noise_std]
         if self._P.r == 4:
-            return self._prepare_with_bias(new_pose, a, b, u, dt, sv * sv, sw * sw, pose_var)
+            return self._prepare_with_bias(new_pose, a, b, u, dt, sv, sw)
         prr = propagate_pose_covariance(self._P.buf[:3, :3].tolist(), a, b, u, dt, sv * sv, sw * sw, pose_var)
         if not math.isfinite(sum(new_pose.tolist()) + sum(prr[0]) + sum(prr[1]) + sum(prr[2])):
             raise np.linalg.LinAlgError("the predicted state is not finite")
         return PreparedPredict(new_pose, np.array(prr), np.array([[1.0, 0.0, a], [0.0, 1.0, b], [0.0, 0.0, 1.0]]),
                                self._version)
 
-    def _prepare_with_bias(self, new_pose, a, b, u, dt, v_var, omega_var, pose_var) -> "PreparedPredict":
+    def _prepare_with_bias(self, new_pose, a, b, u, dt, v_std, omega_std) -> "PreparedPredict":
         """The predict of the 4-state robot block [x, y, theta, b]: the bias enters as the turn
         rate does (its Jacobian is F_u's omega column), and it drifts by ``turn_bias_walk``."""
         u00, u01, u10, u11 = u
         F = np.array([[1.0, 0.0, a, u01], [0.0, 1.0, b, u11], [0.0, 0.0, 1.0, dt], [0.0, 0.0, 0.0, 1.0]])
-        Fu = np.array([[u00, u01], [u10, u11], [0.0, dt], [0.0, 0.0]])
         P = self._P.block(0, 4)
-        Q = (Fu * (v_var, omega_var)) @ Fu.T
-        if pose_var is not None:
-            Q[0, 0] += pose_var[0]
-            Q[1, 1] += pose_var[1]
-            Q[2, 2] += pose_var[2]
-        Q[3, 3] += self.config.turn_bias_walk ** 2 * dt
+        Q = np.zeros((4, 4))
+        Q[:3, :3] = process_noise(np.array([[u00, u01], [u10, u11], [0.0, dt]]), v_std, omega_std,
+                                  self.config.pose_noise_std)
+        Q[3, 3] = self.config.turn_bias_walk ** 2 * dt
         robot_cov = F @ P @ F.T + Q
         robot_cov = 0.5 * (robot_cov + robot_cov.T)
         if not (np.all(np.isfinite(new_pose)) and np.all(np.isfinite(robot_cov))):
