@@ -12,7 +12,13 @@ composed with the odometry since, as an online system would publish them.
 GTSAM's batch Levenberg-Marquardt solves the smoother's own problem: its keyframes
 (``slamcore.smoother.keyframe_nodes``), its composed odometry factors with its noise
 (``slamcore.smoother.keyframe_odometry``) and its wide landmark priors, so that the two solvers'
-answers and costs can be compared on one objective.
+answers and costs can be compared on one objective. GTSAM's BetweenFactorPose2 takes the odometry
+residual as the SE(2) logarithm of the relative pose error; the smoother takes it in the start
+pose's frame (its covariance is propagated for that residual). The two agree to first order and
+differ where a keyframe factor's residual is large (slips between sightings), so their minima
+differ too. With ``frame_residual`` the between factors are GTSAM CustomFactors with the
+smoother's residual (written here anew): then the objective is the smoother's and only the solvers
+differ.
 """
 
 import copy
@@ -43,17 +49,18 @@ class KeyframeGraph:
     odometry with the filter's noise; or (``smoother_factors``) the smoother's keyframes and
     odometry factors."""
 
-    def __init__(self, problem, huber: bool = True, smoother_factors: bool = False):
+    def __init__(self, problem, huber: bool = True, smoother_factors: bool = False, frame_residual: bool = False,
+                 keyframes: np.ndarray | None = None):
         import gtsam
 
-        self.gtsam, self.problem, self.huber = gtsam, problem, huber
+        self.gtsam, self.problem, self.huber, self.frame_residual = gtsam, problem, huber, frame_residual
         c, s = problem.controls, problem.sightings
         self.n_nodes = len(c.v) + 1
         self.order = np.argsort(s.node, kind="stable")
         self.nodes = s.node[self.order]
         self.between = None
         if smoother_factors:
-            keys = keyframe_nodes(self.n_nodes, s.node)
+            keys = keyframe_nodes(self.n_nodes, s.node) if keyframes is None else np.asarray(keyframes)
             self.keyframes = keys.tolist()
             increments, covs = keyframe_odometry(c, keys, problem.cfg.pose_noise_std)
             self.between = {int(kf): (inc, cov) for kf, inc, cov in zip(keys[1:], increments, covs)}
@@ -87,6 +94,10 @@ class KeyframeGraph:
             inc, cov = compose_odometry(c.v[sl], c.omega[sl], c.dt[sl], c.v_std[sl], c.omega_std[sl],
                                         self.problem.cfg.pose_noise_std)
             cov = cov + COVARIANCE_FLOOR * np.eye(3)
+        if self.frame_residual:
+            graph.add(g.CustomFactor(g.noiseModel.Gaussian.Covariance(cov), [self.X(prev), self.X(kf)],
+                                     _frame_residual(self.X(prev), self.X(kf), inc)))
+            return
         # the covariance is of the end pose in the start's frame; GTSAM's noise is in the tangent
         # space at the measured relative pose z (x_b = x_a z Exp(xi)), whose position part is
         # rotated by z's heading: xi_xy = R(z_theta)^T e_xy to first order
@@ -106,6 +117,34 @@ class KeyframeGraph:
         noise = g.noiseModel.Robust.Create(g.noiseModel.mEstimator.Huber.Create(HUBER_K), base) if self.huber else base
         graph.add(g.BearingRangeFactor2D(self.X(kf), self.L(s.landmark_id[i]), g.Rot2(float(s.bearing[i])),
                                          float(s.range[i]), noise))
+
+
+def _frame_residual(key_a, key_b, inc):
+    """A CustomFactor's error function: pose b against pose a composed with ``inc``, in a's frame,
+    e = (R(theta_a)^T (p_b - p_a) - inc_xy, wrap(theta_b - theta_a - inc_theta)), with its
+    Jacobians in GTSAM's tangent space (a pose retracts as (p + R(theta) xi_xy, theta + xi_theta)
+    to first order)."""
+
+    def error(_, values, jacobians):
+        a, b = values.atPose2(key_a), values.atPose2(key_b)
+        c, s = np.cos(a.theta()), np.sin(a.theta())
+        dx, dy = b.x() - a.x(), b.y() - a.y()
+        e = np.array([c * dx + s * dy - inc[0], -s * dx + c * dy - inc[1],
+                      np.remainder(b.theta() - a.theta() - inc[2] + np.pi, 2 * np.pi) - np.pi])
+        if jacobians is not None:
+            d_b = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+            d_a = -d_b
+            d_a[0, 2], d_a[1, 2] = -s * dx + c * dy, -c * dx - s * dy
+            jacobians[0] = d_a @ _tangent(a.theta())
+            jacobians[1] = d_b @ _tangent(b.theta())
+        return e
+
+    return error
+
+
+def _tangent(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def isam2_causal(problem, huber: bool = True) -> np.ndarray:
@@ -155,7 +194,8 @@ def isam2_causal(problem, huber: bool = True) -> np.ndarray:
 
 
 def batch_lm(problem, init_poses: np.ndarray, init_landmarks: dict, huber: bool = True,
-             diagonal_damping: bool = False, also_at: tuple | None = None):
+             diagonal_damping: bool = False, also_at: tuple | None = None, frame_residual: bool = False,
+             keyframes: np.ndarray | None = None):
     """GTSAM's Levenberg-Marquardt on the smoother's keyframe problem from the given start (poses
     per node, landmarks by id; each landmark also has the smoother's wide prior there):
     (keyframe nodes, their poses, landmarks by id, iterations, errors). ``errors`` holds GTSAM's
@@ -167,8 +207,10 @@ def batch_lm(problem, init_poses: np.ndarray, init_landmarks: dict, huber: bool 
     the smoother's), which converges where lambda I stalls: a robot standing still (odometry a
     micrometre tight) beside poses a metre loose. On MRCLAM 9 robot 3, lambda I had not converged
     after 100 iterations (map 0.052 m against the smoother's 0.036 m); Marquardt's converges in 117
-    to the smoother's answer (map 0.0358 m, poses 5 mm RMS apart)."""
-    kg = KeyframeGraph(problem, huber, smoother_factors=True)
+    to the smoother's answer (map 0.0358 m, poses 5 mm RMS apart). ``frame_residual``: the
+    odometry residual the smoother's (:class:`KeyframeGraph`); ``keyframes``: the smoother's key
+    nodes where ``problem`` lacks some of its sightings (:func:`without_outliers`)."""
+    kg = KeyframeGraph(problem, huber, smoother_factors=True, frame_residual=frame_residual, keyframes=keyframes)
     g = kg.gtsam
     graph, values = g.NonlinearFactorGraph(), g.Values()
     kg.prior(graph)

@@ -28,6 +28,7 @@ from schemas import FilterStats, Keys, LandmarkLayout, MapEstimate, PoseEstimate
 from schemas.errors import ZslamError
 from schemas.scenario import parse_scenario
 from slamcore import EkfSlam, Observation
+from slamcore.smoother import keyframe_nodes
 from zslam.evaluate import Evaluation, align_se2, map_score, rmse, truth_at
 from zslam.importers import fit_calibration, import_mrclam, import_victoria_park, read_mrclam, write_import
 from zslam.logread import read_log
@@ -141,9 +142,14 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     every run), both from the filter's estimates: on the sightings
     the smoother kept (plain least squares: the smoother's final objective, so the two answers
     should agree), and on all of them under a Huber kernel (k = 1.345). Scored at the keyframes
-    (aligned ATE where there is truth) and by the map against the landmark truth; the relative
-    differences of the smoother's scores from GTSAM's plain LM are what the 1% target reads. Where
-    the two end in different minima, GTSAM's objective at both answers says which is the lower."""
+    (aligned ATE where there is truth) and by the map against the landmark truth.
+
+    The plain LM runs with GTSAM's BetweenFactorPose2 (``gtsam_lm``: its odometry residual is the
+    SE(2) logarithm, the smoother's is in the start pose's frame, equal to first order); GTSAM's
+    objective at both answers says which is the lower on it. Where the smoother is not within 1%
+    of that (:func:`within_1pct`), it runs again with the smoother's residual as CustomFactors
+    (``gtsam_lm_same_residual``: the smoother's objective exactly, so only the solvers differ;
+    minutes on a full robot, a Python callback per factor)."""
     inputs = ReplayInputs(log)
     steps = list(feed(estimator_logic(inputs), inputs, inputs.events, None))
     problem = SmoothingProblem(inputs, [kd for *_, released in steps for kd in released])
@@ -157,16 +163,19 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     stamp_of_node = dict(zip(problem.node_of_pose, stamps))  # the last filter estimate at each node
     raw = {}  # unrounded scores
     ours_lms = dict(zip(ours.landmark_ids, map(tuple, ours.landmarks)))
-    for label, prob, huber in (("gtsam_lm", inliers, False), ("gtsam_lm_huber", problem, True)):
+    keys = keyframe_nodes(len(problem.init_poses), problem.sightings.node)  # the smoother's, outliers' nodes too
+
+    def lm(label: str, prob, huber: bool, same_residual: bool = False) -> None:
         t0 = time.process_time()
         kfs, poses, lms, iterations, errors = batch_lm(prob, problem.init_poses, problem.mapped, huber,
-                                                       diagonal_damping=True,
+                                                       diagonal_damping=True, frame_residual=same_residual,
+                                                       keyframes=keys,
                                                        also_at=None if huber else (ours.poses, ours_lms))
         out[f"{label}_cpu_s"] = round(time.process_time() - t0, 2)
         out[f"{label}_iterations"] = iterations
         if not huber:  # the smoother's final objective: which of the two minima is the lower
-            out["gtsam_lm_objective"] = round(errors["final"], 3)
-            out["smoother_on_gtsam_lm_objective"] = round(errors["also_at"], 3)
+            out[f"{label}_objective"] = round(errors["final"], 3)
+            out[f"smoother_on_{label}_objective"] = round(errors["also_at"], 3)
         map_rmse = map_score(lms, true_lms)["map_aligned_rmse_m"]
         out[f"{label}_map_aligned_rmse_m"] = round(map_rmse, 4)
         raw[f"{label}_map"] = map_rmse
@@ -179,13 +188,27 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
                 ate = rmse(xy[inside] @ R.T + tr - gt)
                 out[f"{name}_ate_aligned_rmse_m"] = round(ate, 4)
                 raw[name] = ate
+        if not huber:
+            out[f"smoother_vs_{label}_map_relative_difference"] = round(ours_map / map_rmse - 1.0, 4)
+            if truth is not None:
+                out[f"smoother_vs_{label}_ate_relative_difference"] = round(
+                    raw[f"smoother_at_{label}_keyframes"] / raw[label] - 1.0, 4)
+
     ours_map = map_score(ours_lms, true_lms)["map_aligned_rmse_m"]
     out["smoother_map_aligned_rmse_m"] = round(ours_map, 4)
-    out["smoother_vs_gtsam_lm_map_relative_difference"] = round(ours_map / raw["gtsam_lm_map"] - 1.0, 4)
-    if truth is not None:
-        out["smoother_vs_gtsam_lm_ate_relative_difference"] = round(
-            raw["smoother_at_gtsam_lm_keyframes"] / raw["gtsam_lm"] - 1.0, 4)
+    lm("gtsam_lm", inliers, False)
+    lm("gtsam_lm_huber", problem, True)
+    if not within_1pct(out, "gtsam_lm"):  # GTSAM again on the smoother's residual (slow: a Python callback per factor)
+        lm("gtsam_lm_same_residual", inliers, False, same_residual=True)
     return out
+
+
+def within_1pct(r: dict, label: str) -> bool:
+    """The smoother's map and ATE (where there is truth) within 1% of GTSAM LM's (``label``), and
+    its answer within 1% of GTSAM's objective there, or lower."""
+    return (abs(r[f"smoother_vs_{label}_map_relative_difference"]) <= 0.01
+            and abs(r.get(f"smoother_vs_{label}_ate_relative_difference", 0.0)) <= 0.01
+            and r[f"smoother_on_{label}_objective"] <= r[f"{label}_objective"] * 1.01)
 
 
 def trajectory_difference(a: Evaluation, b_xy: np.ndarray) -> float:
@@ -292,14 +315,18 @@ def summary(rows: list[dict]) -> dict:
                   "standard_ekf_ate_aligned_rmse_m", "nominal_ate_aligned_rmse_m"):
             out[f"MRCLAM6_mean_{k}"] = round(float(np.mean([r[k] for r in six])), 4)
         out["MRCLAM6_robots_within_1.1x_isam2_causal"] = sum(r["filter_over_isam2_causal"] <= 1.1 for r in six)
-    # the smoother against GTSAM's LM on the same objective: ATE (where there is truth) and map within 1%
+    # the smoother against GTSAM's LM: ATE (where there is truth) and map within 1%, with GTSAM's
+    # BetweenFactorPose2; and where not, with the smoother's own odometry residual (its objective exactly)
     out["runs_smoother_within_1pct_of_gtsam_lm"] = sum(
         abs(r["smoother_vs_gtsam_lm_map_relative_difference"]) <= 0.01
         and abs(r.get("smoother_vs_gtsam_lm_ate_relative_difference", 0.0)) <= 0.01 for r in rows)
-    # on GTSAM's own objective (its between factors are parameterised a little differently, so the
-    # two minima differ by a few 0.01%): the smoother's answer within 1% of GTSAM's, or lower
+    # on that GTSAM objective: the smoother's answer within 1% of GTSAM's, or lower
     out["runs_smoother_objective_within_1pct_of_gtsam_lm_or_lower"] = sum(
         r["smoother_on_gtsam_lm_objective"] <= r["gtsam_lm_objective"] * 1.01 for r in rows)
+    rerun = ["gtsam_lm_same_residual_objective" in r for r in rows]
+    out["runs_gtsam_lm_rerun_with_the_smoothers_residual"] = sum(rerun)
+    out["runs_smoother_within_1pct_of_gtsam_lm_on_the_smoothers_objective"] = sum(
+        within_1pct(r, "gtsam_lm_same_residual" if again else "gtsam_lm") for r, again in zip(rows, rerun))
     out["runs_compared_with_gtsam_lm"] = len(rows)
     for ds in sorted({r["dataset"] for r in rows} - {"MRCLAM6"}):
         sel = [r for r in rows if r["dataset"] == ds]
