@@ -130,7 +130,9 @@ def calibration_toml(cal: Calibration) -> str:
              f"format = {_value(cal.format)}", ""]
     for name, doc in (("fitted_on", "what the values were fitted on"),
                       ("odometry", OdometryCalibration.__doc__), ("camera", CameraCalibration.__doc__),
-                      ("residuals", "figures for review: residual spreads before (raw) and after (corrected)")):
+                      ("residuals", "figures for review: residual spreads before (raw) and after (corrected); "
+                                    "_consecutive: the sensor's error that is new between consecutive sightings "
+                                    "of a landmark under 5 cm and 0.05 rad apart (its white part)")):
         part = getattr(cal, name)
         items = part.items() if isinstance(part, dict) else msgspec.structs.asdict(part).items()
         lines += [f"# {line}" for line in textwrap.wrap(" ".join(doc.split()), 98)] + [f"[{name}]"]

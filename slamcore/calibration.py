@@ -234,11 +234,43 @@ def range_noise_model(true_range: np.ndarray, residual: np.ndarray, bin_m: float
 
 def residual_figures(gt_t, gt, intervals, scans, landmarks, window_s: float = 1.0) -> dict:
     """How well the odometry and the sightings agree with the ground truth, for review: robust
-    spread of the range and bearing residuals, the median range residual, and the spread of the
-    distance and heading residuals over ``window_s`` windows of odometry."""
+    spread of the range and bearing residuals, the median range residual, the spread of the
+    distance and heading residuals over ``window_s`` windows of odometry, and the sensor's white
+    part (:func:`consecutive_sighting_spread`) where there are enough such pairs."""
     r, b, true_r, true_b = sightings_against_truth(gt_t, gt, scans, landmarks)
     cmd_s, cmd_th, true_s, true_th = window_motion(gt_t, gt, intervals, window_s)
-    return {"range_std": trimmed_std(r - true_r), "range_median": float(np.median(r - true_r)),
-            "bearing_std": trimmed_std(wrap_angles(b - true_b)),
-            "distance_std_1s": float(np.std(true_s - cmd_s)),
-            "heading_std_1s": float(np.std(wrap_angles(true_th - cmd_th)))}
+    out = {"range_std": trimmed_std(r - true_r), "range_median": float(np.median(r - true_r)),
+           "bearing_std": trimmed_std(wrap_angles(b - true_b)),
+           "distance_std_1s": float(np.std(true_s - cmd_s)),
+           "heading_std_1s": float(np.std(wrap_angles(true_th - cmd_th)))}
+    white = consecutive_sighting_spread(gt_t, gt, scans, landmarks)
+    if white is not None:
+        out["range_std_consecutive"], out["bearing_std_consecutive"] = white
+    return out
+
+
+def consecutive_sighting_spread(gt_t, gt, scans, landmarks, baseline_m: float = 0.05, turn_rad: float = 0.05,
+                                min_pairs: int = 20) -> tuple[float, float] | None:
+    """The part of the sensor's error that is new from one sighting to the next: the robust spread
+    of the change in the (range, bearing) residual between consecutive sightings of one landmark
+    taken less than ``baseline_m`` and ``turn_rad`` apart (by the truth), over sqrt(2). Where it is
+    well under the residual's whole spread, most of the error is shared by nearby views (a
+    function of the viewpoint, not white): a filter that takes every sighting as independent
+    counts it again each time. None with fewer than ``min_pairs`` such pairs."""
+    ts = np.array(sorted(scans))
+    poses = interpolate_poses(ts, gt_t, gt)
+    last: dict = {}
+    dr, db = [], []
+    for t, p in zip(ts, poses):
+        for r, b, s in scans[t]:
+            lx, ly = landmarks[s]
+            e = (r - math.hypot(lx - p[0], ly - p[1]), wrap_angle(b - (math.atan2(ly - p[1], lx - p[0]) - p[2])))
+            if s in last:
+                q, f = last[s]
+                if math.hypot(p[0] - q[0], p[1] - q[1]) < baseline_m and abs(wrap_angle(p[2] - q[2])) < turn_rad:
+                    dr.append(e[0] - f[0])
+                    db.append(wrap_angle(e[1] - f[1]))
+            last[s] = (p, e)
+    if len(dr) < min_pairs:
+        return None
+    return trimmed_std(dr) / math.sqrt(2.0), trimmed_std(db) / math.sqrt(2.0)

@@ -7,6 +7,7 @@ import numpy as np
 from slamcore.calibration import (
     camera_calibration,
     command_lag,
+    consecutive_sighting_spread,
     corrected_sighting,
     motion_scales,
     range_noise_model,
@@ -89,3 +90,38 @@ def test_the_trimmed_spread_ignores_gross_outliers_only():
     x = rng.normal(0.0, 0.1, 5000)
     with_outliers = np.r_[x, np.full(50, 40.0)]
     assert abs(trimmed_std(with_outliers) - 0.1) < 0.005 and np.std(with_outliers) > 3
+
+
+def _slow_circle_sightings(rng, white_r, white_b, shared_b):
+    """A robot creeping round a 2 m circle (1 cm between scans) seeing 6 landmarks; each bearing
+    is off by ``shared_b`` times a smooth function of where the robot is (the same for nearby
+    views) plus white noise; ranges by white noise alone."""
+    gt_t = (np.arange(3000) * 1e8).astype(np.int64)
+    ang = np.arange(3000) * 0.005
+    gt = np.stack([2 * np.cos(ang), 2 * np.sin(ang), ang + math.pi / 2], 1)
+    landmarks = {i: (4 * math.cos(i), 4 * math.sin(i)) for i in range(6)}
+    scans = {}
+    for t, pose in zip(gt_t, gt):
+        rows = []
+        for slot, lm in landmarks.items():
+            r, b = observe(pose, lm)
+            shared = shared_b * math.sin(3 * pose[0] + slot) * math.cos(2 * pose[1])
+            rows.append((r + rng.normal(0, white_r), b + shared + rng.normal(0, white_b), slot))
+        scans[int(t)] = rows
+    return gt_t, gt, scans, landmarks
+
+
+def test_the_white_part_of_the_sensor_error_is_told_from_the_part_nearby_views_share():
+    rng = np.random.default_rng(7)
+    gt_t, gt, scans, landmarks = _slow_circle_sightings(rng, 0.02, 0.004, 0.02)
+    r_white, b_white = consecutive_sighting_spread(gt_t, gt, scans, landmarks)
+    assert abs(r_white - 0.02) < 0.002 and abs(b_white - 0.004) < 0.0006
+    # the whole bearing spread is the shared part's too: well above the white part
+    b_all = trimmed_std([b - observe(gt[list(gt_t).index(t)], landmarks[s])[1]
+                         for t in scans for _, b, s in scans[t]])
+    assert b_all > 2.5 * b_white
+    # white noise alone: the two agree
+    gt_t, gt, scans, landmarks = _slow_circle_sightings(rng, 0.02, 0.004, 0.0)
+    assert abs(consecutive_sighting_spread(gt_t, gt, scans, landmarks)[1] - 0.004) < 0.0006
+    # sightings further apart than the baseline are not pairs
+    assert consecutive_sighting_spread(gt_t, gt, scans, landmarks, baseline_m=0.001) is None

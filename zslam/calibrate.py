@@ -46,5 +46,10 @@ def run(args) -> int:
     print(f"  bearing residual {r['bearing_std_raw']:.4f} -> {r['bearing_std_corrected']:.4f} rad, "
           f"range median {r['range_median_raw']:+.3f} -> {r['range_median_corrected']:+.3f} m, "
           f"heading over 1 s {r['heading_std_1s_raw']:.4f} -> {r['heading_std_1s_corrected']:.4f} rad")
+    if "bearing_std_consecutive_corrected" in r:
+        print(f"  sensor error new between consecutive sightings 5 cm apart: range "
+              f"{r['range_std_consecutive_corrected']:.4f} of {r['range_std_corrected']:.4f} m, bearing "
+              f"{r['bearing_std_consecutive_corrected']:.4f} of {r['bearing_std_corrected']:.4f} rad "
+              f"(the rest is shared by nearby views)")
     print(f"wrote {out}")
     return 0
