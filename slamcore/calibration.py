@@ -98,17 +98,21 @@ def camera_latency(gt_t, gt, scans, landmarks, max_s: float = 0.2, step_s: float
     return min((int(k * step_s * 1e9) for k in range(int(round(max_s / step_s)) + 1)), key=bearing_spread)
 
 
-def sightings_against_truth(gt_t, gt, scans, landmarks):
-    """Measured (range, bearing) of every sighting and the true ones from Vicon and the map."""
+def sightings_against_truth(gt_t, gt, scans, landmarks, where: bool = False):
+    """Measured (range, bearing) of every sighting and the true ones from Vicon and the map, in
+    stamp order; with ``where`` also the true pose (M, 3) and the landmark slot of each."""
     ts = np.array(sorted(scans))
     poses = interpolate_poses(ts, gt_t, gt)
-    rows = []
+    rows, at, slots = [], [], []
     for t, p in zip(ts, poses):
         for r, b, s in scans[t]:
             lx, ly = landmarks[s]
             rows.append((r, b, math.hypot(lx - p[0], ly - p[1]), math.atan2(ly - p[1], lx - p[0]) - p[2]))
+            at.append(p)
+            slots.append(s)
     r, b, true_r, true_b = np.array(rows).reshape(-1, 4).T
-    return r, b, true_r, wrap_angles(true_b)
+    out = r, b, true_r, wrap_angles(true_b)
+    return (*out, np.array(at).reshape(-1, 3), np.array(slots)) if where else out
 
 
 def corrected_sighting(r: float, b: float, cal: dict) -> tuple[float, float]:
@@ -237,13 +241,13 @@ def residual_figures(gt_t, gt, intervals, scans, landmarks, window_s: float = 1.
     spread of the range and bearing residuals, the median range residual, the spread of the
     distance and heading residuals over ``window_s`` windows of odometry, and the sensor's white
     part (:func:`consecutive_sighting_spread`) where there are enough such pairs."""
-    r, b, true_r, true_b = sightings_against_truth(gt_t, gt, scans, landmarks)
+    r, b, true_r, true_b, at, slots = sightings_against_truth(gt_t, gt, scans, landmarks, where=True)
     cmd_s, cmd_th, true_s, true_th = window_motion(gt_t, gt, intervals, window_s)
     out = {"range_std": trimmed_std(r - true_r), "range_median": float(np.median(r - true_r)),
            "bearing_std": trimmed_std(wrap_angles(b - true_b)),
            "distance_std_1s": float(np.std(true_s - cmd_s)),
            "heading_std_1s": float(np.std(wrap_angles(true_th - cmd_th)))}
-    white = consecutive_sighting_spread(gt_t, gt, scans, landmarks)
+    white = _consecutive_spread(at, slots, r - true_r, wrap_angles(b - true_b))
     if white is not None:
         out["range_std_consecutive"], out["bearing_std_consecutive"] = white
     return out
@@ -257,20 +261,18 @@ def consecutive_sighting_spread(gt_t, gt, scans, landmarks, baseline_m: float = 
     well under the residual's whole spread, most of the error is shared by nearby views (a
     function of the viewpoint, not white): a filter that takes every sighting as independent
     counts it again each time. None with fewer than ``min_pairs`` such pairs."""
-    ts = np.array(sorted(scans))
-    poses = interpolate_poses(ts, gt_t, gt)
-    last: dict = {}
-    dr, db = [], []
-    for t, p in zip(ts, poses):
-        for r, b, s in scans[t]:
-            lx, ly = landmarks[s]
-            e = (r - math.hypot(lx - p[0], ly - p[1]), wrap_angle(b - (math.atan2(ly - p[1], lx - p[0]) - p[2])))
-            if s in last:
-                q, f = last[s]
-                if math.hypot(p[0] - q[0], p[1] - q[1]) < baseline_m and abs(wrap_angle(p[2] - q[2])) < turn_rad:
-                    dr.append(e[0] - f[0])
-                    db.append(wrap_angle(e[1] - f[1]))
-            last[s] = (p, e)
-    if len(dr) < min_pairs:
+    r, b, true_r, true_b, at, slots = sightings_against_truth(gt_t, gt, scans, landmarks, where=True)
+    return _consecutive_spread(at, slots, r - true_r, wrap_angles(b - true_b), baseline_m, turn_rad, min_pairs)
+
+
+def _consecutive_spread(at, slots, dr, db, baseline_m: float = 0.05, turn_rad: float = 0.05, min_pairs: int = 20):
+    """:func:`consecutive_sighting_spread` from the sightings' true poses ``at`` (M, 3), landmark
+    slots and (range, bearing) residuals, in stamp order."""
+    order = np.argsort(slots, kind="stable")  # by landmark, in stamp order within each
+    at, slots, dr, db = at[order], slots[order], dr[order], db[order]
+    near = ((slots[1:] == slots[:-1]) & (np.hypot(*(at[1:, :2] - at[:-1, :2]).T) < baseline_m)
+            & (np.abs(wrap_angles(at[1:, 2] - at[:-1, 2])) < turn_rad))
+    if near.sum() < min_pairs:
         return None
-    return trimmed_std(dr) / math.sqrt(2.0), trimmed_std(db) / math.sqrt(2.0)
+    return (trimmed_std(np.diff(dr)[near]) / math.sqrt(2.0),
+            trimmed_std(wrap_angles(np.diff(db)[near])) / math.sqrt(2.0))
