@@ -161,8 +161,10 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
     inliers = without_outliers(problem, ours.outliers)
     stamps = np.array([p.stamp_ns for p in problem.filter_poses], dtype=float)
     stamp_of_node = dict(zip(problem.node_of_pose, stamps))  # the last filter estimate at each node
-    raw = {}  # unrounded scores
+    raw = {}  # unrounded ATEs
     ours_lms = dict(zip(ours.landmark_ids, map(tuple, ours.landmarks)))
+    ours_map = map_score(ours_lms, true_lms)["map_aligned_rmse_m"]
+    out["smoother_map_aligned_rmse_m"] = round(ours_map, 4)
     keys = keyframe_nodes(len(problem.init_poses), problem.sightings.node)  # the smoother's, outliers' nodes too
 
     def lm(label: str, prob, huber: bool, same_residual: bool = False) -> None:
@@ -178,7 +180,6 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
             out[f"smoother_on_{label}_objective"] = round(errors["also_at"], 3)
         map_rmse = map_score(lms, true_lms)["map_aligned_rmse_m"]
         out[f"{label}_map_aligned_rmse_m"] = round(map_rmse, 4)
-        raw[f"{label}_map"] = map_rmse
         if truth is not None:
             t = np.array([stamp_of_node.get(k, -1.0) for k in kfs])  # node 0, the prior, has no stamp
             inside = (t >= truth[0, 0]) & (t <= truth[-1, 0])
@@ -194,8 +195,6 @@ def smoother_against_gtsam(log: pathlib.Path, truth: np.ndarray | None) -> dict:
                 out[f"smoother_vs_{label}_ate_relative_difference"] = round(
                     raw[f"smoother_at_{label}_keyframes"] / raw[label] - 1.0, 4)
 
-    ours_map = map_score(ours_lms, true_lms)["map_aligned_rmse_m"]
-    out["smoother_map_aligned_rmse_m"] = round(ours_map, 4)
     lm("gtsam_lm", inliers, False)
     lm("gtsam_lm_huber", problem, True)
     if not within_1pct(out, "gtsam_lm"):  # GTSAM again on the smoother's residual (slow: a Python callback per factor)
