@@ -1,4 +1,4 @@
-"""Monte-Carlo consistency of the EKF variants (standard, FEJ, OC) on seeded worlds, known
+"""Monte-Carlo consistency of the EKF variants (standard, FEJ, OC, right-invariant) on seeded worlds, known
 association, no gate: the robot drives a 5 m circle among 20 landmarks, every 4th of them on
 the path (radius 5 +- 0.15 m), the others at 2-8 m; a 6 m, 180-degree range-bearing sensor.
 Per variant: time-averaged pose NEES (3 dof) with the 95% band of the mean over the runs, the
@@ -19,7 +19,8 @@ from slamcore.consistency import ring_run
 
 VARIANTS = {"ekf": {}, "fej": {"first_estimate_jacobians": True},
             "oc": {"first_estimate_jacobians": True, "observability_constrained": True},
-            "fej+oc": {"first_estimate_jacobians": True, "constrain_when_first_estimate_off": 0.5}}
+            "fej+oc": {"first_estimate_jacobians": True, "constrain_when_first_estimate_off": 0.5},
+            "riekf": {"invariant": True}}
 
 
 def main():

@@ -4,9 +4,11 @@ For each robot K: calibrate on MRCLAM dataset 6 against its Vicon truth (``zslam
 then
 - dataset 6 (in-sample): the filter's aligned ATE beside iSAM2's causal estimate on the same
   inputs (benchmarks/anchors.py, gtsam from the ``bench`` extra), the smoother, the standard
-  EKF, localisation on the true map, and the filter with the nominal values instead;
-- datasets 1, 4 and 9 (no robot truth), with the dataset-6 calibration: the filter's and the
-  smoother's map error against the landmark truth (rigid alignment), NIS per dof, rejections,
+  EKF and the right-invariant EKF, localisation on the true map, and the filter with the
+  nominal values instead;
+- datasets 1, 4 and 9 (no robot truth), with the dataset-6 calibration: the filter's, the
+  right-invariant EKF's and the smoother's map error against the landmark truth (rigid
+  alignment), NIS per dof, rejections,
   the filter-vs-smoother and iSAM2-causal-vs-smoother trajectory differences.
 Then Victoria Park. One JSON line per run and a summary line with the targets counted.
 
@@ -63,15 +65,20 @@ def smoothed(tmp: pathlib.Path, name: str) -> dict:
             "smoothed_landmark_aligned_rmse_m": round(rep["landmark_aligned_rmse_m"], 4)}
 
 
-def standard_ekf(tmp: pathlib.Path, name: str) -> dict:
-    """The same log through the standard EKF (Jacobians at the current estimates, not FEJ)."""
-    inputs = ReplayInputs(tmp / f"{name}.mcap", estimator={"method": "ekf"})
-    est = tmp / f"{name}.standard.mcap"
+def other_method(tmp: pathlib.Path, name: str, method: str, prefix: str) -> dict:
+    """The same log through another estimator (``ekf``: the standard EKF, Jacobians at the
+    current estimates; ``riekf``: the right-invariant EKF): aligned ATE and NEES where there is
+    truth, else the map against the landmark truth and NIS; keys start with ``prefix``."""
+    inputs = ReplayInputs(tmp / f"{name}.mcap", estimator={"method": method})
+    est = tmp / f"{name}.{method}.mcap"
     replay_in_process(inputs, est)
-    rep = Evaluation(est).report()
-    return {"standard_ekf_ate_aligned_rmse_m": round(rep["ate_aligned_rmse_m"], 4),
-            "standard_ekf_nees_mean": round(rep["nees_mean"], 2),
-            "standard_ekf_landmark_aligned_rmse_m": round(rep["landmark_aligned_rmse_m"], 4)}
+    evaluation = Evaluation(est, require_truth=False)
+    rep = evaluation.report()
+    if not evaluation.has_truth:
+        return without_truth(rep, prefix)
+    return {f"{prefix}ate_aligned_rmse_m": round(rep["ate_aligned_rmse_m"], 4),
+            f"{prefix}nees_mean": round(rep["nees_mean"], 2),
+            f"{prefix}landmark_aligned_rmse_m": round(rep["landmark_aligned_rmse_m"], 4)}
 
 
 def known_map_localisation(res) -> dict:
@@ -239,6 +246,7 @@ def validation_run(base: pathlib.Path, tmp: pathlib.Path, dataset: int, robot: i
     frep, srep = filt.report(), sm.report()
     return {"dataset": f"MRCLAM{dataset}", "robot": robot, "calibration": f"MRCLAM6 robot {robot}", **timing,
             **without_truth(frep, "filter_"), **without_truth(srep, "smoother_"),
+            **other_method(tmp, name, "riekf", "riekf_"),
             "smoother_iterations": smooth["smooth_iterations"],
             "filter_vs_smoother_aligned_rmse_m": trajectory_difference(filt, sm.est[:, :2]),
             "isam2_causal_vs_smoother_aligned_rmse_m": trajectory_difference(sm, anchor_xy),
@@ -269,7 +277,8 @@ def main():
             timing, est = run(res, tmp, name)
             rep = Evaluation(est).report()
             known = known_map_localisation(res)
-            standard = standard_ekf(tmp, name)
+            standard = other_method(tmp, name, "ekf", "standard_ekf_")
+            invariant = other_method(tmp, name, "riekf", "riekf_")
             smooth = smoothed(tmp, name)
             truth = np.array([(m.stamp_ns, m.x, m.y, m.theta) for k, m in res.messages
                               if k.endswith("truth/pose")], dtype=float)
@@ -280,9 +289,11 @@ def main():
             nominal = Evaluation(nominal_est).report()
             row = {"dataset": "MRCLAM6", "robot": robot, "calibration": "in-sample", **timing,
                    **{k: round(v, 4) if isinstance(v, float) else v for k, v in rep.items()}, **known,
-                   **standard, **smooth, **anchor,
+                   **standard, **invariant, **smooth, **anchor,
                    "filter_over_isam2_causal": round(rep["ate_aligned_rmse_m"]
                                                      / anchor["isam2_causal_ate_aligned_rmse_m"], 3),
+                   "riekf_over_isam2_causal": round(invariant["riekf_ate_aligned_rmse_m"]
+                                                    / anchor["isam2_causal_ate_aligned_rmse_m"], 3),
                    "nominal_ate_aligned_rmse_m": round(nominal["ate_aligned_rmse_m"], 4),
                    "nominal_nees_mean": round(nominal["nees_mean"], 2),
                    "nominal_map_aligned_rmse_m": round(nominal.get("map_aligned_rmse_m", float("nan")), 4)}
@@ -314,6 +325,9 @@ def summary(rows: list[dict]) -> dict:
                   "standard_ekf_ate_aligned_rmse_m", "nominal_ate_aligned_rmse_m"):
             out[f"MRCLAM6_mean_{k}"] = round(float(np.mean([r[k] for r in six])), 4)
         out["MRCLAM6_robots_within_1.1x_isam2_causal"] = sum(r["filter_over_isam2_causal"] <= 1.1 for r in six)
+        out["MRCLAM6_mean_riekf_ate_aligned_rmse_m"] = round(float(np.mean([r["riekf_ate_aligned_rmse_m"]
+                                                                           for r in six])), 4)
+        out["MRCLAM6_robots_riekf_within_1.1x_isam2_causal"] = sum(r["riekf_over_isam2_causal"] <= 1.1 for r in six)
     # the smoother against GTSAM's LM: ATE (where there is truth) and map within 1%, with GTSAM's
     # BetweenFactorPose2; and where not, with the smoother's own odometry residual (its objective exactly)
     out["runs_smoother_within_1pct_of_gtsam_lm"] = sum(
@@ -344,6 +358,9 @@ def summary(rows: list[dict]) -> dict:
                 r.get("filter_map_aligned_rmse_without_those_labels_m", r["filter_map_aligned_rmse_m"]) <= 0.20
                 for r in sel)
         out[f"{ds}_robots_filter_nis_per_dof_in_0.5_2"] = sum(0.5 <= r["filter_nis_per_dof_mean"] <= 2 for r in sel)
+        out[f"{ds}_robots_riekf_map_at_most_0.20m_without_exchanged_labels"] = sum(
+            r.get("riekf_map_aligned_rmse_without_those_labels_m", r["riekf_map_aligned_rmse_m"]) <= 0.20 for r in sel)
+        out[f"{ds}_robots_riekf_nis_per_dof_in_0.5_2"] = sum(0.5 <= r["riekf_nis_per_dof_mean"] <= 2 for r in sel)
     return out
 
 

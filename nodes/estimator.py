@@ -64,6 +64,7 @@ def filter_config(cfg: EstimatorConfig) -> FilterConfig:
         constrain_when_first_estimate_off=cfg.constrain_when_first_estimate_off,
         turn_bias_std=cfg.turn_bias_std,
         turn_bias_walk=cfg.turn_bias_walk,
+        invariant=estimator_method(cfg) == "riekf",
     )
 
 

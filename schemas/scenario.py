@@ -15,7 +15,7 @@ from schemas.messages import LandmarkPoint
 
 ASSOCIATIONS = ("known", "nn", "jcbb")  # data association policies of the estimator
 # estimators: the seed's EKF-SLAM, the FEJ-EKF, the OC-EKF, FastSLAM 2.0 (slamcore.fastslam)
-METHODS = ("ekf", "fej", "oc", "fastslam2")
+METHODS = ("ekf", "fej", "oc", "riekf", "fastslam2")
 
 
 class Strict(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -101,7 +101,7 @@ class Estimator(Strict):
     initial_pose_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
     gate_prob: float | None = 0.999
     joseph: bool = False
-    # the estimator: "ekf", "fej", "oc" or "fastslam2"; unset: "fej" if first_estimate_jacobians, else "ekf"
+    # the estimator: "ekf", "fej", "oc", "riekf" or "fastslam2"; unset: "fej" if first_estimate_jacobians, else "ekf"
     method: str | None = None
     # FEJ-EKF linearisation (slamcore.FilterConfig): consistent over long runs; false: the seed's filter
     first_estimate_jacobians: bool = True

@@ -13,7 +13,9 @@ place on its leading ``n x n`` block:
   so P is symmetric by construction; :attr:`EkfSlam.cov` returns the full symmetric matrix;
 - a landmark seen for the first time is initialised from the inverse observation model with its
   full cross-covariance to the robot and to every other landmark, from the post-update estimate,
-  and that observation is not fused again.
+  and that observation is not fused again;
+- the right-invariant EKF (:attr:`FilterConfig.invariant`) adds one in-place rank-2 update per
+  scan (``dsyr2k``): the covariance carried to the corrected estimate.
 
 The gauge is fixed by the prior on the initial pose (seed section 6).
 """
@@ -60,6 +62,14 @@ class FilterConfig:
     at ``omega + b`` for every odometry ``omega``, so a turn-rate error that persists (unequal
     wheels, a calibration from another day) is estimated from the sightings instead of being
     covered by white noise; ``turn_bias_walk`` (rad/s per sqrt(s)) lets it drift. None: no state.
+    ``invariant`` is the right-invariant EKF (Barrau and Bonnabel, 2017; not with
+    ``first_estimate_jacobians``): the state's error taken in the group of the robot's and
+    landmarks' rigid motions, where the propagation of the error does not depend on the
+    estimate and the observation's Jacobian to the heading is zero, so the global position and
+    heading stay unobservable with every Jacobian at the current estimate. Written here in the
+    standard coordinates: the standard EKF's predict and update, the correction applied as a
+    rigid motion, and after it the covariance carried to the corrected estimate
+    (:meth:`EkfSlam._transport`). No first estimates: right at short range, where FEJ is not.
     """
 
     v_std: float = 0.1
@@ -75,6 +85,7 @@ class FilterConfig:
     constrain_when_first_estimate_off: float = 0.0
     turn_bias_std: float | None = None
     turn_bias_walk: float = 0.0
+    invariant: bool = False
 
     @property
     def robot_states(self) -> int:
@@ -276,6 +287,8 @@ class EkfSlam:
         self._mean[:3] = initial_pose
         self._mean[2] = wrap_angle(self._mean[2])
         self._P.buf[np.diag_indices(3)] = np.square(config.initial_pose_std)
+        if config.invariant and (config.first_estimate_jacobians or config.observability_constrained):
+            raise ValueError("invariant is its own linearisation: not with first_estimate_jacobians")
         if config.turn_bias_std is not None:
             if not (math.isfinite(config.turn_bias_std) and config.turn_bias_std > 0
                     and math.isfinite(config.turn_bias_walk) and config.turn_bias_walk >= 0):
@@ -591,7 +604,11 @@ class EkfSlam:
         L = Pc @ (Hc.T @ chol_inv.T)  # P H^T C^-T (n x m, C-contiguous; one pass over Pc): K S K^T = L L^T
         if not math.isfinite(float(L.sum()) + nis):
             raise np.linalg.LinAlgError("the update is not finite")  # before anything changes
-        mean[:n] += L @ white
+        step = L @ white
+        if cfg.invariant:
+            moved = self._retract(step)
+        else:
+            mean[:n] += step
         mean[2] = wrap_angle(mean[2])
         if cfg.joseph:
             # (I-KH) P (I-KH)^T + K R K^T = P - K PHt^T - PHt K^T + K S K^T
@@ -601,7 +618,46 @@ class EkfSlam:
             self._P.add_symmetric_outer(n, W, K, 1.0)
         else:
             self._P.add_outer(n, L, -1.0)
+        if cfg.invariant:
+            self._transport(moved)
         return UpdateResult(nu, S, nis, len(nu), accepted, rejected, rejected_observations=refused)
+
+    def _positions(self) -> np.ndarray:
+        """Indices of the state's x coordinates of every position (robot, then landmarks)."""
+        return np.r_[0, self._P.r:self._n:2]
+
+    def _retract(self, step: np.ndarray) -> np.ndarray:
+        """Apply an update's correction ``step`` (standard coordinates) as the right-invariant
+        EKF does: the rotation by the heading correction about the origin and the rest as the
+        translation of every position with it; returns the change of each position (k, 2)."""
+        mean, n = self._mean, self._n
+        xs = self._positions()
+        phi = float(step[2])
+        pos = mean[:n][np.c_[xs, xs + 1]]  # (k, 2)
+        lever = np.c_[-pos[:, 1], pos[:, 0]]
+        rho = step[np.c_[xs, xs + 1]] - phi * lever  # the correction's translation part
+        c, s_ = math.cos(phi), math.sin(phi)
+        if abs(phi) > 1e-9:
+            v = np.array([[s_, c - 1.0], [1.0 - c, s_]]) / phi
+        else:
+            v = np.array([[1.0, -0.5 * phi], [0.5 * phi, 1.0]])
+        new = pos @ np.array([[c, s_], [-s_, c]]) + rho @ v.T
+        others = np.ones(n, dtype=bool)
+        others[xs] = others[xs + 1] = False
+        mean[:n][others] += step[others]
+        mean[xs], mean[xs + 1] = new[:, 0], new[:, 1]
+        return new - pos
+
+    def _transport(self, moved: np.ndarray) -> None:
+        """Carry the covariance to the corrected estimate: the heading error moves every
+        position by its lever arm about the origin, which changed with the positions, so
+        ``P <- M P M^T`` with ``M = I + d e_theta^T`` (d: the change of each lever arm)."""
+        n = self._n
+        xs = self._positions()
+        d = np.zeros(n)
+        d[xs], d[xs + 1] = -moved[:, 1], moved[:, 0]
+        col = self._P.columns(n, np.array([2]))[:, 0]
+        self._P.add_symmetric_outer(n, d[:, None].copy(), (col + 0.5 * col[2] * d)[:, None].copy(), 1.0)
 
     # -- augmentation -------------------------------------------------------------------------
     def _add_landmark(self, ob: Observation, r_var: float, b_var: float) -> None:

@@ -374,13 +374,14 @@ LINEARISATIONS = {
     "fej": {"first_estimate_jacobians": True},
     "oc": {"first_estimate_jacobians": True, "observability_constrained": True},
     "fej+oc": {"first_estimate_jacobians": True, "constrain_when_first_estimate_off": 0.05},
+    "riekf": {"invariant": True},
 }
 
 
 def test_first_estimate_jacobians_gain_no_heading_information_without_a_prior_map():
     """With every landmark mapped from the robot, the global heading is unobservable: no
-    sighting can make it more certain than its prior. FEJ's, the OC-EKF's and the hybrid's
-    heading variance never falls below the prior's; the standard EKF's does (spurious
+    sighting can make it more certain than its prior. FEJ's, the OC-EKF's, the hybrid's and the
+    right-invariant EKF's heading variance never falls below the prior's; the standard EKF's does (spurious
     information, the root of its overconfidence)."""
     prior = (0.3, 0.3, 0.2)
     lowest = {}
@@ -398,7 +399,7 @@ def test_first_estimate_jacobians_gain_no_heading_information_without_a_prior_ma
                 low = min(low, ekf.pose_cov[2, 2] / prior[2] ** 2)
             ratios.append(low)
         lowest[name] = min(ratios)
-    for name in ("fej", "oc", "fej+oc"):
+    for name in ("fej", "oc", "fej+oc", "riekf"):
         assert lowest[name] >= 1.0 - 1e-9, lowest
     assert lowest["standard"] < 0.1, lowest
 

@@ -76,8 +76,8 @@ def run_metadata(scenario, scenario_text: str, command_line: str, ns: str,
 def add_estimator_arguments(parser) -> None:
     """--method, --particles and --association: the estimator settings a command line may override."""
     parser.add_argument("--method", choices=METHODS,
-                        help="estimator: ekf (the seed's), fej (FEJ-EKF), oc (observability-constrained EKF) "
-                             "or fastslam2 (default: the scenario's)")
+                        help="estimator: ekf (the seed's), fej (FEJ-EKF), oc (observability-constrained EKF), "
+                             "riekf (right-invariant EKF) or fastslam2 (default: the scenario's)")
     parser.add_argument("--particles", type=int, help="fastslam2: particle count (default: the scenario's)")
     parser.add_argument("--association", choices=ASSOCIATIONS,
                         help="estimator's data association (default: the scenario's)")
