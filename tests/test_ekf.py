@@ -488,28 +488,28 @@ def test_a_robot_whose_heading_slips_is_relocalised_against_its_map_not_the_map_
 
 
 @pytest.mark.slow
-def test_first_estimate_jacobians_stay_consistent_where_the_standard_ekf_grows_overconfident():
+def test_fej_and_the_right_invariant_ekf_stay_consistent_where_the_standard_ekf_grows_overconfident():
     runs, steps = 30, 200
     noise = dict(v_std=0.2, omega_std=0.1, range_std=0.1, bearing_std=0.02)
     lo, hi = chi2_bounds(3, runs)
     late = {}
-    for fej in (False, True):
+    for name in ("standard", "fej", "riekf"):
         nees_sum = np.zeros(steps)
         for r in range(runs):
             world = World(np.random.default_rng(1000 + r), **noise)
             world.landmarks = np.random.default_rng(99).uniform(-6, 6, size=(8, 2))
-            ekf = EkfSlam(FilterConfig(**noise, gate_prob=None, first_estimate_jacobians=fej), world.pose)
+            ekf = EkfSlam(FilterConfig(**noise, gate_prob=None, **LINEARISATIONS[name]), world.pose)
             for k in range(steps):
                 odom, obs = world.step()
                 ekf.predict(*odom)
                 ekf.update(obs)
                 nees_sum[k] += nees(pose_error(ekf.pose, world.pose), ekf.pose_cov)
         avg = nees_sum / runs
-        late[fej] = avg[3 * steps // 4:].mean()
-        if fej:
-            assert np.mean((avg >= lo) & (avg <= hi)) >= 0.85, avg
-    assert lo <= late[True] <= hi, late
-    assert late[False] > hi, late
+        late[name] = avg[3 * steps // 4:].mean()
+        if name != "standard":
+            assert np.mean((avg >= lo) & (avg <= hi)) >= 0.85, (name, avg)
+            assert lo <= late[name] <= hi, late
+    assert late["standard"] > hi, late
 
 
 def test_first_estimates_follow_their_landmarks_through_growth_and_removal():
