@@ -622,42 +622,39 @@ class EkfSlam:
             self._transport(moved)
         return UpdateResult(nu, S, nis, len(nu), accepted, rejected, rejected_observations=refused)
 
-    def _positions(self) -> np.ndarray:
-        """Indices of the state's x coordinates of every position (robot, then landmarks)."""
-        return np.r_[0, self._P.r:self._n:2]
-
     def _retract(self, step: np.ndarray) -> np.ndarray:
         """Apply an update's correction ``step`` (standard coordinates) as the right-invariant
         EKF does: the rotation by the heading correction about the origin and the rest as the
-        translation of every position with it; returns the change of each position (k, 2)."""
-        mean, n = self._mean, self._n
-        xs = self._positions()
+        translation of every position with it; returns the change of each position (robot,
+        then landmarks: k x 2)."""
+        mean, n, r = self._mean, self._n, self._P.r
         phi = float(step[2])
-        pos = mean[:n][np.c_[xs, xs + 1]]  # (k, 2)
-        lever = np.c_[-pos[:, 1], pos[:, 0]]
-        rho = step[np.c_[xs, xs + 1]] - phi * lever  # the correction's translation part
-        c, s_ = math.cos(phi), math.sin(phi)
+        pos = np.concatenate([mean[:2], mean[r:n]]).reshape(-1, 2)
+        rho = np.concatenate([step[:2], step[r:n]]).reshape(-1, 2)
+        rho[:, 0] += phi * pos[:, 1]  # less the part of the step that is the rotation's
+        rho[:, 1] -= phi * pos[:, 0]
+        c, s = math.cos(phi), math.sin(phi)
         if abs(phi) > 1e-9:
-            v = np.array([[s_, c - 1.0], [1.0 - c, s_]]) / phi
+            a, b = s / phi, (1.0 - c) / phi
         else:
-            v = np.array([[1.0, -0.5 * phi], [0.5 * phi, 1.0]])
-        new = pos @ np.array([[c, s_], [-s_, c]]) + rho @ v.T
-        others = np.ones(n, dtype=bool)
-        others[xs] = others[xs + 1] = False
-        mean[:n][others] += step[others]
-        mean[xs], mean[xs + 1] = new[:, 0], new[:, 1]
+            a, b = 1.0, 0.5 * phi
+        new = pos @ np.array([[c, s], [-s, c]]) + rho @ np.array([[a, b], [-b, a]])
+        mean[2:r] += step[2:r]  # the heading, and the turn-rate bias
+        mean[:2] = new[0]
+        mean[r:n] = new[1:].ravel()
         return new - pos
 
     def _transport(self, moved: np.ndarray) -> None:
         """Carry the covariance to the corrected estimate: the heading error moves every
         position by its lever arm about the origin, which changed with the positions, so
         ``P <- M P M^T`` with ``M = I + d e_theta^T`` (d: the change of each lever arm)."""
-        n = self._n
-        xs = self._positions()
+        n, r = self._n, self._P.r
         d = np.zeros(n)
-        d[xs], d[xs + 1] = -moved[:, 1], moved[:, 0]
+        arm = np.stack([-moved[:, 1], moved[:, 0]], axis=1)
+        d[:2] = arm[0]
+        d[r:n] = arm[1:].ravel()
         col = self._P.columns(n, np.array([2]))[:, 0]
-        self._P.add_symmetric_outer(n, d[:, None].copy(), (col + 0.5 * col[2] * d)[:, None].copy(), 1.0)
+        self._P.add_symmetric_outer(n, d[:, None].copy(), (col + 0.5 * col[2] * d)[:, None], 1.0)
 
     # -- augmentation -------------------------------------------------------------------------
     def _add_landmark(self, ob: Observation, r_var: float, b_var: float) -> None:
