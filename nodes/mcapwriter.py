@@ -3,12 +3,32 @@
 import json
 import logging
 import pathlib
+import struct
+import zlib
 
 import msgspec
+import zstandard
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import EndOfFile
-from mcap.records import Channel, Message
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Message,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.records import Header as McapHeader
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC
 
 from schemas import Header, Keys, json_schema
 
@@ -16,6 +36,162 @@ log = logging.getLogger("zslam.mcap")
 
 _header_decoder = msgspec.json.Decoder(Header)
 DIAG_SCHEMA = {"type": "object", "description": "node-defined diagnostics (not deterministic)"}
+
+
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log and publish time
+
+
+class ChunkedWriter:
+    """An MCAP writer with the layout of ``mcap.writer.Writer`` as the recorder uses it (zstd
+    chunks, message indexes, repeated schemas and channels, statistics, summary offsets, CRCs of
+    chunks and summary): the same bytes for the same calls, with a message path that packs each
+    record in one step. mcap's writer builds every message as a dataclass and writes it field by
+    field, about 10 us a message here, a tenth of a replay's time; the rare records (schemas,
+    channels, chunks, the summary) still go through mcap's own record classes."""
+
+    def __init__(self, stream, chunk_size: int = 1024 * 1024):
+        self._stream = stream
+        self._chunk_size = chunk_size
+        self._chunk = bytearray()  # the records of the chunk in progress, uncompressed
+        self._chunk_messages = 0
+        self._chunk_start = self._chunk_end = 0
+        self._chunk_index: dict[int, list[int]] = {}  # channel -> [log_time, offset, log_time, ...]
+        self._schemas: dict[int, Schema] = {}
+        self._channels: dict[int, Channel] = {}
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._message_counts: dict[int, int] = {}
+        self._message_count = self._chunk_count = self._attachment_count = self._metadata_count = 0
+
+    @staticmethod
+    def _record(record) -> bytes:
+        builder = RecordBuilder()
+        record.write(builder)
+        return builder.end()
+
+    def start(self, profile: str = "", library: str = "") -> None:
+        self._stream.write(MCAP0_MAGIC)
+        self._stream.write(self._record(McapHeader(profile, library)))
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        sid = len(self._schemas) + 1
+        self._schemas[sid] = schema = Schema(id=sid, data=data, encoding=encoding, name=name)
+        self._chunk += self._record(schema)
+        if len(self._chunk) > self._chunk_size:
+            self._finish_chunk()
+        return sid
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
+        cid = len(self._channels) + 1
+        self._channels[cid] = channel = Channel(id=cid, topic=topic, message_encoding=message_encoding,
+                                                schema_id=schema_id, metadata={})
+        self._chunk += self._record(channel)
+        if len(self._chunk) > self._chunk_size:
+            self._finish_chunk()
+        return cid
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        self._message_count += 1
+        self._message_counts[channel_id] = self._message_counts.get(channel_id, 0) + 1
+        if self._chunk_messages == 0:
+            self._chunk_start = self._chunk_end = log_time
+        elif log_time < self._chunk_start:
+            self._chunk_start = log_time
+        elif log_time > self._chunk_end:
+            self._chunk_end = log_time
+        self._chunk_messages += 1
+        chunk = self._chunk
+        index = self._chunk_index.get(channel_id)
+        if index is None:
+            index = self._chunk_index[channel_id] = []
+        index += (log_time, len(chunk))
+        chunk += _MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time)
+        chunk += data
+        if len(chunk) > self._chunk_size:
+            self._finish_chunk()
+
+    def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str, data: bytes) -> None:
+        offset = self._stream.tell()
+        record = self._record(Attachment(create_time=create_time, log_time=log_time, name=name,
+                                         media_type=media_type, data=data))
+        self._stream.write(record)
+        self._attachment_count += 1
+        self._attachment_indexes.append(AttachmentIndex(offset=offset, length=len(record), create_time=create_time,
+                                                        log_time=log_time, data_size=len(data), name=name,
+                                                        media_type=media_type))
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        offset = self._stream.tell()
+        record = self._record(Metadata(name=name, metadata=data))
+        self._stream.write(record)
+        self._metadata_count += 1
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=len(record), name=name))
+
+    def _finish_chunk(self) -> None:
+        """The chunk in progress, if it holds a message, out with its message indexes."""
+        if self._chunk_messages == 0:
+            return
+        self._chunk_count += 1
+        raw = bytes(self._chunk)
+        compressed = zstandard.compress(raw)
+        chunk_start = self._stream.tell()
+        record = self._record(Chunk(compression="zstd", data=compressed, message_start_time=self._chunk_start,
+                                    message_end_time=self._chunk_end, uncompressed_crc=zlib.crc32(raw),
+                                    uncompressed_size=len(raw)))
+        self._stream.write(record)
+        index_start = chunk_start + len(record)
+        offsets, parts, length = {}, [], 0
+        for cid, flat in self._chunk_index.items():
+            offsets[cid] = index_start + length
+            part = struct.pack(f"<BQHI{len(flat)}Q", Opcode.MESSAGE_INDEX, 6 + 8 * len(flat), cid, 8 * len(flat),
+                               *flat)
+            parts.append(part)
+            length += len(part)
+        self._stream.write(b"".join(parts))
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=self._chunk_start, message_end_time=self._chunk_end, chunk_start_offset=chunk_start,
+            chunk_length=len(record), message_index_offsets=offsets, message_index_length=length,
+            compression="zstd", compressed_size=len(compressed), uncompressed_size=len(raw)))
+        self._chunk = bytearray()
+        self._chunk_messages = 0
+        self._chunk_index = {}
+
+    def flush(self) -> None:
+        """Finish the chunk in progress (if it holds a message) and flush the stream."""
+        self._finish_chunk()
+        self._stream.flush()
+
+    def finish(self) -> None:
+        """The last chunk, the data end, the summary and the footer; the stream stays open."""
+        self._finish_chunk()
+        self._stream.write(self._record(DataEnd(0)))
+        summary_start = self._stream.tell()
+        summary, offsets = bytearray(), []
+        chunks = self._chunk_indexes  # every message is in one: the file's times are theirs
+        stats = Statistics(attachment_count=self._attachment_count, channel_count=len(self._channels),
+                           channel_message_counts=self._message_counts, chunk_count=self._chunk_count,
+                           message_count=self._message_count, metadata_count=self._metadata_count,
+                           message_start_time=min((c.message_start_time for c in chunks), default=0),
+                           message_end_time=max((c.message_end_time for c in chunks), default=0),
+                           schema_count=len(self._schemas))
+        for opcode, records in ((Opcode.SCHEMA, self._schemas.values()), (Opcode.CHANNEL, self._channels.values()),
+                                (Opcode.STATISTICS, [stats]), (Opcode.CHUNK_INDEX, self._chunk_indexes),
+                                (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
+                                (Opcode.METADATA_INDEX, self._metadata_indexes)):
+            start = len(summary)
+            for record in records:
+                summary += self._record(record)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start,
+                                         group_length=len(summary) - start))
+        offset_start = summary_start + len(summary)
+        for offset in offsets:
+            summary += self._record(offset)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start), zlib.crc32(summary))
+        self._stream.write(summary)
+        self._stream.write(self._record(Footer(summary_start=summary_start, summary_offset_start=offset_start,
+                                               summary_crc=crc)))
+        self._stream.write(MCAP0_MAGIC)
 
 
 class McapRecorder:
@@ -29,7 +205,7 @@ class McapRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.keys = keys
         self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
+        self._writer = ChunkedWriter(self._file, chunk_size=256 * 1024)
         self._writer.start(profile="", library="zslam")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}

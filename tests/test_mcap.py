@@ -1,16 +1,19 @@
 """MCAP layout, reading back, and logs cut short by a killed writer."""
 
+import io
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
 import textwrap
 
 from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
 
 from nodes.inprocess import generate_inputs, run_estimator
-from nodes.mcapwriter import McapRecorder
+from nodes.mcapwriter import ChunkedWriter, McapRecorder
 from schemas import Keys, Odometry, encode
 from tests.helpers import small_scenario
 from zslam.diff import compare
@@ -58,7 +61,7 @@ def test_layout_channels_schemas_times_and_metadata(tmp_path):
 
 WRITER = textwrap.dedent("""
     import sys, time
-    from nodes.mcapwriter import McapRecorder
+    from nodes.mcapwriter import ChunkedWriter, McapRecorder
     from schemas import Keys, Odometry, encode
     keys = Keys("m")
     rec = McapRecorder(sys.argv[1], keys)
@@ -123,3 +126,34 @@ def test_a_recorder_reads_its_own_file_back_up_to_its_last_flush(tmp_path):
     assert [d for *_, d in read_back(path)] == [odom(i) for i in range(9)]
     rec.finish()
     assert len(list(read_back(path))) == 9
+
+
+def _writer_calls(writer, rnd: random.Random) -> None:
+    """A random run of every call the recorder makes: attachments and metadata between chunks,
+    channels registered as messages go, stamps out of order, flushes, empty and large payloads."""
+    writer.start(profile="", library="zslam")
+    writer.add_attachment(create_time=0, log_time=0, name="s.toml", media_type="application/toml", data=b"x = 1")
+    writer.add_metadata("zslam", {"seed": "3"})
+    schemas = [writer.register_schema(name=f"S{i}", encoding="jsonschema", data=b"{}") for i in range(2)]
+    channels = []
+    for _ in range(600):
+        if not channels or rnd.random() < 0.02:
+            channels.append(writer.register_channel(topic=f"m/t{len(channels)}", message_encoding="json",
+                                                    schema_id=rnd.choice(schemas)))
+        stamp = rnd.randrange(0, 2**40)
+        writer.add_message(channel_id=rnd.choice(channels), log_time=stamp, publish_time=stamp,
+                           sequence=rnd.randrange(2**32), data=rnd.randbytes(rnd.choice((0, 40, 700, 5000))))
+        if rnd.random() < 0.01:
+            writer.flush()
+            writer.add_metadata("between", {"n": str(len(channels))})
+    writer.finish()
+
+
+def test_the_chunked_writer_writes_the_bytes_mcaps_writer_writes():
+    ours, theirs = io.BytesIO(), io.BytesIO()
+    _writer_calls(ChunkedWriter(ours, chunk_size=16 * 1024), random.Random(5))
+    _writer_calls(Writer(theirs, compression=CompressionType.ZSTD, chunk_size=16 * 1024), random.Random(5))
+    assert len(ours.getvalue()) > 100_000 and ours.getvalue() == theirs.getvalue()
+    reader = make_reader(io.BytesIO(ours.getvalue()))
+    assert sum(1 for _ in reader.iter_messages()) == 600
+    assert reader.get_summary().statistics.chunk_count > 10
