@@ -538,17 +538,20 @@ def implausible(msg, limits) -> str | None:
     if len(msg.observations) > limits.max_observations:
         return f"{len(msg.observations)} observations beyond limits.max_observations {limits.max_observations}"
     lo, hi = limits.landmark_ids
-    for sd in (msg.range_std, *(o.range_std for o in msg.observations)):
-        if sd is not None and sd > limits.max_range:
-            return f"range_std {sd} beyond limits.max_range {limits.max_range}"
-    for sd in (msg.bearing_std, *(o.bearing_std for o in msg.observations)):
-        if sd is not None and sd > limits.max_bearing:
-            return f"bearing_std {sd} beyond limits.max_bearing {limits.max_bearing}"
-    for o in msg.observations:
-        if o.range > limits.max_range:
-            return f"range {o.range} beyond limits.max_range {limits.max_range}"
-        if abs(o.bearing) > limits.max_bearing:
-            return f"bearing {o.bearing} beyond limits.max_bearing {limits.max_bearing}"
+    max_range, max_bearing = limits.max_range, limits.max_bearing
+    if msg.range_std is not None and msg.range_std > max_range:
+        return f"range_std {msg.range_std} beyond limits.max_range {max_range}"
+    if msg.bearing_std is not None and msg.bearing_std > max_bearing:
+        return f"bearing_std {msg.bearing_std} beyond limits.max_bearing {max_bearing}"
+    for o in msg.observations:  # one pass: the first cause in the message's order
+        if o.range_std is not None and o.range_std > max_range:
+            return f"range_std {o.range_std} beyond limits.max_range {max_range}"
+        if o.bearing_std is not None and o.bearing_std > max_bearing:
+            return f"bearing_std {o.bearing_std} beyond limits.max_bearing {max_bearing}"
+        if o.range > max_range:
+            return f"range {o.range} beyond limits.max_range {max_range}"
+        if abs(o.bearing) > max_bearing:
+            return f"bearing {o.bearing} beyond limits.max_bearing {max_bearing}"
         if o.landmark_id is not None and not lo <= o.landmark_id <= hi:
             return f"landmark id {o.landmark_id} outside limits.landmark_ids [{lo}, {hi}]"
     return None

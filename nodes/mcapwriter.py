@@ -247,9 +247,9 @@ class McapRecorder:
                     return None
         # the payload keeps the true values; MCAP's index fields (u64 time, u32 sequence) get them
         # clamped into range, so an absurd stamp or seq is still recorded, never silently dropped
-        log_time = min(max(stamp_ns, 0), 2**64 - 1)
-        self._writer.add_message(channel_id=self._channel(key), log_time=log_time, publish_time=log_time,
-                                 sequence=min(max(seq, 0), 2**32 - 1), data=data)
+        log_time = stamp_ns if 0 <= stamp_ns < 2**64 else min(max(stamp_ns, 0), 2**64 - 1)
+        sequence = seq if 0 <= seq < 2**32 else min(max(seq, 0), 2**32 - 1)
+        self._writer.add_message(self._channel(key), log_time, data, log_time, sequence)
         self.counts[key] = self.counts.get(key, 0) + 1
         self._pending += 1
         if self.foxglove is not None:

@@ -22,6 +22,7 @@ The gauge is fixed by the prior on the initial pose (seed section 6).
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from scipy.linalg.lapack import dpotrf as _dpotrf
@@ -98,10 +99,10 @@ class FilterConfig:
         return math.inf if self.gate_prob is None else chi2_quantile(self.gate_prob)
 
 
-@dataclass(frozen=True)
-class Observation:
+class Observation(NamedTuple):
     """One range-bearing observation of the landmark with the given (any int) id; its own
-    1-sigma noise, if given, overrides the scan's."""
+    1-sigma noise, if given, overrides the scan's. (A named tuple: a scan makes one per sighting,
+    and a frozen dataclass costs 1.7 us to build where this costs 0.7.)"""
 
     range: float
     bearing: float
@@ -169,6 +170,9 @@ class UpdateResult:
     rejected_observations: list[int] = field(default_factory=list)  # their indices in the scan given
 
 
+SMALL_STATE = 128  # states up to which :meth:`_Covariance.columns` reads whole columns
+
+
 class _Covariance:
     """The state covariance in a capacity-sized buffer, of which only the lower triangle of the
     leading n x n block is valid (the upper one is stale): the in-place rank-k updates touch only
@@ -182,6 +186,7 @@ class _Covariance:
     def __init__(self, size: int, robot: int = 3):
         self.buf = np.zeros((size, size))
         self.r = robot
+        self._rows = np.arange(SMALL_STATE)
         self._motion: np.ndarray | None = None  # Fk .. F1 not yet applied to rows r.. of columns 0..r-1
 
     @property
@@ -216,6 +221,8 @@ class _Covariance:
         line per entry, so only the half that is needed is read)."""
         self._settle(n)
         P = self.buf
+        if n <= SMALL_STATE:  # two gathers and a select cost less than a copy per column here
+            return np.where(self._rows[:n, None] >= cols, P[:n].take(cols, axis=1), P.take(cols, axis=0)[:, :n].T)
         out = P[cols, :n].T.copy()
         for j, c in enumerate(cols.tolist()):
             out[c:, j] = P[c:n, c]
@@ -550,7 +557,7 @@ class EkfSlam:
         first = self._first[cols_arr].tolist() if cfg.first_estimate_jacobians or oc_project else None
         px, py = self._predicted_xy.tolist()
         near_ratio = cfg.constrain_when_first_estimate_off if fej else 0.0
-        H = [[0.0] * c for _ in range(2 * k)]
+        h_at, h = [], []  # the nonzero entries of the stacked Jacobian (2k x c, row-major) and their values
         nu, R, near = [], [], []
         for j, (ob, s) in enumerate(zip(obs, obs_slots)):
             col = col_of[s]
@@ -563,11 +570,12 @@ class EkfSlam:
                     near.append(j)  # keeps the current estimates' Jacobian, projected below
                 else:
                     _, j00, j01, j10, j11 = range_bearing_entries(fx_ - px, fy_ - py)
-            rr, rb = H[2 * j], H[2 * j + 1]
-            rr[0], rr[1], rr[col], rr[col + 1] = -j00, -j01, j00, j01
-            rb[0], rb[1], rb[2], rb[col], rb[col + 1] = -j10, -j11, -1.0, j10, j11
+            r0, r1 = 2 * j * c, (2 * j + 1) * c
+            h_at += (r0, r0 + 1, r0 + col, r0 + col + 1, r1, r1 + 1, r1 + 2, r1 + col, r1 + col + 1)
+            h += (-j00, -j01, j00, j01, -j10, -j11, -1.0, j10, j11)
             R += ob.variances(r_var, b_var)
-        Hc = np.array(H)
+        Hc = np.zeros((2 * k, c))
+        Hc.reshape(-1)[h_at] = h
         if oc_project or near:
             at = list(range(k)) if oc_project else near
             rows = [i for j in at for i in (2 * j, 2 * j + 1)]
@@ -578,7 +586,7 @@ class EkfSlam:
             Hc[rows] = sub
         Pc = self._P.columns(n, cols_arr)  # n x c, the columns of P in the order of cols
         S = Hc @ Pc[cols_arr] @ Hc.T
-        S.flat[:: 2 * k + 1] += R
+        S.reshape(-1)[:: 2 * k + 1] += R
 
         # individual compatibility gate: Mahalanobis distance in each 2x2 diagonal block of S
         Sl = S.tolist()
@@ -602,9 +610,9 @@ class EkfSlam:
         white = chol_inv @ nu
         nis = float(white @ white)
         L = Pc @ (Hc.T @ chol_inv.T)  # P H^T C^-T (n x m, C-contiguous; one pass over Pc): K S K^T = L L^T
-        if not math.isfinite(float(L.sum()) + nis):
-            raise np.linalg.LinAlgError("the update is not finite")  # before anything changes
         step = L @ white
+        if not math.isfinite(float(step @ step) + nis):  # any entry of L that is not finite makes one of step so
+            raise np.linalg.LinAlgError("the update is not finite")  # before anything changes
         if cfg.invariant:
             moved = self._retract(step)
         else:

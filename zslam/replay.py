@@ -161,8 +161,10 @@ def output_metadata(inputs: ReplayInputs, command_line: str, mode: str) -> dict[
 
 
 def estimator_logic(inputs: ReplayInputs) -> EstimatorLogic:
-    """A fresh estimator with the replay's configuration."""
-    return EstimatorLogic(inputs.scenario.estimator, inputs.keys, inputs.scenario.robot.initial_pose)
+    """A fresh estimator with the replay's configuration; it computes no odometry step ahead
+    (that only makes a live scan's estimate go out sooner; the outputs are the same bytes)."""
+    return EstimatorLogic(inputs.scenario.estimator, inputs.keys, inputs.scenario.robot.initial_pose,
+                          prepare_ahead=False)
 
 
 def feed(logic: EstimatorLogic, inputs: ReplayInputs, order, progress: common.Progress | None = None):
