@@ -28,17 +28,19 @@ VARIANTS = [{}, {"gate_prob": 0.998}, {"gate_prob": 0.9995}, {"remap_after_rejec
             {"remap_after_rejections": 4}, {"relocalise_window": 30}, {"relocalise_window": 50}]
 
 
-def figure(log: pathlib.Path, method: str, change: dict, out: pathlib.Path, in_sample: bool) -> float:
+def figure(log: pathlib.Path, method: str, change: dict, out: pathlib.Path, dataset: int) -> float:
     """The run's figure with ``method`` and the estimator settings ``change``d."""
     inputs = ReplayInputs(log, estimator={"method": method})
     inputs.scenario = msgspec.structs.replace(inputs.scenario,
                                               estimator=msgspec.structs.replace(inputs.scenario.estimator, **change))
     replay_in_process(inputs, out)
-    rep = Evaluation(out, require_truth=in_sample).report()
-    if in_sample:
+    rep = Evaluation(out, require_truth=dataset == 6).report()
+    if dataset == 6:
         return rep["ate_aligned_rmse_m"]
-    # dataset 1's truth file has two landmarks' labels exchanged: scored without them (README)
-    return rep.get("map_aligned_rmse_without_those_labels_m", rep["map_aligned_rmse_m"])
+    # dataset 1's truth file has two landmarks' labels exchanged: scored without them (README);
+    # elsewhere a landmark mapped at another's place is an error of the estimate, and counts
+    return rep.get("map_aligned_rmse_without_those_labels_m", rep["map_aligned_rmse_m"]) if dataset == 1 \
+        else rep["map_aligned_rmse_m"]
 
 
 def main():
@@ -61,7 +63,7 @@ def main():
                 write_import(import_mrclam(base / f"MRCLAM_Dataset{dataset}", robot, calibration=cal), log,
                              Keys("zslam"), name, "benchmarks/sensitivity.py")
                 for method in args.methods:
-                    values = [figure(log, method, change, tmp / "out.mcap", dataset == 6) for change in VARIANTS]
+                    values = [figure(log, method, change, tmp / "out.mcap", dataset) for change in VARIANTS]
                     print(json.dumps({"dataset": f"MRCLAM{dataset}", "robot": robot, "method": method,
                                       "figure": "ate_aligned_rmse_m" if dataset == 6 else "map_aligned_rmse_m",
                                       "spread_over_default": round((max(values) - min(values)) / values[0], 2),
