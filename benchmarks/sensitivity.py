@@ -28,19 +28,19 @@ VARIANTS = [{}, {"gate_prob": 0.998}, {"gate_prob": 0.9995}, {"remap_after_rejec
             {"remap_after_rejections": 4}, {"relocalise_window": 30}, {"relocalise_window": 50}]
 
 
+# dataset 6 has robot truth; dataset 1's truth file has two landmarks' labels exchanged, so its
+# maps are scored without them (README); elsewhere a landmark mapped at another's place counts
+FIGURE = {6: "ate_aligned_rmse_m", 1: "map_aligned_rmse_without_those_labels_m"}
+
+
 def figure(log: pathlib.Path, method: str, change: dict, out: pathlib.Path, dataset: int) -> float:
-    """The run's figure with ``method`` and the estimator settings ``change``d."""
+    """The run's figure (:data:`FIGURE`) with ``method`` and the estimator settings ``change``d."""
     inputs = ReplayInputs(log, estimator={"method": method})
     inputs.scenario = msgspec.structs.replace(inputs.scenario,
                                               estimator=msgspec.structs.replace(inputs.scenario.estimator, **change))
     replay_in_process(inputs, out)
     rep = Evaluation(out, require_truth=dataset == 6).report()
-    if dataset == 6:
-        return rep["ate_aligned_rmse_m"]
-    # dataset 1's truth file has two landmarks' labels exchanged: scored without them (README);
-    # elsewhere a landmark mapped at another's place is an error of the estimate, and counts
-    return rep.get("map_aligned_rmse_without_those_labels_m", rep["map_aligned_rmse_m"]) if dataset == 1 \
-        else rep["map_aligned_rmse_m"]
+    return rep.get(FIGURE.get(dataset, "map_aligned_rmse_m"), rep.get("map_aligned_rmse_m"))
 
 
 def main():
@@ -65,7 +65,7 @@ def main():
                 for method in args.methods:
                     values = [figure(log, method, change, tmp / "out.mcap", dataset) for change in VARIANTS]
                     print(json.dumps({"dataset": f"MRCLAM{dataset}", "robot": robot, "method": method,
-                                      "figure": "ate_aligned_rmse_m" if dataset == 6 else "map_aligned_rmse_m",
+                                      "figure": FIGURE.get(dataset, "map_aligned_rmse_m"),
                                       "spread_over_default": round((max(values) - min(values)) / values[0], 2),
                                       "default": round(values[0], 4), "min": round(min(values), 4),
                                       "max": round(max(values), 4), "variants": [round(v, 4) for v in values[1:]],

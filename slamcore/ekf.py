@@ -171,6 +171,7 @@ class UpdateResult:
 
 
 SMALL_STATE = 128  # states up to which :meth:`_Covariance.columns` reads whole columns
+_ROWS = np.arange(SMALL_STATE)
 
 
 class _Covariance:
@@ -186,7 +187,6 @@ class _Covariance:
     def __init__(self, size: int, robot: int = 3):
         self.buf = np.zeros((size, size))
         self.r = robot
-        self._rows = np.arange(SMALL_STATE)
         self._motion: np.ndarray | None = None  # Fk .. F1 not yet applied to rows r.. of columns 0..r-1
 
     @property
@@ -222,7 +222,7 @@ class _Covariance:
         self._settle(n)
         P = self.buf
         if n <= SMALL_STATE:  # two gathers and a select cost less than a copy per column here
-            return np.where(self._rows[:n, None] >= cols, P[:n].take(cols, axis=1), P.take(cols, axis=0)[:, :n].T)
+            return np.where(_ROWS[:n, None] >= cols, P[:n].take(cols, axis=1), P.take(cols, axis=0)[:, :n].T)
         out = P[cols, :n].T.copy()
         for j, c in enumerate(cols.tolist()):
             out[c:, j] = P[c:n, c]
