@@ -61,8 +61,7 @@ class ChunkedWriter:
         self._chunk_indexes: list[ChunkIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
-        self._message_counts: dict[int, int] = {}
-        self._message_count = self._chunk_count = self._attachment_count = self._metadata_count = 0
+        self._message_counts: dict[int, int] = {}  # per channel, in the order of their first message
 
     @staticmethod
     def _record(record) -> bytes:
@@ -77,22 +76,17 @@ class ChunkedWriter:
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
         sid = len(self._schemas) + 1
         self._schemas[sid] = schema = Schema(id=sid, data=data, encoding=encoding, name=name)
-        self._chunk += self._record(schema)
-        if len(self._chunk) > self._chunk_size:
-            self._finish_chunk()
+        self._add_to_chunk(self._record(schema))
         return sid
 
     def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
         cid = len(self._channels) + 1
         self._channels[cid] = channel = Channel(id=cid, topic=topic, message_encoding=message_encoding,
                                                 schema_id=schema_id, metadata={})
-        self._chunk += self._record(channel)
-        if len(self._chunk) > self._chunk_size:
-            self._finish_chunk()
+        self._add_to_chunk(self._record(channel))
         return cid
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
-        self._message_count += 1
         self._message_counts[channel_id] = self._message_counts.get(channel_id, 0) + 1
         if self._chunk_messages == 0:
             self._chunk_start = self._chunk_end = log_time
@@ -107,8 +101,12 @@ class ChunkedWriter:
             index = self._chunk_index[channel_id] = []
         index += (log_time, len(chunk))
         chunk += _MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time)
-        chunk += data
-        if len(chunk) > self._chunk_size:
+        self._add_to_chunk(data)
+
+    def _add_to_chunk(self, data: bytes) -> None:
+        """Append to the chunk in progress; past the chunk size it is finished."""
+        self._chunk += data
+        if len(self._chunk) > self._chunk_size:
             self._finish_chunk()
 
     def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str, data: bytes) -> None:
@@ -116,7 +114,6 @@ class ChunkedWriter:
         record = self._record(Attachment(create_time=create_time, log_time=log_time, name=name,
                                          media_type=media_type, data=data))
         self._stream.write(record)
-        self._attachment_count += 1
         self._attachment_indexes.append(AttachmentIndex(offset=offset, length=len(record), create_time=create_time,
                                                         log_time=log_time, data_size=len(data), name=name,
                                                         media_type=media_type))
@@ -125,14 +122,12 @@ class ChunkedWriter:
         offset = self._stream.tell()
         record = self._record(Metadata(name=name, metadata=data))
         self._stream.write(record)
-        self._metadata_count += 1
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=len(record), name=name))
 
     def _finish_chunk(self) -> None:
         """The chunk in progress, if it holds a message, out with its message indexes."""
         if self._chunk_messages == 0:
             return
-        self._chunk_count += 1
         raw = bytes(self._chunk)
         compressed = zstandard.compress(raw)
         chunk_start = self._stream.tell()
@@ -169,9 +164,10 @@ class ChunkedWriter:
         summary_start = self._stream.tell()
         summary, offsets = bytearray(), []
         chunks = self._chunk_indexes  # every message is in one: the file's times are theirs
-        stats = Statistics(attachment_count=self._attachment_count, channel_count=len(self._channels),
-                           channel_message_counts=self._message_counts, chunk_count=self._chunk_count,
-                           message_count=self._message_count, metadata_count=self._metadata_count,
+        stats = Statistics(attachment_count=len(self._attachment_indexes), channel_count=len(self._channels),
+                           channel_message_counts=self._message_counts, chunk_count=len(chunks),
+                           message_count=sum(self._message_counts.values()),
+                           metadata_count=len(self._metadata_indexes),
                            message_start_time=min((c.message_start_time for c in chunks), default=0),
                            message_end_time=max((c.message_end_time for c in chunks), default=0),
                            schema_count=len(self._schemas))

@@ -61,7 +61,7 @@ def test_layout_channels_schemas_times_and_metadata(tmp_path):
 
 WRITER = textwrap.dedent("""
     import sys, time
-    from nodes.mcapwriter import ChunkedWriter, McapRecorder
+    from nodes.mcapwriter import McapRecorder
     from schemas import Keys, Odometry, encode
     keys = Keys("m")
     rec = McapRecorder(sys.argv[1], keys)
