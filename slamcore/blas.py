@@ -50,12 +50,14 @@ NATIVE = _dsyrk is not None and _dsyr2k is not None  # False: the NumPy fallback
 
 
 def _ptr(a: np.ndarray) -> int:
-    return a.ctypes.data
+    """The address of an array's data: through the buffer protocol where it is writable (1 us,
+    where ``a.ctypes.data`` costs 3, which at scan sizes is much of the update's time)."""
+    return ctypes.addressof(ctypes.c_double.from_buffer(a)) if a.flags.writeable else a.ctypes.data
 
 
 def _check(buf: np.ndarray, n: int, *factors: np.ndarray) -> None:
-    if buf.dtype != np.float64 or not buf.flags.c_contiguous or buf.ndim != 2:
-        raise ValueError("buffer must be a C-contiguous float64 matrix")
+    if buf.dtype != np.float64 or not buf.flags.c_contiguous or buf.ndim != 2 or not buf.flags.writeable:
+        raise ValueError("buffer must be a writable C-contiguous float64 matrix")
     if n > min(buf.shape):
         raise ValueError("block larger than buffer")
     for f in factors:

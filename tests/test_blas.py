@@ -23,6 +23,7 @@ def test_updates_change_only_the_block_and_its_lower_triangle_matches_numpy(path
     buf = rng.normal(size=(cap, cap))
     before = buf.copy()
     a, b = rng.normal(size=(n, k)), rng.normal(size=(n, k))
+    a.flags.writeable = False  # a factor is only read: a read-only one is taken too
     blas.syrk_lower(buf, n, a, -0.5)
     blas.syr2k_lower(buf, n, a, b, 2.0)
     want = before[:n, :n] - 0.5 * a @ a.T + 2.0 * (a @ b.T + b @ a.T)
@@ -39,6 +40,10 @@ def test_bad_shapes_are_refused(path):
         blas.syrk_lower(buf, 5, np.zeros((5, 1)), 1.0)
     with pytest.raises(ValueError, match="same number of columns"):
         blas.syr2k_lower(buf, 3, np.zeros((3, 1)), np.zeros((3, 2)), 1.0)
+    buf.flags.writeable = False  # its memory is never written through a raw pointer
+    with pytest.raises(ValueError, match="writable"):
+        blas.syrk_lower(buf, 3, np.zeros((3, 1)), 1.0)
+    assert not buf.any()
 
 
 def test_the_filter_gives_the_same_estimates_on_either_path(monkeypatch):
