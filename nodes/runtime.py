@@ -496,6 +496,17 @@ class NodeContext:
         self.session.close()
 
 
+def low_latency_config(mode: str, connect, args) -> zenoh.Config | None:
+    """The config of the second session a client node puts its small messages on (the pose),
+    offering Zenoh's low-latency transport; None where there is none: a peer, a user's own Zenoh
+    config, or ``--throughput``, where every output goes batched on the node's one session (a
+    flat-out replay, whose router offers no low-latency link: there a second session only adds an
+    unbatched put per estimate, and the replay ran 13-20% slower)."""
+    if mode != "client" or args.zenoh_config or getattr(args, "throughput", False):
+        return None
+    return zenoh_config("client", connect, (), low_latency=True)
+
+
 async def run_node(name: str, args, body) -> int:
     """Open the session, install SIGINT/SIGTERM, run ``body(ctx)`` and close everything."""
     from schemas import Keys
@@ -506,10 +517,8 @@ async def run_node(name: str, args, body) -> int:
     conf = zenoh_config(mode, connect, args.listen, args.zenoh_config)
     session = await asyncio.to_thread(open_session, conf)
     loop = asyncio.get_running_loop()
-    low_latency = (zenoh_config("client", connect, (), low_latency=True)
-                   if mode == "client" and not args.zenoh_config else None)
     ctx = NodeContext(name, session, keys, loop, express=getattr(args, "express", False),
-                      low_latency_config=low_latency)
+                      low_latency_config=low_latency_config(mode, connect, args))
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, ctx.request_stop)
     watch_parent(ctx.request_stop)  # a node its launcher started ends with it, never an orphan

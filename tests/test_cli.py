@@ -195,3 +195,25 @@ def test_the_example_zenoh_configs_parse_and_the_acl_example_has_the_generators_
     for name, password in users.items():
         conf = (examples / "acl" / f"{name}.json5").read_text()
         assert json.loads(conf[conf.index("{"):])["transport"]["auth"]["usrpwd"]["password"] == password
+
+
+def test_a_node_opens_a_low_latency_link_only_as_a_client_on_zslams_own_config_and_not_for_throughput(tmp_path):
+    """The pose's low-latency session: a client node offers it; a peer, a node on the user's own
+    Zenoh config, and ``zslam node --throughput`` (what a flat-out replay runs) put every output
+    on their one batched session."""
+    import argparse
+
+    from nodes.runtime import low_latency_config
+    from zslam.node import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    connect = ["tcp/127.0.0.1:7447"]
+    conf = low_latency_config("client", connect, parser.parse_args(["estimator"]))
+    assert json.loads(conf.get_json("transport/unicast/lowlatency")) is True
+    assert json.loads(conf.get_json("connect/endpoints")) == connect
+    assert low_latency_config("client", connect, parser.parse_args(["estimator", "--throughput"])) is None
+    assert low_latency_config("peer", connect, parser.parse_args(["estimator"])) is None
+    own = tmp_path / "zenoh.json5"
+    own.write_text("{}")
+    assert low_latency_config("client", connect, parser.parse_args(["estimator", "--zenoh-config", str(own)])) is None

@@ -42,6 +42,10 @@ def add_arguments(parser) -> None:
                              "from the newest one the recorder's estimates cover (launch makes a private one)")
     parser.add_argument("--checkpoint-every", type=int, default=1000, metavar="N",
                         help="estimator: inputs between checkpoints (default 1000)")
+    parser.add_argument("--throughput", action="store_true",
+                        help="estimator: put the pose batched with the other outputs on the node's one "
+                             "session, not on a low-latency link (faster flat out, slower per estimate; "
+                             "`zslam replay` sets it when it runs flat out)")
     parser.add_argument("--slow-ms", type=float, default=0.0, help=argparse.SUPPRESS)  # test hook: estimator
     add_zenoh_arguments(parser)
 

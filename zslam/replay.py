@@ -243,6 +243,8 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
     argv += common.override_argv(inputs.overrides)
     if zenoh_config_file:
         argv += ["--zenoh-config", zenoh_config_file]
+    if rate <= 0:  # flat out: throughput over each estimate's latency
+        argv += ["--throughput"]
     if estimator_slow_ms:
         argv += ["--slow-ms", str(estimator_slow_ms)]
     proc = subprocess.Popen(argv, env={**os.environ, "OPENBLAS_NUM_THREADS": "1", PARENT_ENV: str(os.getpid())},
