@@ -10,6 +10,7 @@ from slamcore.calibration import (
     consecutive_sighting_spread,
     corrected_sighting,
     motion_scales,
+    odometry_sigmas,
     range_noise_model,
     trimmed_std,
 )
@@ -41,6 +42,40 @@ def _drive(rng, seconds=60.0, lag_s=0.25, cmd_dt=0.1, gt_dt=0.01):
         v, w = held[k] if k >= 0 else (0.0, 0.0)
         pose = motion(pose, v, w, gt_dt)
     return gt_t, np.array(gt), od_t, held
+
+
+def _drive_with_speed_error(rng, speed_error, seconds=400.0, cmd_dt=0.1, gt_dt=0.02):
+    """Odometry intervals of held commands, and the true poses of a robot whose speed is
+    ``v * (1 + e)`` with ``e = speed_error(k)`` during the k-th command interval (turning little:
+    the fit takes the error along the window's first heading)."""
+    n = int(seconds / cmd_dt)
+    held = np.repeat(np.stack([rng.uniform(0.2, 0.6, n // 10), rng.uniform(-0.02, 0.02, n // 10)], 1), 10, 0)
+    od_t = (np.arange(n + 1) * cmd_dt * 1e9).astype(np.int64)
+    intervals = [(int(od_t[k]), int(od_t[k + 1]), tuple(held[k])) for k in range(n)]
+    errors = [speed_error(k) for k in range(n)]
+    per = round(cmd_dt / gt_dt)
+    pose, gt = np.zeros(3), [np.zeros(3)]
+    for k in range(n):
+        for _ in range(per):
+            pose = motion(pose, held[k, 0] * (1.0 + errors[k]), held[k, 1], gt_dt)
+            gt.append(pose)
+    gt_t = (np.arange(len(gt)) * gt_dt * 1e9).astype(np.int64)
+    return gt_t, np.array(gt), intervals
+
+
+def test_odometry_sigmas_over_short_and_long_windows_agree_for_white_errors_only():
+    rng = np.random.default_rng(4)
+    white = rng.normal(0.0, 0.2, 4000)
+    gt_t, gt, intervals = _drive_with_speed_error(rng, lambda k: white[k])
+    v1, _ = odometry_sigmas(gt_t, gt, intervals, 1.0)
+    v16, _ = odometry_sigmas(gt_t, gt, intervals, 16.0)
+    assert abs(v16 / v1 - 1.0) < 0.25
+    # the same spread per command, but persisting for 20 s at a time: far larger over 16 s
+    slow = np.repeat(rng.normal(0.0, 0.2, 20), 200)
+    gt_t, gt, intervals = _drive_with_speed_error(rng, lambda k: slow[k])
+    v1, _ = odometry_sigmas(gt_t, gt, intervals, 1.0)
+    v16, _ = odometry_sigmas(gt_t, gt, intervals, 16.0)
+    assert v16 > 2.5 * v1
 
 
 def test_the_command_lag_is_found_from_the_data():

@@ -215,6 +215,9 @@ def test_calibrate_writes_a_reviewable_file_that_import_applies_exactly(tmp_path
     # correcting the systematic errors shrinks the residuals it targets
     assert r["heading_std_1s_corrected"] < r["heading_std_1s_raw"]
     assert abs(r["range_median_corrected"]) < abs(r["range_median_raw"])
+    # the odometry sigma the filter takes is the largest of those fitted over each window length
+    over = [r[f"v_std_over_{w}s"] for w in (1, 4, 16)]
+    assert abs(cal.odometry.v_std - max(over)) < 1e-6 and "odometry sigmas fitted over 1s / 16s windows" in res.stdout
     # the file applied to the run it was fitted on gives the in-sample import, message for message
     applied = import_mrclam(MRCLAM, 1, calibration=cal)
     in_sample = import_mrclam(MRCLAM, 1, self_calibrate=True)

@@ -283,6 +283,7 @@ def fit_calibration(run: MrclamRun, command: str = "") -> Calibration:
     corrected = residual_figures(gt_t, gt, intervals, scans, lms)
     residuals = {f"{k}_raw": round(v, 6) for k, v in raw.items()}
     residuals.update({f"{k}_corrected": round(v, 6) for k, v in corrected.items()})
+    residuals.update({k: round(v, 6) for k, v in noise.items() if "_over_" in k})
     sha = hashlib.sha256(run.truth_path.read_bytes()).hexdigest()
     return msgspec.structs.replace(
         partial,
