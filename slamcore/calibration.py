@@ -152,7 +152,10 @@ def inliers(x: np.ndarray, k: float = 5.0) -> np.ndarray:
     return np.abs(x - med) <= k * mad if mad > 0 else np.ones(len(x), dtype=bool)
 
 
-def noise_sigmas(gt_t, gt, intervals, scans, landmarks, windows_s=(1.0, 4.0, 16.0)) -> dict:
+ODOMETRY_WINDOWS_S = (1.0, 4.0, 16.0)  # the window lengths the odometry sigmas are fitted over
+
+
+def noise_sigmas(gt_t, gt, intervals, scans, landmarks, windows_s=ODOMETRY_WINDOWS_S) -> dict:
     """Noise sigmas from the data against its ground truth.
 
     Sensor: robust spread of range and bearing residuals (of the corrected sightings).

@@ -15,6 +15,7 @@ import pytest
 
 from schemas import Keys, LandmarkLayout, Odometry, Pose2D, RangeBearingScan, decode, encode
 from schemas.calibration import NOMINAL_MRCLAM, load_calibration
+from slamcore.calibration import ODOMETRY_WINDOWS_S
 from zslam.evaluate import Evaluation, align_se2, map_score
 from zslam.importers import (
     DatasetError,
@@ -216,7 +217,7 @@ def test_calibrate_writes_a_reviewable_file_that_import_applies_exactly(tmp_path
     assert r["heading_std_1s_corrected"] < r["heading_std_1s_raw"]
     assert abs(r["range_median_corrected"]) < abs(r["range_median_raw"])
     # the odometry sigma the filter takes is the largest of those fitted over each window length
-    over = [r[f"v_std_over_{w}s"] for w in (1, 4, 16)]
+    over = [r[f"v_std_over_{w:g}s"] for w in ODOMETRY_WINDOWS_S]
     assert abs(cal.odometry.v_std - max(over)) < 1e-6 and "odometry sigmas fitted over 1s / 16s windows" in res.stdout
     # the file applied to the run it was fitted on gives the in-sample import, message for message
     applied = import_mrclam(MRCLAM, 1, calibration=cal)

@@ -22,6 +22,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    from slamcore.calibration import ODOMETRY_WINDOWS_S
     from zslam import common
     from zslam.importers import fit_calibration, read_mrclam
 
@@ -51,12 +52,10 @@ def run(args) -> int:
               f"{r['range_std_consecutive_corrected']:.4f} of {r['range_std_corrected']:.4f} m, bearing "
               f"{r['bearing_std_consecutive_corrected']:.4f} of {r['bearing_std_corrected']:.4f} rad "
               f"(the rest is shared by nearby views)")
-    over = sorted((float(k[len("v_std_over_"):-1]), k[len("v_std_over_"):]) for k in r if k.startswith("v_std_over_"))
-    if len(over) > 1:
-        (_, short), (_, long) = over[0], over[-1]
-        print(f"  odometry sigmas fitted over {short} / {long} windows: speed {r['v_std_over_' + short]:.4f} / "
-              f"{r['v_std_over_' + long]:.4f}, turn rate {r['omega_std_over_' + short]:.4f} / "
-              f"{r['omega_std_over_' + long]:.4f} (the file takes the larger: where they differ, the error "
-              f"is correlated in time and the filter's NIS between close scans is below 1)")
+    short, long = (f"{w:g}s" for w in (ODOMETRY_WINDOWS_S[0], ODOMETRY_WINDOWS_S[-1]))
+    print(f"  odometry sigmas fitted over {short} / {long} windows: speed {r['v_std_over_' + short]:.4f} / "
+          f"{r['v_std_over_' + long]:.4f}, turn rate {r['omega_std_over_' + short]:.4f} / "
+          f"{r['omega_std_over_' + long]:.4f} (the file takes the largest: where they differ, the error "
+          f"is correlated in time and the filter's NIS between close scans is below 1)")
     print(f"wrote {out}")
     return 0
