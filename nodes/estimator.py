@@ -65,6 +65,7 @@ def filter_config(cfg: EstimatorConfig) -> FilterConfig:
         turn_bias_std=cfg.turn_bias_std,
         turn_bias_walk=cfg.turn_bias_walk,
         invariant=estimator_method(cfg) == "riekf",
+        odometry_noise_windows=tuple(tuple(w) for w in cfg.odometry_noise_windows),
     )
 
 
@@ -101,6 +102,9 @@ class EstimatorLogic:
         if self.particles is not None and cfg.turn_bias_std is not None:
             self.log.info("estimator.turn_bias_std is not used by fastslam2: its particles have no turn-rate "
                           "bias state")
+        if self.particles is not None and cfg.odometry_noise_windows:
+            self.log.info("estimator.odometry_noise_windows is not used by fastslam2: its particles take the "
+                          "messages' odometry sigmas")
         self.ekf = None if self.particles is not None else EkfSlam(filter_config(cfg), initial_pose)
         self.managed = None if cfg.association == "known" or self.ekf is None else ManagedMap(self.ekf, MapPolicy(
             association=cfg.association, provisional_lifetime=cfg.provisional_lifetime, **map_management(cfg)))
@@ -952,5 +956,6 @@ def _diag(logic: EstimatorLogic, step_us: list[float], final: bool = False, quer
         "relocalised": logic.relocalised,
         "turn_bias_rad_s": (logic.ekf.turn_bias if logic.ekf is not None and logic.ekf.config.turn_bias_std is not None
                             else None),
+        "odometry_fallbacks": logic.ekf.fallbacks if logic.ekf is not None else 0,
         "state_queries": queries or {},
     })

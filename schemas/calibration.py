@@ -35,7 +35,10 @@ class OdometryCalibration(Strict, kw_only=True):
     message: v_std, omega_std while commanded to move, the _still sigmas while every command is
     zero. The fit holds for |v| <= fitted_v_max and |omega| <= fitted_omega_max (the commands it
     saw); beyond them the scale is unknown, so the sigma grows by beyond_fitted_std_ratio times the
-    excess (1: the excess motion is known to within 100%)."""
+    excess (1: the excess motion is known to within 100%). noise_windows: the moving robot's
+    (window s, v_std, omega_std) fitted over each window length, of which v_std and omega_std are
+    the largest; an import gives them to the estimator as the short-term noise of its odometry
+    (estimator.odometry_noise_windows), empty: white noise at v_std, omega_std."""
 
     v_scale: Scale = 1.0
     omega_scale: Scale = 1.0
@@ -48,6 +51,7 @@ class OdometryCalibration(Strict, kw_only=True):
     fitted_v_max: Annotated[float, msgspec.Meta(gt=0.0)]
     fitted_omega_max: Annotated[float, msgspec.Meta(gt=0.0)]
     beyond_fitted_std_ratio: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 1.0
+    noise_windows: list[tuple[float, float, float]] = []
 
 
 class CameraCalibration(Strict, kw_only=True):
@@ -119,6 +123,8 @@ def load_calibration(path: str | pathlib.Path) -> Calibration:
 def _value(v) -> str:
     if isinstance(v, str):
         return msgspec.json.encode(v).decode()  # a TOML basic string is a JSON string
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
     if isinstance(v, float) and not math.isfinite(v):
         return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
     return repr(v)

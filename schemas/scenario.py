@@ -12,6 +12,7 @@ import msgspec
 
 from schemas.errors import ScenarioError
 from schemas.messages import LandmarkPoint
+from slamcore.models import check_noise_windows
 
 ASSOCIATIONS = ("known", "nn", "jcbb")  # data association policies of the estimator
 # estimators: the seed's EKF-SLAM, the FEJ-EKF, the OC-EKF, FastSLAM 2.0 (slamcore.fastslam)
@@ -128,6 +129,12 @@ class Estimator(Strict):
     # state (fastslam2 has none: its particles run without it, and say so when it is set)
     turn_bias_std: float | None = None
     turn_bias_walk: float = 0.0
+    # ekf/fej/oc/riekf: odometry whose error is correlated in time, as [window_s, v_ratio,
+    # omega_ratio] by increasing window (sigma fitted over that window / the messages' sigma,
+    # at most 1; zslam calibrate fits them): each step's noise is scaled to the error expected
+    # since the last sighting, falling back on the full noise for a scan it does not explain
+    # (slamcore FilterConfig.odometry_noise_windows); empty: white noise at the messages' sigmas
+    odometry_noise_windows: list[tuple[float, float, float]] = []
     # unknown association (nn, jcbb): the gate beyond which an observation founds a new landmark,
     # sightings to promote a provisional landmark, and misses (predicted visible, not seen) to drop it
     new_landmark_gate_prob: float = 0.9999999
@@ -194,6 +201,10 @@ class Scenario(Strict):
             problems.append("estimator.turn_bias_std must be > 0 (or unset)")
         if not 0.0 <= walk < math.inf:
             problems.append("estimator.turn_bias_walk must be >= 0")
+        try:
+            check_noise_windows(self.estimator.odometry_noise_windows)
+        except ValueError as exc:
+            problems.append(f"estimator.{exc}")
         lim = self.estimator.limits
         if lim.input_queue < 1 or lim.max_pending_queries < 1:
             problems.append("estimator.limits.input_queue and max_pending_queries must be >= 1")

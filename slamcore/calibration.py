@@ -169,25 +169,25 @@ def noise_sigmas(gt_t, gt, intervals, scans, landmarks, windows_s=ODOMETRY_WINDO
     model fitted over 1 s understates the heading error over 16 s by up to 1.5x, and some robots
     go that long without a sighting: each sigma is the largest over the window lengths, so the
     filter is not overconfident at any of them. The moving robot's sigmas at each length are
-    returned too (``v_std_over_<w>s``, ``omega_std_over_<w>s``): how far apart they are is how far
+    returned too (``windows``: (window s, v_std, omega_std)): how far apart they are is how far
     the white model overstates the error between close scans, which keeps the NIS below 1.
     """
     r, b_meas, true_r, true_b = sightings_against_truth(gt_t, gt, scans, landmarks)
     dr = r - true_r
     db = wrap_angles(b_meas - true_b)
     sig = {"v_std": 0.0, "omega_std": 0.0, "v_std_still": 0.0, "omega_std_still": 0.0}
-    per_window = {}
+    per_window = []
     for window_s in windows_s:
         for still, (kv, kw) in ((False, ("v_std", "omega_std")), (True, ("v_std_still", "omega_std_still"))):
             v, w = odometry_sigmas(gt_t, gt, intervals, window_s, still)
             sig[kv], sig[kw] = max(sig[kv], v), max(sig[kw], w)
             if not still:
-                per_window[f"v_std_over_{window_s:g}s"], per_window[f"omega_std_over_{window_s:g}s"] = v, w
+                per_window.append((float(window_s), v, w))
     if not sig["v_std_still"]:  # never stood still: no evidence that standing still is better
         sig["v_std_still"], sig["omega_std_still"] = sig["v_std"], sig["omega_std"]
     r0, r1 = range_noise_model(np.array(true_r), np.array(dr) - np.median(dr))
     return {"range_std": trimmed_std(dr), "bearing_std": trimmed_std(db), **sig,
-            "range_std_at_0m": r0, "range_std_per_m": r1, **per_window}
+            "range_std_at_0m": r0, "range_std_per_m": r1, "windows": per_window}
 
 
 def odometry_sigmas(gt_t, gt, intervals, window_s: float, still: bool = False) -> tuple[float, float]:

@@ -21,7 +21,7 @@ The gauge is fixed by the prior on the initial pose (seed section 6).
 """
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -32,12 +32,14 @@ from slamcore.angles import wrap_angle
 from slamcore.blas import syr2k_lower, syrk_lower
 from slamcore.consistency import chi2_quantile
 from slamcore.models import (
+    check_noise_windows,
     inverse_observation,
     motion,
     motion_jacobian_entries,
     process_noise,
     propagate_pose_covariance,
     range_bearing_entries,
+    short_window_noise,
 )
 
 
@@ -71,6 +73,17 @@ class FilterConfig:
     standard coordinates: the standard EKF's predict and update, the correction applied as a
     rigid motion, and after it the covariance carried to the corrected estimate
     (:meth:`EkfSlam._transport`). No first estimates: right at short range, where FEJ is not.
+    ``odometry_noise_windows`` ((window s, v ratio, omega ratio), by increasing window; empty:
+    off) is for odometry whose error is correlated in time, so that its sigma fitted over short
+    windows is smaller than over long ones: each step's sigma (the longest window's, which the
+    ratios are relative to) is scaled to the error expected over the time since the last
+    accepted sighting (:func:`slamcore.models.short_window_noise`), so close sightings are
+    weighed against the small short-term error. What the full sigma would have added beyond it
+    since then is kept as a robot-block covariance (through the same propagation, so that adding
+    it gives exactly the filter whose every step took the larger of the two); when the gate
+    refuses at least half of a scan's sightings of mapped landmarks, the scan is gated again with
+    it added: a slip or a turn the short-term noise does not cover falls back on the full noise
+    instead of on the gate.
     """
 
     v_std: float = 0.1
@@ -87,6 +100,7 @@ class FilterConfig:
     turn_bias_std: float | None = None
     turn_bias_walk: float = 0.0
     invariant: bool = False
+    odometry_noise_windows: tuple[tuple[float, float, float], ...] = ()
 
     @property
     def robot_states(self) -> int:
@@ -154,6 +168,8 @@ class PreparedPredict:
     motion: np.ndarray  # (r, r) the robot block's Jacobian, which the landmark-robot covariance goes through
     version: int
     robot_cov: np.ndarray | None = None  # (r, r) the robot block's covariance when r > 3 (else pose_cov)
+    since_sighting: float = math.inf  # with odometry_noise_windows: seconds since the last accepted sighting
+    fallback: np.ndarray | None = None  # (r, r) what the full odometry noise would have added since then
 
 
 @dataclass
@@ -308,6 +324,10 @@ class EkfSlam:
         # of the last predict, before any update since
         self._first = np.zeros(size)
         self._predicted_xy = self._mean[:2].copy()
+        check_noise_windows(config.odometry_noise_windows)
+        self._since_sighting = math.inf  # seconds of odometry since the last accepted sighting
+        self._fallback: np.ndarray | None = None  # (r, r): see FilterConfig.odometry_noise_windows
+        self.fallbacks = 0  # scans gated again with the full odometry noise
 
     @classmethod
     def from_prior(cls, config: FilterConfig, mean, cov, landmark_ids) -> "EkfSlam":
@@ -438,6 +458,7 @@ class EkfSlam:
         self._version += 1
         n = self._n
         self._P.reset_pose(n, 0.5 * (pose_cov + pose_cov.T))
+        self._fallback = None
         self._mean[:2] = pose[:2]
         self._mean[2] = wrap_angle(pose[2])
         self._predicted_xy[:] = pose[:2]
@@ -475,14 +496,31 @@ class EkfSlam:
             b = float(new_pose[0] - self._predicted_xy[0])
         sv = cfg.v_std if v_std is None else v_std
         sw = cfg.omega_std if omega_std is None else omega_std
+        extra = None
+        if cfg.odometry_noise_windows:
+            qv, qw = short_window_noise(cfg.odometry_noise_windows, self._since_sighting)
+            extra = (sv * sv * max(0.0, 1.0 - qv), sw * sw * max(0.0, 1.0 - qw))
+            sv, sw = sv * math.sqrt(qv), sw * math.sqrt(qw)
         pose_var = None if cfg.pose_noise_std is None else [s * s for s in cfg.pose_noise_std]
         if self._P.r == 4:
-            return self._prepare_with_bias(new_pose, a, b, u, dt, sv, sw)
-        prr = propagate_pose_covariance(self._P.buf[:3, :3].tolist(), a, b, u, dt, sv * sv, sw * sw, pose_var)
-        if not math.isfinite(sum(new_pose.tolist()) + sum(prr[0]) + sum(prr[1]) + sum(prr[2])):
-            raise np.linalg.LinAlgError("the predicted state is not finite")
-        return PreparedPredict(new_pose, np.array(prr), np.array([[1.0, 0.0, a], [0.0, 1.0, b], [0.0, 0.0, 1.0]]),
-                               self._version)
+            prepared = self._prepare_with_bias(new_pose, a, b, u, dt, sv, sw)
+        else:
+            prr = propagate_pose_covariance(self._P.buf[:3, :3].tolist(), a, b, u, dt, sv * sv, sw * sw, pose_var)
+            if not math.isfinite(sum(new_pose.tolist()) + sum(prr[0]) + sum(prr[1]) + sum(prr[2])):
+                raise np.linalg.LinAlgError("the predicted state is not finite")
+            prepared = PreparedPredict(new_pose, np.array(prr),
+                                       np.array([[1.0, 0.0, a], [0.0, 1.0, b], [0.0, 0.0, 1.0]]), self._version)
+        if extra is not None:
+            # the difference to the full noise goes through the same Jacobian as the covariance
+            F, r = prepared.motion, self._P.r
+            fallback = None if self._fallback is None else F @ self._fallback @ F.T
+            if extra[0] > 0.0 or extra[1] > 0.0:
+                fu = np.zeros((r, 2))
+                fu[:3] = [[u[0], u[1]], [u[2], u[3]], [0.0, dt]]
+                added = (fu * extra) @ fu.T
+                fallback = added if fallback is None else fallback + added
+            prepared = replace(prepared, since_sighting=self._since_sighting + dt, fallback=fallback)
+        return prepared
 
     def _prepare_with_bias(self, new_pose, a, b, u, dt, v_std, omega_std) -> "PreparedPredict":
         """The predict of the 4-state robot block [x, y, theta, b]: the bias enters as the turn
@@ -509,6 +547,8 @@ class EkfSlam:
         self._mean[:3] = prepared.pose
         self._predicted_xy[:] = prepared.pose[:2]
         self._P.set_pose(n, prepared.pose_cov if prepared.robot_cov is None else prepared.robot_cov, prepared.motion)
+        if self.config.odometry_noise_windows:
+            self._since_sighting, self._fallback = prepared.since_sighting, prepared.fallback
 
     # -- update ---------------------------------------------------------------------------------
     def update(self, observations, range_std=None, bearing_std=None) -> UpdateResult:
@@ -523,6 +563,8 @@ class EkfSlam:
         b_var = (cfg.bearing_std if bearing_std is None else bearing_std) ** 2
         scan = split_scan(observations, self._slot)
         result = self._stacked_update(scan.known, r_var, b_var, scan.known_at)
+        if result.accepted and self.config.odometry_noise_windows:
+            self._since_sighting, self._fallback = 0.0, None
         for ob in scan.fresh:
             self._add_landmark(ob, r_var, b_var)
             result.new_landmarks.append(ob.landmark_id)
@@ -600,6 +642,13 @@ class EkfSlam:
         accepted = [ob.landmark_id for ob, good in zip(obs, ok) if good]
         rejected = [ob.landmark_id for ob, good in zip(obs, ok) if not good]
         refused = [i for i, good in zip(scan_index, ok) if not good]
+        if self._fallback is not None and len(rejected) >= max(1, len(accepted)):
+            # the short-term odometry noise does not explain this scan: gate it again with the full noise
+            r = self._P.r
+            self._P.buf[:r, :r] += self._fallback
+            self._fallback = None
+            self.fallbacks += 1
+            return self._stacked_update(obs, r_var, b_var, scan_index)
         if not accepted:
             return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0, [], rejected, rejected_observations=refused)
         if rejected:

@@ -135,6 +135,45 @@ def propagate_pose_covariance(p, a: float, b: float, u, dt: float, v_var: float,
     return [[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]
 
 
+def short_window_noise(windows, since: float) -> tuple[float, float]:
+    """Factors (v, omega) on a step's odometry variances ``since`` seconds after the last
+    sighting, for odometry whose error is correlated in time. ``windows``: (window s, v ratio,
+    omega ratio) by increasing window, each ratio the sigma fitted over that window length over
+    the step's own sigma (the conservative, longest window's: ratios at most 1). Between two
+    windows the fitted variance is interpolated as a power of the time, ``s2(t) = r0^2
+    (t / w0)^beta``, and the factor is ``d(t s2(t))/dt = s2(t) (1 + beta)``, so the noise summed
+    over ``since`` seconds is what was fitted over that window; before the first window it is the
+    first ratio squared, after the last 1. Where the sigma grows faster than with the square root
+    of the time the factor exceeds 1 towards the last window: the steps must add more than the
+    white model to reach its variance there. Never below the smallest ratio squared."""
+    return tuple(_variance_factor([(w[0], w[c]) for w in windows], since) for c in (1, 2))
+
+
+def _variance_factor(knots, t: float) -> float:
+    if t <= knots[0][0]:
+        return knots[0][1] ** 2
+    floor = min(r * r for _, r in knots)
+    for (w0, r0), (w1, r1) in zip(knots, knots[1:]):
+        if t <= w1:
+            beta = 2.0 * math.log(r1 / r0) / math.log(w1 / w0)
+            return max(floor, r0 * r0 * (t / w0) ** beta * (1.0 + beta))
+    return 1.0
+
+
+def check_noise_windows(windows) -> None:
+    """Raise ValueError unless ``windows`` is (window s, v ratio, omega ratio) triples with
+    windows positive and increasing and ratios in (0, 1]."""
+    last = 0.0
+    for w in windows:
+        if len(w) != 3 or not all(isinstance(x, int | float) and math.isfinite(x) for x in w):
+            raise ValueError("odometry_noise_windows: each entry is [window_s, v_ratio, omega_ratio]")
+        if w[0] <= last:
+            raise ValueError("odometry_noise_windows: windows must be positive and increasing")
+        if not (0.0 < w[1] <= 1.0 and 0.0 < w[2] <= 1.0):
+            raise ValueError("odometry_noise_windows: ratios must be in (0, 1]")
+        last = w[0]
+
+
 def process_noise(fu: np.ndarray, v_std: float, omega_std: float, pose_noise_std=None) -> np.ndarray:
     """Pose process covariance: control noise mapped through ``F_u``, plus optional additive noise.
 

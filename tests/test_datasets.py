@@ -15,6 +15,7 @@ import pytest
 
 from schemas import Keys, LandmarkLayout, Odometry, Pose2D, RangeBearingScan, decode, encode
 from schemas.calibration import NOMINAL_MRCLAM, load_calibration
+from schemas.scenario import parse_scenario
 from slamcore.calibration import ODOMETRY_WINDOWS_S
 from zslam.evaluate import Evaluation, align_se2, map_score
 from zslam.importers import (
@@ -216,9 +217,14 @@ def test_calibrate_writes_a_reviewable_file_that_import_applies_exactly(tmp_path
     # correcting the systematic errors shrinks the residuals it targets
     assert r["heading_std_1s_corrected"] < r["heading_std_1s_raw"]
     assert abs(r["range_median_corrected"]) < abs(r["range_median_raw"])
-    # the odometry sigma the filter takes is the largest of those fitted over each window length
-    over = [r[f"v_std_over_{w:g}s"] for w in ODOMETRY_WINDOWS_S]
-    assert abs(cal.odometry.v_std - max(over)) < 1e-6 and "odometry sigmas fitted over 1s / 16s windows" in res.stdout
+    # the messages' odometry sigma is the largest of those fitted over each window length, and the
+    # estimator takes each window's as its short-term noise
+    windows = cal.odometry.noise_windows
+    assert [w for w, _, _ in windows] == list(ODOMETRY_WINDOWS_S)
+    assert cal.odometry.v_std == max(v for _, v, _ in windows) and "fitted over 1s / 16s windows" in res.stdout
+    imported = parse_scenario(import_mrclam(MRCLAM, 1, calibration=cal).scenario_toml).estimator
+    o = cal.odometry
+    assert imported.odometry_noise_windows == [(w, v / o.v_std, om / o.omega_std) for w, v, om in windows]
     # the file applied to the run it was fitted on gives the in-sample import, message for message
     applied = import_mrclam(MRCLAM, 1, calibration=cal)
     in_sample = import_mrclam(MRCLAM, 1, self_calibrate=True)

@@ -22,7 +22,6 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from slamcore.calibration import ODOMETRY_WINDOWS_S
     from zslam import common
     from zslam.importers import fit_calibration, read_mrclam
 
@@ -52,10 +51,9 @@ def run(args) -> int:
               f"{r['range_std_consecutive_corrected']:.4f} of {r['range_std_corrected']:.4f} m, bearing "
               f"{r['bearing_std_consecutive_corrected']:.4f} of {r['bearing_std_corrected']:.4f} rad "
               f"(the rest is shared by nearby views)")
-    short, long = (f"{w:g}s" for w in (ODOMETRY_WINDOWS_S[0], ODOMETRY_WINDOWS_S[-1]))
-    print(f"  odometry sigmas fitted over {short} / {long} windows: speed {r['v_std_over_' + short]:.4f} / "
-          f"{r['v_std_over_' + long]:.4f}, turn rate {r['omega_std_over_' + short]:.4f} / "
-          f"{r['omega_std_over_' + long]:.4f} (the file takes the largest: where they differ, the error "
-          f"is correlated in time and the filter's NIS between close scans is below 1)")
+    (short, v0, w0), (long, v1, w1) = cal.odometry.noise_windows[0], cal.odometry.noise_windows[-1]
+    print(f"  odometry sigmas fitted over {short:g}s / {long:g}s windows: speed {v0:.4f} / {v1:.4f}, turn rate "
+          f"{w0:.4f} / {w1:.4f} (the largest is the messages' sigma; an import has the estimator take the "
+          f"short-term ones between close sightings)")
     print(f"wrote {out}")
     return 0

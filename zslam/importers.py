@@ -283,7 +283,6 @@ def fit_calibration(run: MrclamRun, command: str = "") -> Calibration:
     corrected = residual_figures(gt_t, gt, intervals, scans, lms)
     residuals = {f"{k}_raw": round(v, 6) for k, v in raw.items()}
     residuals.update({f"{k}_corrected": round(v, 6) for k, v in corrected.items()})
-    residuals.update({k: round(v, 6) for k, v in noise.items() if "_over_" in k})
     sha = hashlib.sha256(run.truth_path.read_bytes()).hexdigest()
     return msgspec.structs.replace(
         partial,
@@ -291,7 +290,8 @@ def fit_calibration(run: MrclamRun, command: str = "") -> Calibration:
                            ground_truth_sha256=sha, sightings=sum(map(len, run.scans.values())),
                            odometry_windows=len(windows(intervals, 1.0)[0]), command=command),
         odometry=msgspec.structs.replace(partial.odometry, v_std=noise["v_std"], omega_std=noise["omega_std"],
-                                         v_std_still=noise["v_std_still"], omega_std_still=noise["omega_std_still"]),
+                                         v_std_still=noise["v_std_still"], omega_std_still=noise["omega_std_still"],
+                                         noise_windows=noise["windows"]),
         camera=msgspec.structs.replace(partial.camera, range_std=noise["range_std"], bearing_std=noise["bearing_std"],
                                        range_std_at_0m=noise["range_std_at_0m"],
                                        range_std_per_m=noise["range_std_per_m"]),
@@ -359,7 +359,8 @@ def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam
     res.count("ground truth poses", 0 if run.gt_t is None else len(run.gt_t))
     res.name = run.name
     res.scenario_toml = _scenario_toml(run.name, start, {"v_std": o.v_std, "omega_std": o.omega_std,
-                                                         "range_std": c.range_std, "bearing_std": c.bearing_std})
+                                                         "range_std": c.range_std, "bearing_std": c.bearing_std},
+                                       noise_windows=noise_window_ratios(o))
     return res
 
 
@@ -370,7 +371,14 @@ def import_mrclam(directory, robot: int, progress=None, keys: Keys = Keys("zslam
 MRCLAM_TURN_BIAS_STD = 0.02
 
 
-def _scenario_toml(name: str, start, cal: dict, gate_prob: float = 0.999) -> str:
+def noise_window_ratios(o: OdometryCalibration) -> list[tuple[float, float, float]]:
+    """The estimator's odometry_noise_windows from a calibration: each window's sigmas over the
+    messages' (the largest), windows with no fit left out."""
+    return [(w, min(1.0, v / o.v_std), min(1.0, om / o.omega_std)) for w, v, om in o.noise_windows if v > 0 and om > 0]
+
+
+def _scenario_toml(name: str, start, cal: dict, gate_prob: float = 0.999, noise_windows=()) -> str:
+    windows = ", ".join(f"[{w!r}, {rv!r}, {rw!r}]" for w, rv, rw in noise_windows)
     return f"""# written by zslam import: estimator settings for this dataset
 name = "{name}"
 
@@ -385,6 +393,7 @@ bearing_std = {float(cal['bearing_std'])!r}
 initial_pose_std = [0.01, 0.01, 0.01]
 gate_prob = {gate_prob!r}
 turn_bias_std = {MRCLAM_TURN_BIAS_STD!r}
+odometry_noise_windows = [{windows}]
 """
 
 
