@@ -92,10 +92,9 @@ class Watcher:
         self.alive: set[str] = set()
         self.last_truth_ns = 0
         self.last_estimate: PoseEstimate | None = None
-        prefix = keys.ns + "/alive/"
-        self._live = session.liveliness().declare_subscriber(keys.ns + "/alive/*", self._on_live, history=True)
+        self._prefix = keys.ns + "/alive/"  # before the subscriber: its history arrives on Zenoh's threads at once
+        self._live = session.liveliness().declare_subscriber(self._prefix + "*", self._on_live, history=True)
         self._subs = [session.declare_subscriber(k, self._on_sample) for k in (keys.truth_pose, keys.estimate_pose)]
-        self._prefix = prefix
 
     def _on_live(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr)[len(self._prefix):]
