@@ -4,13 +4,16 @@ full noise all along."""
 
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
-from schemas.errors import ScenarioError
+from schemas.calibration import NOMINAL_MRCLAM
+from schemas.errors import CalibrationError, ScenarioError
 from schemas.scenario import parse_scenario
 from slamcore import EkfSlam, FilterConfig, Observation, observe
 from slamcore.models import short_window_noise
+from zslam.importers import noise_window_ratios
 
 WINDOWS = ((1.0, 0.5, 0.8), (4.0, 0.75, 0.9), (16.0, 1.0, 1.0))
 STRONG = ((1.0, 0.4, 0.3), (4.0, 0.5, 0.45), (16.0, 1.0, 1.0))  # short-term noise well below the full
@@ -110,3 +113,11 @@ def test_a_scenario_with_bad_noise_windows_is_refused_with_the_reason(windows, m
         parse_scenario(f"[estimator]\nodometry_noise_windows = {windows}\n")
     with pytest.raises(ValueError, match=message):
         EkfSlam(FilterConfig(odometry_noise_windows=tuple(eval(windows))))
+
+
+def test_a_calibration_whose_noise_windows_are_out_of_order_is_refused_at_import():
+    odometry = msgspec.structs.replace(NOMINAL_MRCLAM.odometry, noise_windows=[(4.0, 0.1, 0.2), (1.0, 0.05, 0.1)])
+    with pytest.raises(CalibrationError, match="noise_windows: .*windows must be positive and increasing"):
+        noise_window_ratios(odometry)
+    ok = msgspec.structs.replace(NOMINAL_MRCLAM.odometry, noise_windows=[(1.0, 0.1, 0.15), (16.0, 0.2, 0.3)])
+    assert noise_window_ratios(ok) == [(1.0, 0.5, 0.5), (16.0, 1.0, 1.0)]

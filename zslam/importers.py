@@ -58,6 +58,7 @@ from slamcore.calibration import (
     residual_figures,
     windows,
 )
+from slamcore.models import check_noise_windows
 
 
 @dataclass
@@ -374,7 +375,13 @@ MRCLAM_TURN_BIAS_STD = 0.02
 def noise_window_ratios(o: OdometryCalibration) -> list[tuple[float, float, float]]:
     """The estimator's odometry_noise_windows from a calibration: each window's sigmas over the
     messages' (the largest), windows with no fit left out."""
-    return [(w, min(1.0, v / o.v_std), min(1.0, om / o.omega_std)) for w, v, om in o.noise_windows if v > 0 and om > 0]
+    ratios = [(w, min(1.0, v / o.v_std), min(1.0, om / o.omega_std))
+              for w, v, om in o.noise_windows if v > 0 and om > 0]
+    try:
+        check_noise_windows(ratios)
+    except ValueError as exc:
+        raise CalibrationError(f"calibration odometry.noise_windows: {exc}") from None
+    return ratios
 
 
 def _scenario_toml(name: str, start, cal: dict, gate_prob: float = 0.999, noise_windows=()) -> str:
