@@ -120,11 +120,12 @@ def load_calibration(path: str | pathlib.Path) -> Calibration:
     return parse_calibration(text, str(path))
 
 
-def _value(v) -> str:
+def toml_value(v) -> str:
+    """A value as TOML: strings quoted, lists (nested too) in brackets, floats with repr precision."""
     if isinstance(v, str):
         return msgspec.json.encode(v).decode()  # a TOML basic string is a JSON string
     if isinstance(v, list | tuple):
-        return "[" + ", ".join(_value(x) for x in v) + "]"
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
     if isinstance(v, float) and not math.isfinite(v):
         return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
     return repr(v)
@@ -133,7 +134,7 @@ def _value(v) -> str:
 def calibration_toml(cal: Calibration) -> str:
     """The file's text: one commented section per part, values with repr precision."""
     lines = ["# zslam calibration: review before use (zslam import --calibration FILE applies it)",
-             f"format = {_value(cal.format)}", ""]
+             f"format = {toml_value(cal.format)}", ""]
     for name, doc in (("fitted_on", "what the values were fitted on"),
                       ("odometry", OdometryCalibration.__doc__), ("camera", CameraCalibration.__doc__),
                       ("residuals", "figures for review: residual spreads before (raw) and after (corrected); "
@@ -142,6 +143,6 @@ def calibration_toml(cal: Calibration) -> str:
         part = getattr(cal, name)
         items = part.items() if isinstance(part, dict) else msgspec.structs.asdict(part).items()
         lines += [f"# {line}" for line in textwrap.wrap(" ".join(doc.split()), 98)] + [f"[{name}]"]
-        lines += [f"{k} = {_value(v)}" for k, v in items]
+        lines += [f"{k} = {toml_value(v)}" for k, v in items]
         lines.append("")
     return "\n".join(lines)

@@ -2,6 +2,7 @@
 fitted window, and the fallback to the full noise, which must equal the filter that ran with the
 full noise all along."""
 
+import json
 import math
 
 import msgspec
@@ -112,7 +113,7 @@ def test_a_scenario_with_bad_noise_windows_is_refused_with_the_reason(windows, m
     with pytest.raises(ScenarioError, match=message):
         parse_scenario(f"[estimator]\nodometry_noise_windows = {windows}\n")
     with pytest.raises(ValueError, match=message):
-        EkfSlam(FilterConfig(odometry_noise_windows=tuple(eval(windows))))
+        EkfSlam(FilterConfig(odometry_noise_windows=tuple(map(tuple, json.loads(windows)))))
 
 
 def test_a_calibration_whose_noise_windows_are_out_of_order_is_refused_at_import():

@@ -45,6 +45,7 @@ from schemas.calibration import (
     OdometryCalibration,
     calibration_toml,
     load_calibration,
+    toml_value,
 )
 from schemas.errors import CalibrationError, DatasetError, ZslamError
 from slamcore.angles import interpolate_poses, wrap_angle
@@ -385,7 +386,6 @@ def noise_window_ratios(o: OdometryCalibration) -> list[tuple[float, float, floa
 
 
 def _scenario_toml(name: str, start, cal: dict, gate_prob: float = 0.999, noise_windows=()) -> str:
-    windows = ", ".join(f"[{w!r}, {rv!r}, {rw!r}]" for w, rv, rw in noise_windows)
     return f"""# written by zslam import: estimator settings for this dataset
 name = "{name}"
 
@@ -400,7 +400,7 @@ bearing_std = {float(cal['bearing_std'])!r}
 initial_pose_std = [0.01, 0.01, 0.01]
 gate_prob = {gate_prob!r}
 turn_bias_std = {MRCLAM_TURN_BIAS_STD!r}
-odometry_noise_windows = [{windows}]
+odometry_noise_windows = {toml_value(list(noise_windows))}
 """
 
 
