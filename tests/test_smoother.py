@@ -290,8 +290,10 @@ def test_zslam_smooth_writes_one_smoothed_estimate_per_filter_estimate(tmp_path,
     before, after = Evaluation(log).report(), Evaluation(tmp_path / "s0.mcap").report()
     assert after["ate_rmse_m"] < before["ate_rmse_m"]
     # not the map: the filter's final map uses every sighting too (on the 100 seeded runs of the
-    # Monte-Carlo test above the smoother's map was the closer on 43), but the objective is lower
+    # Monte-Carlo test above the smoother's map was the closer on 43), but the objective is lower,
+    # and not by gating sightings out
     assert summaries[0]["cost"] < summaries[0]["initial_cost"]
+    assert summaries[0]["outliers"] <= 0.01 * summaries[0]["sightings"], summaries[0]
     assert after["nees_within_95_percent"] > 0.8
 
 
