@@ -487,6 +487,9 @@ class EstimatorLogic:
             self.log.info("robot lost (its pose disagreed with every landmark of its last scans): relocalised at "
                           "(%.3f, %.3f, %.3f) from %d landmarks, chi2 %.1f on %d dof (scan seq %d)",
                           x, y, th, done.fix.landmarks, done.fix.chi2, done.fix.dof, msg.seq)
+            for lid in done.carried:
+                self.log.info("landmark %d: mapped from the lost pose, moved with the robot (scan seq %d)",
+                              lid, msg.seq)
         if done.waiting:
             self.log.debug("landmarks %s rejected %d scans in a row while the robot looks lost: kept (scan seq %d)",
                            done.waiting, after, msg.seq)

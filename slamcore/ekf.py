@@ -36,6 +36,7 @@ from slamcore.models import (
     inverse_observation,
     motion,
     motion_jacobian_entries,
+    observe,
     process_noise,
     propagate_pose_covariance,
     range_bearing_entries,
@@ -462,6 +463,13 @@ class EkfSlam:
         self._mean[:2] = pose[:2]
         self._mean[2] = wrap_angle(pose[2])
         self._predicted_xy[:] = pose[:2]
+
+    def reanchor_landmark(self, landmark_id: int, lost_pose, r_var: float, b_var: float) -> None:
+        """Map a landmark afresh from the current pose where it was relative to ``lost_pose``
+        (a pose since found wrong, which it was mapped from), as from one sighting of it."""
+        r, b = observe(lost_pose, self.landmark(landmark_id)[0]).tolist()
+        self.remove_landmark(landmark_id)
+        self._add_landmark(Observation(r, b, landmark_id), r_var, b_var)
 
     def landmark_covariances(self) -> np.ndarray:
         """(N, 3) array of [cxx, cxy, cyy] of every landmark, in slot order."""

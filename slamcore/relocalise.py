@@ -15,7 +15,7 @@ World frame, SI units, radians; pure and deterministic.
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -36,6 +36,7 @@ class Fix:
     chi2: float  # of the window's sightings at this pose
     dof: int  # 2 per sighting, less the 3 of the pose
     landmarks: int  # distinct landmarks sighted in the window
+    suspect_since: int = 0  # landmarks mapped from this scan number on may have been mapped from the lost pose
 
 
 @dataclass(frozen=True)
@@ -127,9 +128,10 @@ class Relocaliser:
         self.headings = headings
         self.min_landmarks = min_landmarks
         self.v_std, self.omega_std = v_std, omega_std
-        self._scans: deque = deque()  # (controls since the previous scan kept, sightings)
+        self._scans: deque = deque()  # (controls since the scan before, sightings, landmarks mapped, scan number)
         self._pending: deque = deque(maxlen=max_steps)  # controls since the last scan kept
         self._waited = 0  # scans assessed "wait" since the last verdict of another kind
+        self.scans_seen = 0  # scans given to :meth:`scan`, each kept one numbered by it
 
     @property
     def odometry_sink(self):
@@ -137,14 +139,15 @@ class Relocaliser:
         omega_std), the stds None for the defaults given: one C-level append per step."""
         return self._pending.append
 
-    def scan(self, observations: list[Observation], r_var: float, b_var: float) -> None:
-        """One scan's sightings (after the filter's update with them)."""
+    def scan(self, observations: list[Observation], r_var: float, b_var: float, mapped=()) -> None:
+        """One scan's sightings (after the filter's update with them) and the landmarks it mapped."""
+        self.scans_seen += 1
         if len(self._pending) == self._pending.maxlen:  # so long blind that older steps were
             self._scans.clear()  # dropped: the scans kept can no longer be related to now
         sightings = [(o.range, o.bearing, o.landmark_id, *o.variances(r_var, b_var)) for o in observations]
         if not sightings:
             return
-        self._scans.append((list(self._pending), sightings))
+        self._scans.append((list(self._pending), sightings, list(mapped), self.scans_seen))
         self._pending.clear()
         if len(self._scans) > self.window:
             self._scans.popleft()
@@ -187,32 +190,37 @@ class Relocaliser:
                 noise[3 * i - 3:3 * i, 3 * i - 3:3 * i] = seg_cov
         return d, maps @ noise @ maps.T
 
-    def _window(self, ekf: EkfSlam, scans: int, relative) -> _Window | None:
-        """The last ``scans`` kept scans' sightings of mapped landmarks (``relative``: the
-        scans' :meth:`_relative_poses`)."""
+    def _window(self, ekf: EkfSlam, scans: int, relative, leave_out=frozenset()) -> _Window | None:
+        """The last ``scans`` kept scans' sightings of mapped landmarks not in ``leave_out``
+        (``relative``: the scans' :meth:`_relative_poses`)."""
         d, d_cov = relative
         start = max(0, len(self._scans) - scans)
         flat, scan_of = [], []
-        for i, (_, sightings) in enumerate(self._scans):
+        for i, (_, sightings, _, _) in enumerate(self._scans):
             if i >= start:
                 for s in sightings:
-                    if ekf.has_landmark(s[2]):
+                    if ekf.has_landmark(s[2]) and s[2] not in leave_out:
                         flat.append(s)
                         scan_of.append(i)
         if not flat:
             return None
         return _Window(flat, scan_of, d, d_cov, ekf)
 
-    def assess(self, ekf: EkfSlam, due: list[int], recent: int) -> Verdict:
+    def assess(self, ekf: EkfSlam, due: list[int], recent: int, suspect_since: int | None = None) -> Verdict:
         """:meth:`_assess` with one BLAS thread. LAPACK's LU and Cholesky factorisations round
         differently with the number of threads (OpenBLAS splits them from about 120 rows, which
         a window's stacked sightings reach), so the fix would depend on the process it is made
         in: a replay in-process would differ from the same replay over Zenoh in the last bits."""
         with threadpool_limits(limits=1, user_api="blas"):
-            return self._assess(ekf, due, recent)
+            return self._assess(ekf, due, recent, suspect_since)
 
-    def _assess(self, ekf: EkfSlam, due: list[int], recent: int) -> Verdict:
-        """What to do about landmarks ``due`` for re-mapping, rejected in the last ``recent`` scans.
+    def _assess(self, ekf: EkfSlam, due: list[int], recent: int, suspect_since: int | None) -> Verdict:
+        """What to do about landmarks ``due`` for re-mapping, rejected in the last ``recent`` scans
+        and without a break since scan number ``suspect_since`` (None: the last ``recent``).
+
+        Landmarks mapped since then were mapped from a pose that may be the lost one: they are no
+        evidence for the filter's pose, a fix is tried without them where none passes with them,
+        and they are the ones :meth:`mapped_from_lost_pose` looks at after a fix.
 
         If other landmarks sighted in those scans agree with the filter's pose, the due ones are
         misplaced: re-map. Otherwise, if the window's sightings disagree with the pose, the
@@ -227,19 +235,62 @@ class Relocaliser:
         if whole is None or len(set(whole.ids.tolist())) < self.min_landmarks:
             return self._verdict("remap")  # no fix is possible: nothing to wait for
         nu, cov, _ = whole.residuals(pose, pose_cov)
-        lately = ~np.isin(whole.ids, due) & (whole.scan_of >= scans - recent)
+        since = self.scans_seen - recent + 1  # the scan numbers of the last ``recent`` scans start here
+        if suspect_since is not None:
+            since = min(since, suspect_since)
+        young = self.mapped_since(since)
+        lately = ~np.isin(whole.ids, due + list(young)) & (whole.scan_of >= scans - recent)
         if lately.any() and _chi2(nu, cov, lately) <= chi2_quantile(self.gate_prob, 2 * int(lately.sum())):
             return self._verdict("remap")  # the pose agrees with the rest of the map
         if _chi2(nu, cov) > chi2_quantile(self.gate_prob, len(nu)):
             for length in sorted({scans >> i for i in range(scans.bit_length())} | {recent}, reverse=True):
                 if length >= recent:
                     fix = self._solve(self._window(ekf, length, relative))
+                    if fix is None and young:  # without the landmarks that may have been mapped from the lost pose
+                        fix = self._solve(self._window(ekf, length, relative, young))
                     if fix is not None:
-                        return self._verdict("relocalise", fix)
+                        return self._verdict("relocalise", replace(fix, suspect_since=since))
         if self._waited >= self.window:
             return self._verdict("remap")  # no fix in a whole window: the map, not the robot, is off
         self._waited += 1
         return Verdict("wait")
+
+    def mapped_since(self, number: int) -> frozenset[int]:
+        """The landmarks the window's scans from scan number ``number`` on mapped."""
+        return frozenset(lid for _, _, mapped, at in self._scans if at >= number for lid in mapped)
+
+    def mapped_from_lost_pose(self, ekf: EkfSlam, fix: Fix) -> list[int]:
+        """Landmarks mapped since ``fix.suspect_since`` whose sightings in the window fit it better when
+        moved with the robot (by the rigid motion from the filter's pose to the fix) than where they
+        are: they were mapped from the pose that was lost. (One BLAS thread, as :meth:`assess`.)"""
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._mapped_from_lost_pose(ekf, fix)
+
+    def _mapped_from_lost_pose(self, ekf: EkfSlam, fix: Fix) -> list[int]:
+        relative = self._relative_poses()
+        inv, _ = invert_pose(ekf.pose.astype(float))
+        out = []
+        for i, (_, _, mapped, at) in enumerate(self._scans):
+            if at < fix.suspect_since:
+                continue
+            for lid in mapped:
+                if not ekf.has_landmark(lid):
+                    continue
+                flat, scan_of = [], []
+                for j in range(i, len(self._scans)):
+                    for s in self._scans[j][1]:
+                        if s[2] == lid:
+                            flat.append(s)
+                            scan_of.append(j)
+                win = _Window(flat, scan_of, *relative, ekf)
+                nu, cov, _ = win.residuals(fix.pose)
+                here = _chi2(nu, cov)
+                moved = compose_poses(fix.pose, compose_poses(inv, np.r_[win.m[0], 0.0])[0])[0][:2]
+                win.m[:] = moved
+                nu, cov, _ = win.residuals(fix.pose)
+                if _chi2(nu, cov) < here:
+                    out.append(lid)
+        return out
 
     def _verdict(self, action: str, fix: Fix | None = None) -> Verdict:
         self._waited = 0
@@ -319,6 +370,7 @@ class Upkeep:
     remapped: list[int]  # landmarks taken out of the map, to be mapped afresh from their next sighting
     fix: Fix | None = None  # where the robot was put, if it was relocalised
     waiting: list[int] | None = None  # landmarks kept for now: the robot looks lost and is not found yet
+    carried: list[int] = field(default_factory=list)  # landmarks mapped from the lost pose, moved with the robot
 
 
 class MapUpkeep:
@@ -331,6 +383,7 @@ class MapUpkeep:
     def __init__(self, remap_after: int, window: int = 0, config: FilterConfig | None = None):
         """``config``: the filter's noise and gate, needed with a ``window``."""
         self.streaks = RejectionStreaks(remap_after)
+        self._rejected_since: dict[int, int] = {}  # landmark -> the scan its unbroken rejections began at
         self.relocaliser = None
         if window:
             cfg = config
@@ -348,18 +401,31 @@ class MapUpkeep:
         """After the filter's update with a scan: re-map, relocalise or wait (changes ``filt``)."""
         reloc = self.relocaliser
         if reloc is not None:
-            reloc.scan(observations, r_var, b_var)
+            reloc.scan(observations, r_var, b_var, result.new_landmarks)
+            for lid in result.accepted:
+                self._rejected_since.pop(lid, None)
+            for lid in result.rejected:
+                self._rejected_since.setdefault(lid, reloc.scans_seen)
         due = self.streaks.due(result)
         if not due:
             return Upkeep([])
-        verdict = reloc.assess(filt, due, self.streaks.after) if reloc is not None else Verdict("remap")
+        if reloc is None:
+            verdict = Verdict("remap")
+        else:
+            verdict = reloc.assess(filt, due, self.streaks.after, min(self._rejected_since[lid] for lid in due))
         if verdict.action == "relocalise":
+            carried = reloc.mapped_from_lost_pose(filt, verdict.fix)
+            lost = filt.pose.copy()
             filt.relocalise(verdict.fix.pose, verdict.fix.cov)
+            for lid in carried:
+                filt.reanchor_landmark(lid, lost, r_var, b_var)
             reloc.clear()
             self.streaks.clear()
-            return Upkeep([], verdict.fix)
+            self._rejected_since.clear()
+            return Upkeep([], verdict.fix, carried=carried)
         if verdict.action == "wait":
             return Upkeep([], waiting=due)
         for lid in due:
             filt.remove_landmark(lid)
+            self._rejected_since.pop(lid, None)
         return Upkeep(due)

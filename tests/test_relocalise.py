@@ -226,3 +226,48 @@ def test_a_fix_does_not_depend_on_the_number_of_blas_threads_of_the_process_it_i
     assert fixes[0] is not None
     np.testing.assert_array_equal(fixes[0].pose, fixes[1].pose)
     np.testing.assert_array_equal(fixes[0].cov, fixes[1].cov)
+
+
+def slipping_run(seed: int, slip: float, steps: int = 30, slip_at: int = 10):
+    """A filter sure of its map (LANDMARKS) and pose; the robot's heading slips by ``slip`` at step
+    ``slip_at`` without the odometry knowing. Landmark 10 is mapped at the start, from the right
+    pose; landmark 11 is first seen after the slip, from the lost pose. Runs until the robot is
+    relocalised (or ``steps``); returns the filter, the upkeep outcomes and the true positions of
+    10 and 11."""
+    rng = np.random.default_rng(seed)
+    extra = {10: np.array([3.0, 3.0]), 11: np.array([1.0, 5.5])}
+    truth = np.array([0.0, 0.0, 0.3])
+    ekf = filter_with_map(truth)
+    upkeep = MapUpkeep(remap_after=3, window=20, config=ekf.config)
+    done = []
+    for step in range(steps):
+        v, w = 0.8, 0.25
+        truth = motion(truth, v + rng.normal(0, V_STD), w + rng.normal(0, W_STD), 0.1)
+        if step == slip_at:
+            truth[2] = wrap_angle(truth[2] + slip)
+        ekf.predict(v, w, 0.1, V_STD, W_STD)
+        upkeep.odometry(v, w, 0.1, V_STD, W_STD)
+        visible = list(enumerate(LANDMARKS)) + [(10, extra[10])] + ([(11, extra[11])] if step > slip_at else [])
+        obs = []
+        for lid, m in visible:
+            r, b = observe(truth, m)
+            if r < 7.0:
+                obs.append(Observation(r + rng.normal(0, R_STD), wrap_angle(b + rng.normal(0, B_STD)), lid))
+        done.append(upkeep.after_scan(ekf, obs, ekf.update(obs), R_STD ** 2, B_STD ** 2))
+        if done[-1].fix is not None:
+            break
+    return ekf, done, extra
+
+
+@pytest.mark.parametrize("slip", [0.6, -1.5])
+def test_a_landmark_mapped_from_the_lost_pose_moves_with_the_robot_when_it_is_found(slip):
+    """The fix moves the robot; landmark 11, mapped from the lost pose, moves with it (else it would
+    stay where the lost pose put it, metres off); landmark 10, mapped from the right pose before the
+    slip, stays. Both are then where they are, within their covariance."""
+    ekf, done, extra = slipping_run(3, slip)
+    fixes = [d for d in done if d.fix is not None]
+    assert len(fixes) == 1
+    assert fixes[0].carried == [11]
+    for lid in (10, 11):
+        mean, cov = ekf.landmark(lid)
+        assert nees(mean - extra[lid], cov) < 13.8, (lid, mean, extra[lid])
