@@ -190,16 +190,16 @@ class Relocaliser:
                 noise[3 * i - 3:3 * i, 3 * i - 3:3 * i] = seg_cov
         return d, maps @ noise @ maps.T
 
-    def _window(self, ekf: EkfSlam, scans: int, relative, leave_out=frozenset()) -> _Window | None:
-        """The last ``scans`` kept scans' sightings of mapped landmarks not in ``leave_out``
-        (``relative``: the scans' :meth:`_relative_poses`)."""
+    def _window(self, ekf: EkfSlam, scans: int, relative, leave_out=frozenset(), only=None) -> _Window | None:
+        """The last ``scans`` kept scans' sightings of mapped landmarks not in ``leave_out`` (and
+        in ``only``, if given; ``relative``: the scans' :meth:`_relative_poses`)."""
         d, d_cov = relative
         start = max(0, len(self._scans) - scans)
         flat, scan_of = [], []
         for i, (_, sightings, _, _) in enumerate(self._scans):
             if i >= start:
                 for s in sightings:
-                    if ekf.has_landmark(s[2]) and s[2] not in leave_out:
+                    if ekf.has_landmark(s[2]) and s[2] not in leave_out and (only is None or s[2] in only):
                         flat.append(s)
                         scan_of.append(i)
         if not flat:
@@ -276,13 +276,7 @@ class Relocaliser:
             for lid in mapped:
                 if not ekf.has_landmark(lid):
                     continue
-                flat, scan_of = [], []
-                for j in range(i, len(self._scans)):
-                    for s in self._scans[j][1]:
-                        if s[2] == lid:
-                            flat.append(s)
-                            scan_of.append(j)
-                win = _Window(flat, scan_of, *relative, ekf)
+                win = self._window(ekf, len(self._scans) - i, relative, only={lid})  # its sightings since
                 nu, cov, _ = win.residuals(fix.pose)
                 here = _chi2(nu, cov)
                 moved = compose_poses(fix.pose, compose_poses(inv, np.r_[win.m[0], 0.0])[0])[0][:2]
