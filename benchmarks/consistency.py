@@ -2,7 +2,8 @@
 association, no gate: the robot drives a 5 m circle among 20 landmarks, every 4th of them on
 the path (radius 5 +- 0.15 m), the others at 2-8 m; a 6 m, 180-degree range-bearing sensor.
 Per variant: time-averaged pose NEES (3 dof) with the 95% band of the mean over the runs, the
-fraction of steps inside it, position RMSE, and the final joint map NEES (2 dof per landmark).
+fraction of steps inside it, position RMSE, and the final joint map NEES (2 dof per landmark) of
+the published covariance (with first estimates carried to the current ones) and of the filter's own.
 ``--noise-scale`` multiplies the odometry (and ``--sensor-scale`` the sensor) noise.
 
 Usage: python -m benchmarks.consistency --json [--runs 50] [--steps 2000]
@@ -14,12 +15,14 @@ import json
 import numpy as np
 from scipy.stats import chi2
 
+from schemas.scenario import Estimator
 from slamcore import FilterConfig
 from slamcore.consistency import ring_run
 
 VARIANTS = {"ekf": {}, "fej": {"first_estimate_jacobians": True},
             "oc": {"first_estimate_jacobians": True, "observability_constrained": True},
-            "fej+oc": {"first_estimate_jacobians": True, "constrain_when_first_estimate_off": 0.5},
+            "fej+oc": {"first_estimate_jacobians": True,
+                       "constrain_when_first_estimate_off": Estimator().constrain_when_first_estimate_off},
             "riekf": {"invariant": True}}
 
 
@@ -41,6 +44,7 @@ def main():
     for name in args.variants:
         mean_nees = np.mean([r[name]["nees"] for r in runs], axis=0)  # per step, over the runs
         map_nees = np.array([r[name]["map_nees"] for r in runs])
+        map_nees_filter = np.array([r[name]["map_nees_filter"] for r in runs])
         dof = runs[0][name]["map_dof"]
         mlo, mhi = chi2.ppf([0.025, 0.975], dof * args.runs) / args.runs
         print(json.dumps({
@@ -52,6 +56,7 @@ def main():
             "runs_with_nees_over_10": int(sum(np.mean(r[name]["nees"]) > 10 for r in runs)),
             "position_rmse_m": round(float(np.sqrt(np.mean([r[name]["err"] ** 2 for r in runs]))), 4),
             "map_nees_mean": round(float(map_nees.mean()), 2), "map_dof": dof,
+            "map_nees_of_the_filters_own_covariance": round(float(map_nees_filter.mean()), 2),
             "map_nees_band": [round(float(mlo), 2), round(float(mhi), 2)]}), flush=True)
 
 

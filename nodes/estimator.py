@@ -513,7 +513,7 @@ class EstimatorLogic:
             pts, covs = means.tolist(), covs[:, [0, 0, 1], [0, 1, 1]].tolist()
         else:
             ids, pts, covs = self.ekf.landmark_ids, self.ekf.landmark_means.tolist(), \
-                self.ekf.landmark_covariances().tolist()
+                self.ekf.map_covariances().tolist()
         published = set(self._published_ids())
         lms = [LandmarkEstimate(id=lid, x=p[0], y=p[1], covariance=c)
                for lid, p, c in zip(ids, pts, covs) if lid in published]

@@ -52,7 +52,8 @@ def ring_run(seed: int, steps: int, configs: dict, dt: float = 0.1) -> dict:
     :func:`~slamcore.simulation.ring_world` landmarks, seen by a 6 m, 180-degree sensor, known
     association, through one EKF per config (name -> FilterConfig) on the same data, noise as the
     configs declare (the first's). Per config: pose NEES and position error at every step, and the
-    final joint map NEES with its dof."""
+    final joint map NEES with its dof: of the published covariance (``map_nees``,
+    :meth:`~slamcore.ekf.EkfSlam.slam_state`) and of the filter's own (``map_nees_filter``)."""
     from slamcore.ekf import EkfSlam, Observation
     from slamcore.simulation import Command, RobotSim, SensorModel, ring_world, simulate_scan
 
@@ -76,7 +77,9 @@ def ring_run(seed: int, steps: int, configs: dict, dt: float = 0.1) -> dict:
     for name, f in filters.items():
         mean, cov = f.slam_state()
         e = mean[3:] - lms[f.landmark_ids].ravel()
+        own = f.cov[-len(e):, -len(e):]
         out[name]["map_nees"] = float(e @ np.linalg.solve(cov[3:, 3:], e))
+        out[name]["map_nees_filter"] = float(e @ np.linalg.solve(own, e))
         out[name]["map_dof"] = len(e)
     return out
 

@@ -15,7 +15,10 @@ place on its leading ``n x n`` block:
   full cross-covariance to the robot and to every other landmark, from the post-update estimate,
   and that observation is not fused again;
 - the right-invariant EKF (:attr:`FilterConfig.invariant`) adds one in-place rank-2 update per
-  scan (``dsyr2k``): the covariance carried to the corrected estimate.
+  scan (``dsyr2k``): the covariance carried to the corrected estimate;
+- with first-estimate Jacobians the published covariance (:meth:`EkfSlam.slam_state`,
+  :meth:`EkfSlam.map_covariances`) is carried the same way from the first estimates to the
+  current ones, once, on the way out; the filter keeps its own.
 
 The gauge is fixed by the prior on the initial pose (seed section 6).
 """
@@ -375,9 +378,14 @@ class EkfSlam:
         return self._mean[self._P.r : self._n].reshape(-1, 2).copy()
 
     def slam_state(self) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and covariance of ``[x, y, theta, m1x, m1y, ...]``: the state without the
-        turn-rate bias, which is only the robot's (new arrays)."""
+        """Mean and covariance of ``[x, y, theta, m1x, m1y, ...]`` as published: the state
+        without the turn-rate bias, which is only the robot's, and the covariance of its error at
+        the current estimates (:meth:`_lever_arm_shift`; new arrays)."""
         mean, cov = self.mean.copy(), self.cov
+        d = self._lever_arm_shift()
+        if d is not None:  # P + d c^T + c d^T + P_tt d d^T: M P M^T with M = I + d e_theta^T
+            c = cov[:, 2].copy()
+            cov += np.outer(d, c) + np.outer(c, d) + cov[2, 2] * np.outer(d, d)
         if self._P.r == 4:
             keep = np.r_[0:3, 4:self._n]
             return mean[keep], cov[np.ix_(keep, keep)]
@@ -472,8 +480,42 @@ class EkfSlam:
         self._add_landmark(Observation(r, b, landmark_id), r_var, b_var)
 
     def landmark_covariances(self) -> np.ndarray:
-        """(N, 3) array of [cxx, cxy, cyy] of every landmark, in slot order."""
+        """(N, 3) array of [cxx, cxy, cyy] of every landmark, in slot order: the filter's own."""
         return self._P.landmark_entries(self._n)
+
+    def map_covariances(self) -> np.ndarray:
+        """(N, 3) array of [cxx, cxy, cyy] of every landmark as published: the diagonal blocks of
+        :meth:`slam_state`'s covariance."""
+        c = self._P.landmark_entries(self._n)
+        d = self._lever_arm_shift()
+        if d is None:
+            return c
+        r, n = self._P.r, self._n
+        d0, d1 = d[r:n:2], d[r + 1:n:2]
+        col = self._P.columns(n, np.array([2]))[:, 0]
+        c0, c1, ptt = col[r:n:2], col[r + 1:n:2], col[2]
+        c[:, 0] += 2.0 * d0 * c0 + ptt * d0 * d0
+        c[:, 1] += d0 * c1 + d1 * c0 + ptt * d0 * d1
+        c[:, 2] += 2.0 * d1 * c1 + ptt * d1 * d1
+        return c
+
+    def _lever_arm_shift(self) -> np.ndarray | None:
+        """With first-estimate Jacobians, how far each landmark's lever arm about the origin has
+        moved from its first estimate's (``J (m - m_first)``, J the rotation by 90 degrees; zero on
+        the robot's rows), else None. The filter's covariance is the one of its error linearised
+        at the first estimates: a heading error of the whole map turns each landmark about the
+        origin by its first estimate's lever arm. The published estimate is the current one, whose
+        error turns each by its own, so the published covariance is ``M P M^T`` with
+        ``M = I + d e_theta^T`` (the right-invariant EKF's transport, once, from the first
+        estimates to the current ones). It leaves the filter as it is: its gate and gain keep P."""
+        if not self.config.first_estimate_jacobians:
+            return None
+        r, n = self._P.r, self._n
+        moved = self._mean[r:n] - self._first[r:n]
+        d = np.zeros(n)
+        d[r:n:2] = -moved[1::2]
+        d[r + 1:n:2] = moved[0::2]
+        return d
 
     def _columns(self, slots) -> np.ndarray:
         """Full columns of P for the pose and the given landmark slots: n x (3 + 2 len(slots))."""

@@ -357,6 +357,51 @@ def test_first_estimate_jacobians_linearise_at_the_predicted_pose_and_first_land
     np.testing.assert_allclose(ekf.cov, F @ P1 @ F.T + Q, atol=1e-9)
 
 
+@pytest.mark.parametrize("turn_bias_std", [None, 0.02])
+@pytest.mark.parametrize("fej", [True, False])
+def test_the_published_covariance_is_carried_from_the_first_estimates_to_the_current_ones(fej, turn_bias_std):
+    """With first-estimate Jacobians the filter's covariance is its error's linearised at the
+    landmarks' first estimates; a heading error of the whole map turns each landmark about the
+    origin by its lever arm. What is published (the state, the map's covariances) is the error's at
+    the current estimates: ``M P M^T``, ``M = I + d e_theta^T``, ``d_i = J (m_i - m_i first)``.
+    Without first estimates nothing is carried. The filter itself keeps P."""
+    cfg = FilterConfig(v_std=0.1, omega_std=0.05, gate_prob=None, first_estimate_jacobians=fej,
+                       turn_bias_std=turn_bias_std)
+    rng = np.random.default_rng(3)
+    landmarks = {7: (3.0, 1.0), 8: (4.0, -2.0), 9: (1.0, 3.5)}
+    ekf, truth, first = EkfSlam(cfg, (0.0, 0.0, 0.1)), np.array([0.0, 0.0, 0.1]), {}
+    for _ in range(30):
+        ekf.predict(0.3, 0.1, 0.2)
+        truth = motion(truth, 0.3, 0.15, 0.2)
+        result = ekf.update([Observation(*(observe(truth, np.array(xy)) + rng.normal(0, [0.1, 0.02])), lid)
+                             for lid, xy in landmarks.items()])
+        for lid in result.new_landmarks:
+            first[lid] = ekf.landmark(lid)[0].copy()
+    r = ekf.n - 2 * len(landmarks)
+    P, mean = ekf.cov, ekf.mean
+    d = np.zeros(ekf.n)
+    for lid in ekf.landmark_ids:
+        s = r + 2 * ekf.landmark_ids.index(lid)
+        moved = mean[s:s + 2] - first[lid]
+        assert np.hypot(*moved) > 0.01  # the landmarks have moved from their first estimates
+        d[s], d[s + 1] = -moved[1], moved[0]
+    M = np.eye(ekf.n)
+    M[:, 2] += d if fej else 0.0
+    expected = M @ P @ M.T
+    keep = np.r_[0:3, r:ekf.n]
+    published_mean, published = ekf.slam_state()
+    np.testing.assert_array_equal(published_mean, mean[keep])
+    np.testing.assert_allclose(published, expected[np.ix_(keep, keep)], rtol=0, atol=1e-14)
+    blocks = [published[3 + 2 * i:5 + 2 * i, 3 + 2 * i:5 + 2 * i] for i in range(len(landmarks))]
+    np.testing.assert_allclose(ekf.map_covariances(), [[b[0, 0], b[0, 1], b[1, 1]] for b in blocks], rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(ekf.cov, P)  # the filter's own is untouched
+    if fej:
+        assert np.abs(published - P[np.ix_(keep, keep)]).max() > 1e-6
+    else:
+        np.testing.assert_array_equal(published, P[np.ix_(keep, keep)])
+        np.testing.assert_array_equal(ekf.map_covariances(), ekf.landmark_covariances())
+
+
 def test_first_estimate_jacobians_equal_the_standard_ones_until_an_update_moves_the_estimate():
     a = EkfSlam(FEJ, (1.0, 2.0, 0.3))
     b = EkfSlam(FilterConfig(**{**FEJ.__dict__, "first_estimate_jacobians": False}), (1.0, 2.0, 0.3))
@@ -447,9 +492,10 @@ def test_the_observability_constrained_jacobian_is_the_nearest_that_keeps_the_ga
 @pytest.mark.slow
 def test_the_default_estimator_stays_consistent_with_landmarks_on_the_path():
     """Seeded Monte-Carlo runs past landmarks on the robot's path (slamcore.simulation.ring_world):
-    the default estimator's time-averaged pose NEES lies in the 95% band of the run mean and its
-    map NEES near its dof; plain FEJ, whose Jacobian at a landmark's poor first estimate is wrong
-    when the robot passes within centimetres of it, does not."""
+    the default estimator's time-averaged pose NEES and its published map's NEES lie in the 95%
+    bands of their run means, the map's closer to its dof than the filter's own covariance (at the
+    first estimates) puts it; plain FEJ, whose Jacobian at a landmark's poor first estimate is
+    wrong when the robot passes within centimetres of it, is not consistent."""
     runs, steps = 8, 2000
     default = filter_config(Estimator(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02, gate_prob=None))
     plain = FilterConfig(**{**default.__dict__, "constrain_when_first_estimate_off": 0.0})
@@ -460,7 +506,11 @@ def test_the_default_estimator_stays_consistent_with_landmarks_on_the_path():
     assert np.mean((mean_nees["default"] >= lo) & (mean_nees["default"] <= hi)) >= 0.9
     assert mean_nees["fej"].mean() > 3 * hi
     dof = out[0]["default"]["map_dof"]
-    assert np.mean([r["default"]["map_nees"] for r in out]) < 1.25 * dof
+    mlo, mhi = chi2_bounds(dof, runs)
+    published = np.mean([r["default"]["map_nees"] for r in out])
+    own = np.mean([r["default"]["map_nees_filter"] for r in out])
+    assert mlo <= published <= mhi, (published, mlo, mhi)
+    assert abs(published - dof) < abs(own - dof), (published, own)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
