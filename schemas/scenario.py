@@ -108,7 +108,7 @@ class Estimator(Strict):
     first_estimate_jacobians: bool = True
     # FEJ: observations of a landmark whose current estimate is further from its first than this
     # fraction of the robot's distance to it take the OC-EKF's Jacobian (slamcore.FilterConfig); 0: never
-    constrain_when_first_estimate_off: float = 0.5
+    constrain_when_first_estimate_off: float = 0.2
     # fastslam2: particle count, the seed of its random generator, and the effective sample size
     # (a fraction of the particles) under which it resamples
     particles: int = 100
