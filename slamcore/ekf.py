@@ -383,9 +383,10 @@ class EkfSlam:
         the current estimates (:meth:`_lever_arm_shift`; new arrays)."""
         mean, cov = self.mean.copy(), self.cov
         d = self._lever_arm_shift()
-        if d is not None:  # P + d c^T + c d^T + P_tt d d^T: M P M^T with M = I + d e_theta^T
-            c = cov[:, 2].copy()
-            cov += np.outer(d, c) + np.outer(c, d) + cov[2, 2] * np.outer(d, d)
+        if d is not None:  # M P M^T with M = I + d e_theta^T: P + d u^T + u d^T, u = P e_theta + P_tt d / 2
+            outer = np.outer(d, cov[:, 2] + 0.5 * cov[2, 2] * d)
+            cov += outer
+            cov += outer.T
         if self._P.r == 4:
             keep = np.r_[0:3, 4:self._n]
             return mean[keep], cov[np.ix_(keep, keep)]
