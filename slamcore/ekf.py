@@ -420,7 +420,8 @@ class EkfSlam:
         return landmark_id in self._slot
 
     def landmark(self, landmark_id: int) -> tuple[np.ndarray, np.ndarray]:
-        """Mean (2,) and covariance (2, 2) of one landmark."""
+        """Mean (2,) and covariance (2, 2) of one landmark: the filter's own (published:
+        :meth:`map_covariances`)."""
         s = self._slot[landmark_id]
         return self._mean[s : s + 2].copy(), self._block(s, 2)
 
