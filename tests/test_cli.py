@@ -49,6 +49,27 @@ def test_an_empty_file_says_it_is_empty(tmp_path):
         assert res.stderr.strip() == f"zslam: error: {empty} is not a readable MCAP file: the file is empty"
 
 
+def test_a_log_cut_before_its_first_record_says_so(tmp_path):
+    whole = tmp_path / "whole.mcap"
+    record_run(whole, small_scenario(), KEYS, flush_every=200)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(whole.read_bytes()[:12])  # the magic and part of the header
+    for command in ("info", "eval", "replay"):
+        res = zslam(command, str(cut))
+        assert res.returncode == 2
+        assert res.stderr.strip() == (f"zslam: error: {cut} is not a readable MCAP file: it ends after 12 bytes, "
+                                      "before any whole record of its channels or messages")
+
+
+def test_a_file_that_is_not_mcap_says_so(tmp_path):
+    text = tmp_path / "notes.mcap"
+    text.write_text("time x y theta\n")
+    res = zslam("eval", str(text))
+    assert res.returncode == 2
+    assert res.stderr.strip() == (f"zslam: error: {text} is not a readable MCAP file: "
+                                  "it does not begin with MCAP's magic bytes")
+
+
 def test_eval_of_a_cut_short_log_says_so_and_scores_what_is_there(tmp_path):
     whole = tmp_path / "whole.mcap"
     record_run(whole, small_scenario(), KEYS, flush_every=200)

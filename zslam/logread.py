@@ -8,7 +8,7 @@ import pathlib
 import struct
 from dataclasses import dataclass, field
 
-from mcap.exceptions import McapError
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
@@ -105,7 +105,15 @@ class LogReader:
                         saw_footer = True
             except (McapError, EOFError, ValueError, KeyError, OSError, struct.error) as exc:
                 if not count and not out.channels:
-                    reason = "the file is empty" if path.stat().st_size == 0 else (str(exc) or type(exc).__name__)
+                    size = path.stat().st_size
+                    if size == 0:
+                        reason = "the file is empty"
+                    elif isinstance(exc, InvalidMagic):
+                        reason = "it does not begin with MCAP's magic bytes"
+                    elif isinstance(exc, (EndOfFile, EOFError, struct.error)):
+                        reason = f"it ends after {size} bytes, before any whole record of its channels or messages"
+                    else:
+                        reason = str(exc) or type(exc).__name__
                     raise LogError(f"{path} is not a readable MCAP file: {reason}") from None
                 out.complete = False
                 out.error = str(exc) or type(exc).__name__
