@@ -6,7 +6,10 @@
 2. ``zslam launch --rate 0`` on the default scenario: real-time factor, with every count checked.
 
 Beside each paced run, a separate process sleeps 10 ms at a time and records how late it wakes:
-the machine's own scheduling delay, the floor under any p99 measured in the same run.
+the machine's own scheduling delay, the floor under any p99 measured in the same run. After each
+paced run the same inputs go, at the same pace, to a relay in place of the estimator (the same
+client sessions, low-latency link and reader threads, which republishes each scan as it comes):
+the latency of an estimator that takes no time, the two hops' floor under the p50.
 
 Usage: python benchmarks/pipeline.py --json
 """
@@ -27,7 +30,7 @@ import numpy as np
 
 from nodes.inprocess import generate_inputs
 from nodes.runtime import Inbox, Publishers, free_tcp_endpoint, open_session, zenoh_config
-from schemas import Keys, PoseEstimate, decode
+from schemas import Header, Keys, PoseEstimate, decode
 from schemas.scenario import RandomLandmarks
 from zslam.common import load
 from zslam.info import summarize
@@ -44,6 +47,43 @@ try:
 except KeyboardInterrupt:
     late.sort()
     print(late[len(late) // 2], late[int(len(late) * 0.99)], sum(x > 5 for x in late) / len(late))
+"""
+
+
+RELAY = """
+import sys, threading, zenoh
+from nodes.runtime import Publishers, open_session, zenoh_config
+endpoint, ns = sys.argv[1], sys.argv[2]
+inputs = open_session(zenoh_config("client", [endpoint], ()))
+small = open_session(zenoh_config("client", [endpoint], (), low_latency=True))
+pubs = Publishers(small, express=True)
+pubs.get(ns + "/relay", None)
+subs = [inputs.declare_subscriber(ns + "/" + k, zenoh.handlers.FifoChannel(256)) for k in ("odom", "scan")]
+token = inputs.liveliness().declare_token(ns + "/alive/relay")
+
+
+def read(sub, relay):
+    try:
+        while True:
+            data = sub.handler.recv().payload.to_bytes()
+            if relay:
+                pubs.put_bytes(ns + "/relay", data)
+    except zenoh.ZError:  # undeclared: stopping
+        return
+
+
+threads = [threading.Thread(target=read, args=(sub, i == 1), daemon=True) for i, sub in enumerate(subs)]
+for t in threads:
+    t.start()
+sys.stdin.read()  # until the benchmark closes the pipe
+token.undeclare()
+for sub in subs:
+    sub.undeclare()
+for t in threads:
+    t.join()
+pubs.undeclare()
+small.close()
+inputs.close()
 """
 
 
@@ -65,7 +105,8 @@ def stop_wake_probe(probe: subprocess.Popen) -> dict:
             "os_wakes_over_5ms_late": round(over5, 4)}
 
 
-async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
+async def latency(scenario, rate: float, ns: str, express: bool, relay: bool = False) -> dict:
+    """Scan-to-estimate latency through an estimator process, or (``relay``) through the relay."""
     keys = Keys(ns)
     inputs = [(k, d) for k, d in generate_inputs(scenario, keys) if k in (keys.odom, keys.scan)]
     # a robot's order: the odometry up to a stamp, then the scan taken at that stamp
@@ -81,20 +122,29 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
         est = decode(PoseEstimate, sample.payload.to_bytes())
         received.setdefault(est.input_seq.scan, t)
 
-    sub = session.declare_subscriber(keys.estimate_pose, on_estimate)
+    def on_relayed(sample):
+        t = time.perf_counter()
+        received.setdefault(decode(Header, sample.payload.to_bytes()).seq, t)
+
+    sub = (session.declare_subscriber(ns + "/relay", on_relayed) if relay
+           else session.declare_subscriber(keys.estimate_pose, on_estimate))
     pubs = Publishers(session, express=express)
-    proc = subprocess.Popen([sys.executable, "-m", "zslam", "node", "estimator", "--ns", ns, "--connect", endpoint,
-                             *(["--express"] if express else [])],
-                            cwd=ROOT, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}, stderr=subprocess.DEVNULL)
+    if relay:
+        proc = subprocess.Popen([sys.executable, "-c", RELAY, endpoint, ns], cwd=ROOT, stdin=subprocess.PIPE)
+    else:
+        proc = subprocess.Popen([sys.executable, "-m", "zslam", "node", "estimator", "--ns", ns, "--connect",
+                                 endpoint, *(["--express"] if express else [])],
+                                cwd=ROOT, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}, stderr=subprocess.DEVNULL)
     sent: dict[int, float] = {}
-    probe = start_wake_probe() if rate > 0 else None
+    probe = start_wake_probe() if rate > 0 and not relay else None
     try:
         await pubs.wait_matching([keys.odom, keys.scan], timeout=60)
         # the estimator declares its liveliness once its own publishers have routes to us
+        node = "relay" if relay else "estimator"
         deadline = time.perf_counter() + 60
-        while not list(session.liveliness().get(keys.alive("estimator"), timeout=1.0)):
+        while not list(session.liveliness().get(keys.alive(node), timeout=1.0)):
             if time.perf_counter() > deadline:
-                raise RuntimeError("estimator did not come up")
+                raise RuntimeError(f"{node} did not come up")
         await asyncio.sleep(0.5)
         t0 = time.perf_counter()
         dt = 1.0 / scenario.rate_hz
@@ -113,8 +163,16 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
             await asyncio.sleep(0.01)
         total = time.perf_counter() - t0
     finally:
-        proc.terminate()
-        proc.wait()
+        if relay:
+            proc.stdin.close()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        else:
+            proc.terminate()
+            proc.wait()
         try:
             baseline = stop_wake_probe(probe) if probe else {}
         finally:
@@ -122,6 +180,9 @@ async def latency(scenario, rate: float, ns: str, express: bool) -> dict:
             pubs.undeclare()
             session.close()
     lat = np.array([(received[s] - sent[s]) * 1e3 for s in sent if s in received])
+    if relay:
+        return {"relay_latency_p50_ms": round(float(np.percentile(lat, 50)), 3),
+                "relay_latency_p99_ms": round(float(np.percentile(lat, 99)), 3), "relay_lost": len(sent) - len(lat)}
     return {"rate_x_realtime": rate if rate else "flat out", "express": express, "scans": len(sent),
             "estimates_for_scans": len(lat),
             "latency_p50_ms": round(float(np.percentile(lat, 50)), 3),
@@ -164,6 +225,8 @@ def main():
     for rate in args.rates:
         scenario.duration = args.seconds * max(1.0, min(rate, 30.0)) if rate else args.seconds * 30
         r = asyncio.run(latency(scenario, rate, f"bench_lat{int(rate)}", express=rate == 1.0))
+        if rate > 0:  # the floor: the same inputs at the same pace through a relay that takes no time
+            r.update(asyncio.run(latency(scenario, rate, f"bench_relay{int(rate)}", express=rate == 1.0, relay=True)))
         print(json.dumps({"benchmark": "scan_to_estimate_latency", "landmarks": 50, **r}), flush=True)
     if not args.no_launch:
         print(json.dumps({"benchmark": "launch_rate_0", **launch_rate0()}), flush=True)
