@@ -139,7 +139,8 @@ async def latency(scenario, rate: float, ns: str, express: bool, relay: bool = F
     probe = start_wake_probe() if rate > 0 and not relay else None
     try:
         await pubs.wait_matching([keys.odom, keys.scan], timeout=60)
-        # the estimator declares its liveliness once its own publishers have routes to us
+        # the estimator declares its liveliness once its own publishers have routes to us, the relay once
+        # it is subscribed (its publisher gets the half second below)
         node = "relay" if relay else "estimator"
         deadline = time.perf_counter() + 60
         while not list(session.liveliness().get(keys.alive(node), timeout=1.0)):
