@@ -53,12 +53,12 @@ except KeyboardInterrupt:
 RELAY = """
 import sys, threading, zenoh
 from nodes.runtime import Publishers, open_session, zenoh_config
-endpoint, ns = sys.argv[1], sys.argv[2]
+endpoint, ns, queue = sys.argv[1], sys.argv[2], int(sys.argv[3])
 inputs = open_session(zenoh_config("client", [endpoint], ()))
 small = open_session(zenoh_config("client", [endpoint], (), low_latency=True))
 pubs = Publishers(small, express=True)
 pubs.get(ns + "/relay", None)
-subs = [inputs.declare_subscriber(ns + "/" + k, zenoh.handlers.FifoChannel(256)) for k in ("odom", "scan")]
+subs = [inputs.declare_subscriber(ns + "/" + k, zenoh.handlers.FifoChannel(queue)) for k in ("odom", "scan")]
 token = inputs.liveliness().declare_token(ns + "/alive/relay")
 
 
@@ -130,7 +130,8 @@ async def latency(scenario, rate: float, ns: str, express: bool, relay: bool = F
            else session.declare_subscriber(keys.estimate_pose, on_estimate))
     pubs = Publishers(session, express=express)
     if relay:
-        proc = subprocess.Popen([sys.executable, "-c", RELAY, endpoint, ns], cwd=ROOT, stdin=subprocess.PIPE)
+        queue = str(scenario.estimator.limits.input_queue)  # the estimator's input queue per stream
+        proc = subprocess.Popen([sys.executable, "-c", RELAY, endpoint, ns, queue], cwd=ROOT, stdin=subprocess.PIPE)
     else:
         proc = subprocess.Popen([sys.executable, "-m", "zslam", "node", "estimator", "--ns", ns, "--connect",
                                  endpoint, *(["--express"] if express else [])],
