@@ -534,6 +534,7 @@ class EstimatorLogic:
 def implausible(msg, limits) -> str | None:
     """Why an odometry or scan message is physically impossible under ``limits`` (None: it is
     not). Decided by the message alone, so live and replay refuse the same ones."""
+    floor = limits.min_std
     if isinstance(msg, Odometry):
         if abs(msg.v) > limits.max_speed or (msg.v_std or 0.0) > limits.max_speed:
             return f"speed {msg.v} (std {msg.v_std}) beyond limits.max_speed {limits.max_speed}"
@@ -541,7 +542,7 @@ def implausible(msg, limits) -> str | None:
             return f"turn rate {msg.omega} (std {msg.omega_std}) beyond limits.max_turn_rate {limits.max_turn_rate}"
         if msg.dt > limits.max_dt:
             return f"dt {msg.dt} beyond limits.max_dt {limits.max_dt}"
-        return None
+        return _below_floor(("v_std", msg.v_std), ("omega_std", msg.omega_std), floor=floor)
     if len(msg.observations) > limits.max_observations:
         return f"{len(msg.observations)} observations beyond limits.max_observations {limits.max_observations}"
     lo, hi = limits.landmark_ids
@@ -550,11 +551,18 @@ def implausible(msg, limits) -> str | None:
         return f"range_std {msg.range_std} beyond limits.max_range {max_range}"
     if msg.bearing_std is not None and msg.bearing_std > max_bearing:
         return f"bearing_std {msg.bearing_std} beyond limits.max_bearing {max_bearing}"
+    tiny = _below_floor(("range_std", msg.range_std), ("bearing_std", msg.bearing_std), floor=floor)
+    if tiny:
+        return tiny
     for o in msg.observations:  # one pass: the first cause in the message's order
-        if o.range_std is not None and o.range_std > max_range:
-            return f"range_std {o.range_std} beyond limits.max_range {max_range}"
-        if o.bearing_std is not None and o.bearing_std > max_bearing:
-            return f"bearing_std {o.bearing_std} beyond limits.max_bearing {max_bearing}"
+        if o.range_std is not None or o.bearing_std is not None:
+            if o.range_std is not None and o.range_std > max_range:
+                return f"range_std {o.range_std} beyond limits.max_range {max_range}"
+            if o.bearing_std is not None and o.bearing_std > max_bearing:
+                return f"bearing_std {o.bearing_std} beyond limits.max_bearing {max_bearing}"
+            tiny = _below_floor(("range_std", o.range_std), ("bearing_std", o.bearing_std), floor=floor)
+            if tiny:
+                return tiny
         if o.range > max_range:
             return f"range {o.range} beyond limits.max_range {max_range}"
         if abs(o.bearing) > max_bearing:
@@ -564,6 +572,13 @@ def implausible(msg, limits) -> str | None:
     return None
 
 
+def _below_floor(*declared, floor: float) -> str | None:
+    """The first of the (name, sigma) pairs a message declares whose sigma is below ``floor``:
+    its square would underflow the filters' arithmetic (a log of zero, a singular covariance)."""
+    for name, value in declared:
+        if value is not None and value < floor:
+            return f"{name} {value} below limits.min_std {floor}"
+    return None
 
 
 POLL_PERIOD = 0.2  # seconds between the event loop's checks for dead producers

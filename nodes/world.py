@@ -2,6 +2,7 @@
 
 import numpy as np
 
+from schemas.errors import ScenarioError
 from schemas.scenario import Scenario
 from slamcore.simulation import Command, RobotSim, SensorModel, random_landmarks
 
@@ -14,17 +15,21 @@ def rng_for(scenario: Scenario, which: int) -> np.random.Generator:
 
 
 def landmarks(scenario: Scenario) -> tuple[list[int], np.ndarray]:
-    """True landmark ids and positions (N x 2): the explicit ones, then the random ones."""
+    """True landmark ids and positions (N x 2): the explicit ones, then the random ones. Raises
+    ScenarioError for a world that cannot be built (a duplicate id, landmarks that do not fit)."""
     ids = [lm.id for lm in scenario.world.landmarks]
     pts = [(lm.x, lm.y) for lm in scenario.world.landmarks]
+    if len(set(ids)) != len(ids):
+        raise ScenarioError("duplicate landmark id in the scenario's world.landmarks")
     rnd = scenario.world.random
     if rnd is not None and rnd.count > 0:
         start = max(ids, default=-1) + 1
-        extra = random_landmarks(rng_for(scenario, _WORLD), rnd.count, rnd.area, rnd.min_separation)
+        try:
+            extra = random_landmarks(rng_for(scenario, _WORLD), rnd.count, rnd.area, rnd.min_separation)
+        except ValueError as exc:
+            raise ScenarioError(f"world.random: {exc}") from None
         ids += list(range(start, start + rnd.count))
         pts += [tuple(p) for p in extra]
-    if len(set(ids)) != len(ids):
-        raise ValueError("duplicate landmark id in scenario")
     return ids, np.array(pts, dtype=float).reshape(len(ids), 2)
 
 

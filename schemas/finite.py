@@ -6,12 +6,13 @@ import msgspec
 
 
 def check_finite(value, path: str = "$") -> None:
-    """Raise ValueError naming the first NaN or infinity inside ``value`` (Structs, lists, floats)."""
+    """Raise ValueError naming the first NaN or infinity inside ``value`` (Structs, lists,
+    tuples, floats)."""
     kind = type(value)
     if kind is float:
         if not math.isfinite(value):
             raise ValueError(f"non-finite number {value!r} at `{path}`")
-    elif kind is list:
+    elif kind is list or kind is tuple:
         if value and type(value[0]) is float:
             try:
                 if math.isfinite(math.fsum(value)):

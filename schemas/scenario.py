@@ -11,6 +11,7 @@ import tomllib
 import msgspec
 
 from schemas.errors import ScenarioError
+from schemas.finite import check_finite
 from schemas.messages import LandmarkPoint
 from slamcore.models import check_noise_windows
 
@@ -81,6 +82,7 @@ class Limits(Strict):
     max_dt: float = 3600.0  # odometry interval [s]
     max_range: float = 1.0e4  # range [m], and range_std
     max_bearing: float = 2 * math.pi  # |bearing| [rad], and bearing_std
+    min_std: float = 1e-9  # any sigma a message declares [m, rad, m/s, rad/s]: its square stays a normal number
     landmark_ids: tuple[int, int] = (0, 2**31 - 1)  # the ids a sighting may carry, inclusive
     max_observations: int = 10_000  # per scan
     max_message_bytes: int = 4 << 20  # an input larger than this is refused before it is decoded
@@ -167,10 +169,14 @@ class Scenario(Strict):
     estimator: Estimator = msgspec.field(default_factory=Estimator)
 
     def __post_init__(self):
-        problems = []
-        if self.duration <= 0 or not math.isfinite(self.duration):
+        try:
+            check_finite(self)
+        except ValueError as exc:  # NaN or infinity in a TOML file: every setting is a finite number
+            raise ValueError(str(exc).replace("`$.", "`")) from None
+        problems = _value_problems(self)
+        if self.duration <= 0:
             problems.append("duration must be > 0")
-        if self.rate_hz <= 0 or not math.isfinite(self.rate_hz):
+        if self.rate_hz <= 0:
             problems.append("rate_hz must be > 0")
         if self.sensor.every_ticks < 1:
             problems.append("sensor.every_ticks must be >= 1")
@@ -212,6 +218,46 @@ class Scenario(Strict):
             problems.append("estimator.limits.max_queries_per_s must be > 0")
         if problems:
             raise ValueError("; ".join(problems))
+
+
+def _value_problems(sc: "Scenario") -> list[str]:
+    """What is wrong with a scenario's sigmas, angles, probabilities, counts and limits (each a phrase)."""
+    odo, sen, est, lim = sc.odometry, sc.sensor, sc.estimator, sc.estimator.limits
+    problems = []
+    for where, block in (("odometry", (odo.v_std, odo.omega_std)), ("sensor", (sen.range_std, sen.bearing_std))):
+        declared = odo.declare_noise if where == "odometry" else sen.declare_noise
+        if any(std < 0 or (declared and std == 0) for std in block):
+            problems.append(f"{where} sigmas must be > 0 (>= 0 with declare_noise = false)")
+    if min(est.v_std, est.omega_std, est.range_std, est.bearing_std) < lim.min_std:
+        problems.append(f"estimator v_std, omega_std, range_std and bearing_std must be >= limits.min_std "
+                        f"({lim.min_std})")
+    if min(est.initial_pose_std) < 0 or min(est.pose_noise_std or (0.0,)) < 0:
+        problems.append("estimator.initial_pose_std and pose_noise_std must be >= 0")
+    for where, fov in (("sensor", sen.fov), ("estimator", est.fov)):
+        if not 0.0 < fov <= 2 * math.pi:
+            problems.append(f"{where}.fov must be in (0, 2 pi]")
+    if sen.clutter_rate < 0 or not 0.0 <= sen.outlier_prob <= 1.0:
+        problems.append("sensor needs clutter_rate >= 0 and outlier_prob in [0, 1]")
+    if any(c.duration < 0 for c in sc.robot.commands):
+        problems.append("robot.commands durations must be >= 0")
+    rnd = sc.world.random
+    if rnd is not None and (rnd.count < 0 or rnd.min_separation < 0 or not (rnd.area[0] < rnd.area[2]
+                                                                            and rnd.area[1] < rnd.area[3])):
+        problems.append("world.random needs count >= 0, min_separation >= 0 and area [xmin, ymin, xmax, ymax] "
+                        "with xmin < xmax, ymin < ymax")
+    if est.map_period <= 0 or est.stall_timeout <= 0:
+        problems.append("estimator.map_period and stall_timeout must be > 0")
+    if min(est.promote_after, est.delete_after, est.provisional_lifetime) < 1:
+        problems.append("estimator.promote_after, delete_after and provisional_lifetime must be >= 1")
+    if not 0.0 < est.new_landmark_gate_prob < 1.0:
+        problems.append("estimator.new_landmark_gate_prob must be in (0, 1)")
+    maxima = (lim.max_speed, lim.max_turn_rate, lim.max_dt, lim.max_range, lim.max_bearing, lim.max_stamp_lead)
+    if min(maxima) <= 0 or not 0.0 < lim.min_std < 1.0 or lim.landmark_ids[0] > lim.landmark_ids[1]:
+        problems.append("estimator.limits needs maxima > 0, min_std in (0, 1) and landmark_ids [low, high] with "
+                        "low <= high")
+    if min(lim.max_observations, lim.max_message_bytes, lim.max_landmarks) < 1:
+        problems.append("estimator.limits.max_observations, max_message_bytes and max_landmarks must be >= 1")
+    return problems
 
 
 ESTIMATOR_OVERRIDES = ("method", "association", "particles")  # what a command line may change

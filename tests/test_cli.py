@@ -39,6 +39,21 @@ def test_version_and_help_name_every_command():
         assert f"\n    {command} " in text, command
 
 
+@pytest.mark.parametrize("text, reason", [
+    ("[sensor]\nbearing_std = inf\n", "non-finite number inf at `sensor.bearing_std`"),
+    ("[world.random]\ncount = 500\narea = [0.0, 0.0, 1.0, 1.0]\nmin_separation = 1.0\n",
+     "world.random: cannot place 500 landmarks 1.0 m apart in (0.0, 0.0, 1.0, 1.0)"),
+    ("[world]\nlandmarks = [{ id = 1, x = 0.0, y = 0.0 }, { id = 1, x = 2.0, y = 0.0 }]\n",
+     "duplicate landmark id in the scenario's world.landmarks"),
+])
+def test_a_scenario_no_node_could_run_stops_launch_before_any_node_or_log(tmp_path, text, reason):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text)
+    res = zslam("launch", str(bad), "--out", str(tmp_path / "run.mcap"), "--listen", "tcp/127.0.0.1:17594")
+    assert res.returncode == 2 and res.stderr.strip() == f"zslam: error: {bad}: {reason}"
+    assert not (tmp_path / "run.mcap").exists()
+
+
 def test_an_empty_file_says_it_is_empty(tmp_path):
     empty = tmp_path / "empty.mcap"
     empty.write_bytes(b"")

@@ -1,6 +1,7 @@
 """The estimator's pure logic driven without Zenoh: accuracy, determinism, bad input, end of stream."""
 
 import math
+import pathlib
 
 import msgspec
 import numpy as np
@@ -22,11 +23,12 @@ from schemas import (
     decode,
     encode,
 )
-from schemas.scenario import METHODS
+from schemas.scenario import METHODS, parse_scenario
 from slamcore import EkfSlam
 from tests.helpers import small_scenario
 
 KEYS = Keys("t")
+CLUTTER = pathlib.Path(__file__).resolve().parents[1] / "scenarios" / "clutter.toml"
 
 
 def last(outputs, key, kind):
@@ -346,8 +348,8 @@ def _absurd(odom: Odometry, scan: RangeBearingScan) -> list[tuple[str, bytes]]:
         return (KEYS.scan, encode(msgspec.structs.replace(scan, observations=observations or scan.observations, **kw)))
 
     real = scan.observations[0]
-    return [o(v=1e200), o(omega=-1e10), o(dt=1e308), o(v_std=1e200), o(omega_std=1e300),
-            s(range_std=1e200), s(bearing_std=1e9),
+    return [o(v=1e200), o(omega=-1e10), o(dt=1e308), o(v_std=1e200), o(omega_std=1e300), o(v_std=1e-300),
+            s(range_std=1e200), s(bearing_std=1e9), s(range_std=1e-200),
             s([RangeBearing(range=1e308, bearing=0.1, landmark_id=999)]),
             s([RangeBearing(range=real.range, bearing=1e6, landmark_id=real.landmark_id)]),
             *(s([RangeBearing(range=real.range, bearing=real.bearing, landmark_id=i)]) for i in (2**63, -1, 10**30)),
@@ -369,9 +371,26 @@ def test_absurd_but_well_typed_inputs_are_refused_and_change_nothing(method):
     where = next(i for i, (k, d) in enumerate(data) if k == KEYS.odom and decode(Odometry, d).seq == odom[at].seq)
     logic, out = _feed(data[:where] + absurd + data[where:] + eos, method=method)
     assert out == reference
-    assert logic.drops.counts.get(f"{KEYS.odom}: implausible input") == 5
-    assert logic.drops.counts.get(f"{KEYS.scan}: implausible input") == len(absurd) - 5
+    assert logic.drops.counts.get(f"{KEYS.odom}: implausible input") == 6
+    assert logic.drops.counts.get(f"{KEYS.scan}: implausible input") == len(absurd) - 6
     assert logic.problems() == []
+
+
+@pytest.mark.parametrize("method", ["fej", "fastslam2"])
+def test_a_sigma_whose_square_underflows_is_refused_before_a_filter_sees_it(method):
+    """Unknown association, a scan declaring a range sigma of 1e-200 (its variance is 0.0 in
+    floating point; FastSLAM took the log of it): refused as implausible, nothing else changes."""
+    scenario = parse_scenario(CLUTTER.read_text().replace("duration = 60.0", "duration = 5.0"))
+    scenario.estimator.method = method
+    inputs = generate_inputs(scenario, KEYS)
+    data = [(k, d) for k, d in inputs if k in (KEYS.odom, KEYS.scan)]
+    scans = [i for i, (k, _) in enumerate(data) if k == KEYS.scan]
+    at = scans[len(scans) // 2]
+    tiny = (KEYS.scan, encode(msgspec.structs.replace(decode(RangeBearingScan, data[at][1]), range_std=1e-200)))
+    _, reference = run_estimator(scenario, KEYS, data)
+    logic, out = run_estimator(scenario, KEYS, data[:at] + [tiny] + data[at:])
+    assert out == reference
+    assert logic.drops.counts == {f"{KEYS.scan}: implausible input": 1}
 
 
 def test_a_stamp_far_ahead_is_refused_and_the_stream_goes_on():

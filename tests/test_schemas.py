@@ -233,6 +233,43 @@ def test_the_scenario_loader_refuses_anything_it_cannot_take_with_a_scenario_err
             pass
 
 
+@pytest.mark.parametrize("text, reason", [
+    ("[sensor]\nbearing_std = inf\n", "non-finite number inf at `sensor.bearing_std`"),
+    ("[odometry]\nomega_std = nan\n", "non-finite number nan at `odometry.omega_std`"),
+    ("[estimator]\ninitial_pose_std = [nan, 0.0, 0.0]\n", "non-finite number nan at `estimator.initial_pose_std[0]`"),
+    ("[estimator.limits]\nmax_dt = inf\n", "non-finite number inf at `estimator.limits.max_dt`"),
+    ("[sensor]\nrange_std = -0.1\n", "sensor sigmas must be > 0"),
+    ("[sensor]\nrange_std = 0.0\n", "sensor sigmas must be > 0"),
+    ("[odometry]\nv_std = -0.05\n", "odometry sigmas must be > 0"),
+    ("[estimator]\nrange_std = 0.0\n", "range_std and bearing_std must be >= limits.min_std"),
+    ("[estimator]\nbearing_std = 1e-300\n", "must be >= limits.min_std"),
+    ("[estimator]\npose_noise_std = [-1.0, 0.0, 0.0]\n", "initial_pose_std and pose_noise_std must be >= 0"),
+    ("[sensor]\nfov = -1.0\n", "sensor.fov must be in (0, 2 pi]"),
+    ("[estimator]\nfov = 7.0\n", "estimator.fov must be in (0, 2 pi]"),
+    ("[sensor]\nclutter_rate = -1.0\n", "clutter_rate >= 0 and outlier_prob in [0, 1]"),
+    ("[sensor]\noutlier_prob = 2.0\n", "clutter_rate >= 0 and outlier_prob in [0, 1]"),
+    ("[robot]\ncommands = [{ duration = -1.0, v = 1.0, omega = 0.0 }]\n", "durations must be >= 0"),
+    ("[world.random]\ncount = 3\narea = [5.0, 0.0, 1.0, 4.0]\n", "xmin < xmax"),
+    ("[estimator]\nstall_timeout = 0.0\n", "map_period and stall_timeout must be > 0"),
+    ("[estimator]\npromote_after = 0\n", "promote_after, delete_after and provisional_lifetime must be >= 1"),
+    ("[estimator.limits]\nmin_std = 0.0\n", "min_std in (0, 1)"),
+    ("[estimator.limits]\nlandmark_ids = [10, 2]\n", "low <= high"),
+    ("[estimator.limits]\nmax_observations = 0\n", "max_message_bytes and max_landmarks must be >= 1"),
+])
+def test_a_scenario_value_no_node_could_run_with_is_refused_naming_it(text, reason):
+    """Refused where the file is read, in words, not as a node's traceback mid-run (a sigma of
+    inf, NaN anywhere, a negative noise, a field of view or probability out of range)."""
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(text)
+    assert reason in str(err.value)
+
+
+def test_noiseless_sources_are_allowed_when_they_do_not_declare_their_noise():
+    text = "[odometry]\nv_std = 0.0\ndeclare_noise = false\n[sensor]\nbearing_std = 0.0\ndeclare_noise = false\n"
+    scenario = parse_scenario(text)
+    assert scenario.odometry.v_std == 0.0 and scenario.sensor.bearing_std == 0.0
+
+
 def test_sensor_and_estimator_ranges_are_checked():
     for section in ("sensor", "estimator"):
         with pytest.raises(ScenarioError, match=f"{section} needs 0 <= min_range < max_range"):

@@ -22,6 +22,7 @@ import time
 
 import zenoh
 
+from nodes import world
 from nodes.runtime import open_session, zenoh_config
 from nodes.support import DEFAULT_ENDPOINT, PARENT_ENV, add_zenoh_arguments, log
 from schemas import (
@@ -33,7 +34,7 @@ from schemas import (
     SchemaError,
     decode,
 )
-from schemas.errors import ZslamError
+from schemas.errors import ScenarioError, ZslamError
 from schemas.scenario import with_estimator
 from zslam import common
 from zslam.logread import LogCheck, LogReader
@@ -133,6 +134,10 @@ async def launch(args) -> int:
         scenario.duration = args.duration
     if args.rate < 0 or not math.isfinite(args.rate):
         raise ZslamError("--rate must be >= 0 (0: as fast as possible)")
+    try:
+        world.landmarks(scenario)  # a world that cannot be built stops here, before any node or log
+    except ScenarioError as exc:
+        raise ScenarioError(f"{path}: {exc}") from None
     keys = Keys(args.ns)
     out = pathlib.Path(args.out) if args.out else default_log_path()
     if args.connect:
