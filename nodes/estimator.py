@@ -160,17 +160,19 @@ class EstimatorLogic:
             self.drops.drop(key, "message too large", f"{len(data)} bytes > limits.max_message_bytes")
             return []
         # only a valid message takes its seq: junk with a plausible header never displaces the
-        # real message of that seq, whichever of the two arrives first
+        # real message of that seq, whichever of the two arrives first; a refused one's seq is
+        # passed as dropped once a valid later message is in (StreamSequencer.refuse)
+        sequencer = self.sequencers[stream]
         msg = decode_or_drop(Odometry if stream == "odom" else RangeBearingScan, key, data, self.drops)
         if msg is None:
-            return []
-        cause = implausible(msg, self.cfg.limits)
-        if cause:
+            seq = _header_seq(data)
+            if seq is None:
+                return []
+            sequencer.refuse(seq)
+        elif cause := implausible(msg, self.cfg.limits):
             self.drops.drop(key, "implausible input", f"seq {msg.seq}: {cause}")
-            return []
-        sequencer = self.sequencers[stream]
-        cause = sequencer.offer(msg.seq, msg)
-        if cause:
+            sequencer.refuse(msg.seq)
+        elif cause := sequencer.offer(msg.seq, msg):
             self.drops.drop(key, cause, f"seq {msg.seq} stamp {msg.stamp_ns}")
             return []
         taken = sequencer.take()
@@ -305,7 +307,8 @@ class EstimatorLogic:
         dropped with a cause, declared missing (the first few named), and held unreleased."""
         out = {}
         for s, sq in self.sequencers.items():
-            out[s] = {"last_seq": sq.last_seq, "consumed": self.consumed[s], "dropped": self.dropped[s],
+            out[s] = {"last_seq": sq.last_seq, "consumed": self.consumed[s],
+                      "dropped": self.dropped[s] + sq.refused_passed,
                       "missing": sq.missing_count, "missing_runs": [list(r) for r in sq.missing_runs[:20]],
                       "held": len(sq),
                       "ended": self.buffer.ended[s]}
@@ -531,10 +534,17 @@ class EstimatorLogic:
                              mean=mean.tolist(), covariance=cov.ravel().tolist(), landmark_ids=ids)
 
 
+def _header_seq(data: bytes) -> int | None:
+    """The seq of a message that failed to decode, if its header is readable."""
+    try:
+        return decode(Header, data).seq
+    except SchemaError:
+        return None
+
+
 def implausible(msg, limits) -> str | None:
     """Why an odometry or scan message is physically impossible under ``limits`` (None: it is
     not). Decided by the message alone, so live and replay refuse the same ones."""
-    floor = limits.min_std
     if isinstance(msg, Odometry):
         if abs(msg.v) > limits.max_speed or (msg.v_std or 0.0) > limits.max_speed:
             return f"speed {msg.v} (std {msg.v_std}) beyond limits.max_speed {limits.max_speed}"
@@ -542,27 +552,19 @@ def implausible(msg, limits) -> str | None:
             return f"turn rate {msg.omega} (std {msg.omega_std}) beyond limits.max_turn_rate {limits.max_turn_rate}"
         if msg.dt > limits.max_dt:
             return f"dt {msg.dt} beyond limits.max_dt {limits.max_dt}"
-        return _below_floor(("v_std", msg.v_std), ("omega_std", msg.omega_std), floor=floor)
+        return _below_floor(("v_std", msg.v_std), ("omega_std", msg.omega_std), floor=limits.min_std)
     if len(msg.observations) > limits.max_observations:
         return f"{len(msg.observations)} observations beyond limits.max_observations {limits.max_observations}"
     lo, hi = limits.landmark_ids
     max_range, max_bearing = limits.max_range, limits.max_bearing
-    if msg.range_std is not None and msg.range_std > max_range:
-        return f"range_std {msg.range_std} beyond limits.max_range {max_range}"
-    if msg.bearing_std is not None and msg.bearing_std > max_bearing:
-        return f"bearing_std {msg.bearing_std} beyond limits.max_bearing {max_bearing}"
-    tiny = _below_floor(("range_std", msg.range_std), ("bearing_std", msg.bearing_std), floor=floor)
-    if tiny:
-        return tiny
+    cause = _sensor_sigma_cause(msg.range_std, msg.bearing_std, limits)
+    if cause:
+        return cause
     for o in msg.observations:  # one pass: the first cause in the message's order
         if o.range_std is not None or o.bearing_std is not None:
-            if o.range_std is not None and o.range_std > max_range:
-                return f"range_std {o.range_std} beyond limits.max_range {max_range}"
-            if o.bearing_std is not None and o.bearing_std > max_bearing:
-                return f"bearing_std {o.bearing_std} beyond limits.max_bearing {max_bearing}"
-            tiny = _below_floor(("range_std", o.range_std), ("bearing_std", o.bearing_std), floor=floor)
-            if tiny:
-                return tiny
+            cause = _sensor_sigma_cause(o.range_std, o.bearing_std, limits)
+            if cause:
+                return cause
         if o.range > max_range:
             return f"range {o.range} beyond limits.max_range {max_range}"
         if abs(o.bearing) > max_bearing:
@@ -570,6 +572,15 @@ def implausible(msg, limits) -> str | None:
         if o.landmark_id is not None and not lo <= o.landmark_id <= hi:
             return f"landmark id {o.landmark_id} outside limits.landmark_ids [{lo}, {hi}]"
     return None
+
+
+def _sensor_sigma_cause(range_std, bearing_std, limits) -> str | None:
+    """Why a scan's or a sighting's declared sigmas are impossible (None: they are not)."""
+    if range_std is not None and range_std > limits.max_range:
+        return f"range_std {range_std} beyond limits.max_range {limits.max_range}"
+    if bearing_std is not None and bearing_std > limits.max_bearing:
+        return f"bearing_std {bearing_std} beyond limits.max_bearing {limits.max_bearing}"
+    return _below_floor(("range_std", range_std), ("bearing_std", bearing_std), floor=limits.min_std)
 
 
 def _below_floor(*declared, floor: float) -> str | None:

@@ -4,7 +4,10 @@
    source counts from 0). Each seq is taken exactly once, in order; a seq seen again is a
    duplicate, a seq past the stream's end marker or too far ahead of the next one is refused. So
    what is accepted depends only on which messages a stream carried, not on when they arrived.
-   A seq that never comes is *missing*: it is named once the stream is declared ended.
+   A seq that never comes is *missing*: it is named once the stream is declared ended. A seq
+   whose only message was refused (a counted drop: implausible, or invalid with a readable
+   header) is passed as dropped once the valid message that comes next in seq order is in: over
+   a FIFO transport the seq's own message, had there been a valid one, would have come first.
 2. :class:`ReorderBuffer` merges the sequenced streams in ``(stamp_ns, stream rank, seq)`` order,
    odom ranked before scan. Each stream's accepted stamps strictly increase; an event is released
    once every other stream's watermark (its last stamp) has reached the event's stamp, or that
@@ -50,11 +53,15 @@ def gaps(received, start: int, last: int) -> list[tuple[int, int]]:
 class StreamSequencer:
     """One stream's messages in seq order, each seq once."""
 
-    def __init__(self, max_ahead: int = 65536):
+    def __init__(self, max_ahead: int = 65536, max_refused: int = 4096):
         self.max_ahead = max_ahead
+        self.max_refused = max_refused  # refused seqs remembered at once (past it they wait as any hole)
         self.next_seq = 0
         self.last_seq: int | None = None  # from the end marker, once known
         self._pending: dict[int, object] = {}
+        self._refused: set[int] = set()  # seqs not yet passed whose only messages were refused
+        self._walked: tuple[int, int] | None = None  # (a, b): seqs a..b-1 refused, none held (take's last look)
+        self.refused_passed = 0  # seqs passed as dropped: their messages were refused
         self.missing_runs: list[tuple[int, int]] = []  # seqs declared lost (never received)
 
     def __len__(self) -> int:
@@ -72,20 +79,51 @@ class StreamSequencer:
             return "seq after the stream's end marker"
         if seq >= self.next_seq + self.max_ahead:
             return "seq too far ahead of the stream"
+        if self._walked is not None and seq < self._walked[1]:
+            self._walked = None
         self._pending[seq] = item
         return None
 
+    def refuse(self, seq: int) -> None:
+        """A message claiming ``seq`` was refused (and counted as a drop): unless a valid message
+        of that seq comes before the valid message next after it in seq order (refused seqs in
+        between passed with it), the seq is passed, not waited for."""
+        if (self.next_seq <= seq < self.next_seq + self.max_ahead and seq not in self._pending
+                and len(self._refused) < self.max_refused and (self.last_seq is None or seq <= self.last_seq)):
+            self._refused.add(seq)
+
     def take(self) -> list[tuple[int, object]]:
-        """The messages now next in seq order (contiguous from ``next_seq``)."""
+        """The messages now next in seq order (contiguous from ``next_seq``, passing refused
+        seqs that the valid message next after them has overtaken)."""
         out = []
-        while self.next_seq in self._pending:
-            out.append((self.next_seq, self._pending.pop(self.next_seq)))
-            self.next_seq += 1
-        return out
+        pending, refused = self._pending, self._refused
+        while True:
+            seq = self.next_seq
+            if seq in pending:
+                out.append((seq, pending.pop(seq)))
+                if refused:
+                    refused.discard(seq)
+            elif pending and seq in refused:
+                walked = self._walked
+                after = walked[1] if walked is not None and walked[0] == seq else seq + 1  # each seq looked at once
+                while after in refused:
+                    after += 1
+                if after not in pending:
+                    self._walked = (seq, after)
+                    return out
+                self._walked = None
+                for passed in range(seq, after):  # the refused seqs right before a valid message
+                    refused.discard(passed)
+                self.refused_passed += after - seq
+                seq = after - 1
+            else:
+                return out
+            self.next_seq = seq + 1
 
     def set_end(self, last_seq: int) -> list[tuple[int, object]]:
         """The stream's last seq is ``last_seq``: returns the held messages past it (refused)."""
         self.last_seq = last_seq
+        self._refused = {s for s in self._refused if s <= last_seq}
         beyond = sorted(s for s in self._pending if s > last_seq)
         return [(s, self._pending.pop(s)) for s in beyond]
 
@@ -102,13 +140,26 @@ class StreamSequencer:
         out = []
         for seq in sorted(s for s in self._pending if s <= upto):
             if seq > self.next_seq:
-                self.missing_runs.append((self.next_seq, seq - 1))
+                self._pass_gap(seq - 1)
             out.append((seq, self._pending.pop(seq)))
             self.next_seq = seq + 1
         if upto >= self.next_seq:
-            self.missing_runs.append((self.next_seq, upto))
-            self.next_seq = upto + 1
+            self._pass_gap(upto)
         return out
+
+    def _pass_gap(self, upto: int) -> None:
+        """Pass the seqs from ``next_seq`` to ``upto``, none of them held: the refused ones as
+        dropped, the rest as missing."""
+        lo = self.next_seq
+        for seq in sorted(s for s in self._refused if lo <= s <= upto):
+            if seq > lo:
+                self.missing_runs.append((lo, seq - 1))
+            self._refused.discard(seq)
+            self.refused_passed += 1
+            lo = seq + 1
+        if lo <= upto:
+            self.missing_runs.append((lo, upto))
+        self.next_seq = upto + 1
 
     @property
     def missing_count(self) -> int:

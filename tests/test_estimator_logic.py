@@ -407,6 +407,42 @@ def test_a_stamp_far_ahead_is_refused_and_the_stream_goes_on():
     assert logic.accounting()["odom"]["consumed"] == len(odom) - 1
 
 
+@pytest.mark.parametrize("method", ["fej", "fastslam2"])
+def test_a_sources_own_refused_message_is_a_drop_that_holds_nothing_up(method):
+    """The source's message of a seq is itself implausible or invalid (its header readable), and
+    no other comes: the stream goes on with the next message, not after thousands held back or
+    at its end, the seq counts as dropped, not as never arrived, and the estimates are those of a
+    run without the message."""
+    inputs = generate_inputs(small_scenario(), KEYS)
+    data = [(k, d) for k, d in inputs if k in (KEYS.odom, KEYS.scan)]
+    eos = [(k, d) for k, d in inputs if "/eos/" in k]
+    odom_at = [i for i, (k, _) in enumerate(data) if k == KEYS.odom][30]
+    scan_at = [i for i, (k, _) in enumerate(data) if k == KEYS.scan][50]
+    victim = decode(Odometry, data[odom_at][1])
+    bad_odom = encode(msgspec.structs.replace(victim, v=1e200))  # implausible
+    seq = decode(RangeBearingScan, data[scan_at][1]).seq
+    bad_scan = b'{"stamp_ns": 1, "seq": %d, "observations": [{"range": null, "bearing": 0}]}' % seq  # invalid
+    refused = {odom_at: (KEYS.odom, bad_odom), scan_at: (KEYS.scan, bad_scan)}
+    without, reference = _feed([x for i, x in enumerate(data) if i not in refused] + eos, method=method)
+    reference += without.end_stream("odom") + without.end_stream("scan")  # their seqs missing, the rest in order
+    assert without.accounting()["odom"]["missing"] == without.accounting()["scan"]["missing"] == 1
+    scenario = small_scenario()
+    scenario.estimator.method = method
+    logic = EstimatorLogic(scenario.estimator, KEYS, scenario.robot.initial_pose)
+    out = []
+    for i, (k, d) in enumerate(data):
+        out += logic.on_input(*refused.get(i, (k, d)))
+        if i - 1 in refused:  # the message after a refused one: nothing waits behind the refused seq
+            assert all(len(sq) == 0 for sq in logic.sequencers.values())
+    for k, d in eos:
+        out += logic.on_eos(k, d)
+    assert out == reference and logic.finished and logic.problems() == []
+    acct = logic.accounting()
+    assert acct["odom"]["dropped"] == acct["scan"]["dropped"] == 1
+    assert acct["odom"]["missing"] == acct["scan"]["missing"] == 0
+    assert sorted(logic.drops.counts) == [f"{KEYS.odom}: implausible input", f"{KEYS.scan}: invalid message"]
+
+
 def test_sightings_of_new_landmarks_beyond_the_limit_are_dropped_and_counted():
     scenario = small_scenario()
     scenario.estimator.limits.max_landmarks = 5
@@ -466,6 +502,9 @@ def test_a_flood_of_a_hundred_thousand_hostile_inputs_leaves_memory_bounded():
         for i in range(100_000):
             if i % 3 == 2:
                 logic.on_input(KEYS.odom, encode(msgspec.structs.replace(real, seq=10**6 + i)))  # far ahead
+            elif i % 300 == 4:  # impossible values claiming seqs ahead: refused seqs remembered, within a bound
+                tiny = RangeBearingScan(stamp_ns=1, seq=i, observations=[], range_std=1e-300)
+                logic.on_input(KEYS.scan, encode(tiny))
             else:
                 wide_scan = i % 300 == 1
                 logic.on_input(KEYS.scan if wide_scan else KEYS.odom, kinds[2] if wide_scan else kinds[i % 2])

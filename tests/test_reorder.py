@@ -96,6 +96,46 @@ def test_giving_up_a_gap_releases_what_waited_behind_it():
     assert sq.take() == [(3, 3), (4, 4)]
 
 
+def test_a_refused_seq_is_passed_as_dropped_once_a_valid_later_message_is_in():
+    """A source's message refused for its content (the estimator counted the drop) holds its
+    stream up only until the next valid message; a valid message of that seq taken before then
+    wins, and junk claiming seqs ahead never displaces the real messages that follow in order."""
+    sq = StreamSequencer(max_ahead=100)
+    sq.offer(0, "a")
+    assert sq.take() == [(0, "a")]
+    sq.refuse(1)
+    assert sq.take() == [] and not sq.has(1)  # a valid seq 1 is still welcome
+    sq.offer(2, "c")
+    assert sq.take() == [(2, "c")] and sq.refused_passed == 1 and sq.missing_runs == []
+    assert sq.offer(1, "b, late") == "duplicate seq"
+    sq.refuse(3)
+    assert sq.offer(3, "d") is None and sq.take() == [(3, "d")] and sq.refused_passed == 1
+    for seq in range(5, 60):  # junk claiming the seqs ahead, before the real ones come
+        sq.refuse(seq)
+    for seq in range(4, 60):
+        assert sq.offer(seq, seq) is None and sq.take() == [(seq, seq)]
+    assert sq.refused_passed == 1
+    sq.refuse(61)
+    sq.refuse(63)
+    sq.offer(64, "h")
+    assert sq.take() == [] and sq.set_end(70) == []
+    assert sq.give_up_gaps() == [(64, "h")]  # 61 and 63 dropped, the others never came
+    assert sq.refused_passed == 3 and sq.missing_runs == [(60, 60), (62, 62), (65, 70)] and sq.complete
+    long = StreamSequencer()
+    long.offer(5000, "far")  # held throughout: take looks along the run of refused seqs once, not each time
+    for seq in range(3000):
+        long.refuse(seq)
+        assert long.take() == []
+    long.offer(3000, "next")
+    assert long.take() == [(3000, "next")] and long.refused_passed == 3000
+    few = StreamSequencer(max_refused=2)  # memory bound: past it a refused seq waits as any hole
+    for seq in (0, 1, 2):
+        few.refuse(seq)
+    few.offer(3, "d")
+    assert few.take() == [] and few.give_up_gaps(2) == [] and few.missing_runs == [(2, 2)]
+    assert few.take() == [(3, "d")] and few.refused_passed == 2
+
+
 def _run(arrivals, last_seq):
     """Arrivals of (stream, seq, stamp) through a sequencer per stream and the merge buffer:
     returns what was released and what was refused, as sets and the release order."""
@@ -110,10 +150,14 @@ def _run(arrivals, last_seq):
                 refused.append((stream, seq, cause))
 
     for stream, seq, stamp in arrivals:
-        cause = seqs[stream].offer(seq, stamp)
-        if cause:
-            refused.append((stream, seq, cause))
-            continue
+        if stamp is None:  # a message refused for its content
+            seqs[stream].refuse(seq)
+            refused.append((stream, seq, "content"))
+        else:
+            cause = seqs[stream].offer(seq, stamp)
+            if cause:
+                refused.append((stream, seq, cause))
+                continue
         accept(stream, seqs[stream].take())
         released += [e.item for e in buf.pop_ready()]
     for stream, sq in seqs.items():
@@ -153,6 +197,35 @@ def test_what_is_accepted_and_its_order_do_not_depend_on_arrival_order(messages,
         got = {q for st_, q in released if st_ == s} | {q for st_, q, c in refused if st_ == s}
         lost = {q for a, b in missing[s] for q in range(a, b + 1)}
         assert got | lost >= set(range(26))  # every seq up to the end is accounted for
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(message, max_size=60), st.lists(st.tuples(st.sampled_from(["odom", "scan"]), st.integers(0, 30)),
+                                                max_size=20), st.randoms(use_true_random=False))
+def test_refused_messages_change_nothing_in_seq_order_whatever_the_interleaving(messages, junk, rnd):
+    """Refused messages (junk claiming any seq, or a source's message refused for its content)
+    among each stream's messages in seq order: every interleaving of the two streams gives the
+    same result, every valid message is taken, and every seq up to the end is taken, passed as
+    refused or missing."""
+    unique = {}
+    for stream, seq, stamp in messages:
+        unique.setdefault((stream, seq), stamp)
+    per = {s: sorted((q, 0, t) for (st_, q), t in unique.items() if st_ == s) for s in ("odom", "scan")}
+    for stream, seq in junk:  # junk just before the real message of its seq (FIFO), or where one would be
+        per[stream].append((seq, -1, None))
+    per = {s: [(s, q, t) for q, _, t in sorted(ms, key=lambda m: m[:2])] for s, ms in per.items()}
+    last = {"odom": 25, "scan": 25}
+    rng = np.random.default_rng(rnd.randrange(2**32))
+    results = [_run([m for _, m in order], last) for order in interleavings(per, rng, 4)]
+    assert all(r == results[0] for r in results)
+    released, refused, missing = results[0]
+    for s in ("odom", "scan"):
+        valid = {q for (st_, q) in unique if st_ == s and q <= 25}
+        by_stamp = {q for st_, q, c in refused if st_ == s and c == "stamp not increasing"}
+        assert {q for st_, q in released if st_ == s} | by_stamp == valid  # none displaced by junk
+        lost = {q for a, b in missing[s] for q in range(a, b + 1)}
+        assert not lost & valid
+        assert valid | lost | {q for st_, q in junk if st_ == s} >= set(range(26))
 
 
 def test_completion_needs_every_seq_up_to_the_end_marker():

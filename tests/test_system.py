@@ -69,6 +69,16 @@ def launch(ns, out, *extra, endpoint=None):
     return proc, endpoint
 
 
+def assert_replays_identical(log, tmp_path):
+    """``zslam replay`` of ``log`` over Zenoh and in-process: each exits 0 with its estimates byte for byte."""
+    for extra in ([], ["--in-process"]):
+        r = tmp_path / f"r{len(extra)}.mcap"
+        res = subprocess.run([*ZSLAM, "replay", str(log), "--out", str(r), *extra], cwd=ROOT, capture_output=True,
+                             text=True, timeout=120)
+        assert res.returncode == 0, res.stderr
+        assert compare(log, r) is None, extra
+
+
 def start(argv, **kw):
     """A zslam command in the background, stopped by PID after the test."""
     proc = subprocess.Popen([*ZSLAM, *argv], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
@@ -166,6 +176,24 @@ def test_same_scenario_twice_gives_identical_logs_and_replays(ns, tmp_path):
         assert res.returncode == 0, res.stderr
         diff = subprocess.run([*ZSLAM, "diff", str(a), str(r)], cwd=ROOT, capture_output=True, text=True)
         assert (diff.returncode, diff.stdout.strip()) == (0, "identical"), extra
+
+
+def test_sightings_the_estimator_refuses_live_are_counted_drops_and_the_run_completes_and_replays(ns, tmp_path):
+    """The sensor's own scans with a sighting past limits.max_range, refused as implausible: the
+    scan stream goes on at once (not held behind each refused seq until its end), launch exits 0
+    with every refused seq counted as a drop, and a replay refuses the same ones."""
+    scenario = tmp_path / "limited.toml"
+    scenario.write_text(SMALL_SCENARIO + "[estimator.limits]\nmax_range = 5.5\n")
+    out = tmp_path / "run.mcap"
+    rc, stdout, err = finish(launch(ns, out, str(scenario), "--rate", "0", "--duration", "12")[0])
+    assert rc == 0 and "complete: every stream gap-free, every input accounted for" in stdout, err
+    diags = [json.loads(d) for k, _, _, d in read_log(out).messages if k == f"{ns}/diag/estimator"]
+    final = next(d for d in diags if d["final"])
+    refused = final["drops"][f"{ns}/scan: implausible input"]
+    scan = final["inputs"]["scan"]
+    assert refused > 0 and scan["dropped"] == refused and scan["missing"] == 0
+    assert scan["consumed"] + scan["dropped"] == scan["last_seq"] + 1
+    assert_replays_identical(out, tmp_path)
 
 
 def test_diff_names_the_first_difference(tmp_path):
@@ -421,12 +449,7 @@ def test_jcbb_with_clutter_replays_byte_identical(ns, tmp_path):
     assert rc == 0, err
     stats = [json.loads(d) for k, _, _, d in read_log(out).messages if k.endswith("/estimate/stats")]
     assert any(None in s["associations"] for s in stats) or any(s["new_landmarks"] for s in stats)
-    for extra in ([], ["--in-process"]):
-        r = tmp_path / f"r{len(extra)}.mcap"
-        res = subprocess.run([*ZSLAM, "replay", str(out), "--out", str(r), *extra], cwd=ROOT, capture_output=True,
-                             text=True, timeout=120)
-        assert res.returncode == 0, res.stderr
-        assert compare(out, r) is None, extra
+    assert_replays_identical(out, tmp_path)
 
 
 def test_launch_view_streams_live_to_a_rerun_file(ns, tmp_path):
