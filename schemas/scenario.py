@@ -226,8 +226,9 @@ def _value_problems(sc: "Scenario") -> list[str]:
     problems = []
     for where, block in (("odometry", (odo.v_std, odo.omega_std)), ("sensor", (sen.range_std, sen.bearing_std))):
         declared = odo.declare_noise if where == "odometry" else sen.declare_noise
-        if any(std < 0 or (declared and std == 0) for std in block):
-            problems.append(f"{where} sigmas must be > 0 (>= 0 with declare_noise = false)")
+        if any(std < 0 or (declared and std < lim.min_std) for std in block):  # the estimator would refuse them
+            problems.append(f"{where} sigmas must be >= estimator.limits.min_std ({lim.min_std}; >= 0 with "
+                            "declare_noise = false)")
     if min(est.v_std, est.omega_std, est.range_std, est.bearing_std) < lim.min_std:
         problems.append(f"estimator v_std, omega_std, range_std and bearing_std must be >= limits.min_std "
                         f"({lim.min_std})")
