@@ -161,7 +161,8 @@ class EstimatorLogic:
             return []
         # only a valid message takes its seq: junk with a plausible header never displaces the
         # real message of that seq, whichever of the two arrives first; a refused one's seq is
-        # passed as dropped once a valid later message is in (StreamSequencer.refuse)
+        # passed as dropped once the valid message next after it in seq order is in
+        # (StreamSequencer.refuse)
         sequencer = self.sequencers[stream]
         msg = decode_or_drop(Odometry if stream == "odom" else RangeBearingScan, key, data, self.drops)
         if msg is None:

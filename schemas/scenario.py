@@ -224,9 +224,9 @@ def _value_problems(sc: "Scenario") -> list[str]:
     """What is wrong with a scenario's sigmas, angles, probabilities, counts and limits (each a phrase)."""
     odo, sen, est, lim = sc.odometry, sc.sensor, sc.estimator, sc.estimator.limits
     problems = []
-    for where, block in (("odometry", (odo.v_std, odo.omega_std)), ("sensor", (sen.range_std, sen.bearing_std))):
-        declared = odo.declare_noise if where == "odometry" else sen.declare_noise
-        if any(std < 0 or (declared and std < lim.min_std) for std in block):  # the estimator would refuse them
+    for where, declared, sigmas in (("odometry", odo.declare_noise, (odo.v_std, odo.omega_std)),
+                                    ("sensor", sen.declare_noise, (sen.range_std, sen.bearing_std))):
+        if any(std < 0 or (declared and std < lim.min_std) for std in sigmas):  # the estimator would refuse them
             problems.append(f"{where} sigmas must be >= estimator.limits.min_std ({lim.min_std}; >= 0 with "
                             "declare_noise = false)")
     if min(est.v_std, est.omega_std, est.range_std, est.bearing_std) < lim.min_std:
