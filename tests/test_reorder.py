@@ -96,7 +96,7 @@ def test_giving_up_a_gap_releases_what_waited_behind_it():
     assert sq.take() == [(3, 3), (4, 4)]
 
 
-def test_a_refused_seq_is_passed_as_dropped_once_a_valid_later_message_is_in():
+def test_a_refused_seq_is_passed_as_dropped_once_the_next_valid_message_is_in():
     """A source's message refused for its content (the estimator counted the drop) holds its
     stream up only until the next valid message; a valid message of that seq taken before then
     wins, and junk claiming seqs ahead never displaces the real messages that follow in order."""
