@@ -156,15 +156,16 @@ class EstimatorLogic:
         if self.finished:
             self.drops.drop(key, "after end of stream")
             return []
-        if len(data) > self.cfg.limits.max_message_bytes:  # decoding it would cost its size many times over
-            self.drops.drop(key, "message too large", f"{len(data)} bytes > limits.max_message_bytes")
-            return []
         # only a valid message takes its seq: junk with a plausible header never displaces the
         # real message of that seq, whichever of the two arrives first; a refused one's seq is
         # passed as dropped once the valid message next after it in seq order is in
         # (StreamSequencer.refuse)
         sequencer = self.sequencers[stream]
-        msg = decode_or_drop(Odometry if stream == "odom" else RangeBearingScan, key, data, self.drops)
+        if len(data) > self.cfg.limits.max_message_bytes:  # decoding it would cost its size many times over
+            self.drops.drop(key, "message too large", f"{len(data)} bytes > limits.max_message_bytes")
+            msg = None  # its header alone is read: one pass over the bytes, no objects built
+        else:
+            msg = decode_or_drop(Odometry if stream == "odom" else RangeBearingScan, key, data, self.drops)
         if msg is None:
             seq = _header_seq(data)
             if seq is None:

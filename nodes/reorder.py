@@ -5,8 +5,8 @@
    duplicate, a seq past the stream's end marker or too far ahead of the next one is refused. So
    what is accepted depends only on which messages a stream carried, not on when they arrived.
    A seq that never comes is *missing*: it is named once the stream is declared ended. A seq
-   whose only message was refused (a counted drop: implausible, or invalid with a readable
-   header) is passed as dropped once the valid message that comes next in seq order is in: over
+   whose only message was refused (a counted drop: implausible, invalid or too large, its
+   header readable) is passed as dropped once the valid message that comes next in seq order is in: over
    a FIFO transport the seq's own message, had there been a valid one, would have come first.
 2. :class:`ReorderBuffer` merges the sequenced streams in ``(stamp_ns, stream rank, seq)`` order,
    odom ranked before scan. Each stream's accepted stamps strictly increase; an event is released

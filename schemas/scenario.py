@@ -85,7 +85,7 @@ class Limits(Strict):
     min_std: float = 1e-9  # any sigma a message declares [m, rad, m/s, rad/s]: its square stays a normal number
     landmark_ids: tuple[int, int] = (0, 2**31 - 1)  # the ids a sighting may carry, inclusive
     max_observations: int = 10_000  # per scan
-    max_message_bytes: int = 4 << 20  # an input larger than this is refused before it is decoded
+    max_message_bytes: int = 4 << 20  # an input larger than this is refused undecoded (its header alone read)
     max_landmarks: int = 5_000  # in the state (known ids): sightings of new ids beyond are dropped
     max_stamp_lead: float = 3600.0  # [s] a stamp this far past its stream's last one is refused
     input_queue: int = 4096  # inputs waiting per stream before Zenoh is back-pressured

@@ -409,25 +409,29 @@ def test_a_stamp_far_ahead_is_refused_and_the_stream_goes_on():
 
 @pytest.mark.parametrize("method", ["fej", "fastslam2"])
 def test_a_sources_own_refused_message_is_a_drop_that_holds_nothing_up(method):
-    """The source's message of a seq is itself implausible or invalid (its header readable), and
-    no other comes: the stream goes on with the next message, not after thousands held back or
-    at its end, the seq counts as dropped, not as never arrived, and the estimates are those of a
-    run without the message."""
+    """The source's message of a seq is itself implausible, invalid (its header readable) or
+    over limits.max_message_bytes, and no other comes: the stream goes on with the next message,
+    not after thousands held back or at its end, the seq counts as dropped, not as never arrived,
+    and the estimates are those of a run without the message."""
     inputs = generate_inputs(small_scenario(), KEYS)
     data = [(k, d) for k, d in inputs if k in (KEYS.odom, KEYS.scan)]
     eos = [(k, d) for k, d in inputs if "/eos/" in k]
     odom_at = [i for i, (k, _) in enumerate(data) if k == KEYS.odom][30]
-    scan_at = [i for i, (k, _) in enumerate(data) if k == KEYS.scan][50]
+    scan_at, big_at = [i for i, (k, _) in enumerate(data) if k == KEYS.scan][50:52]
     victim = decode(Odometry, data[odom_at][1])
     bad_odom = encode(msgspec.structs.replace(victim, v=1e200))  # implausible
     seq = decode(RangeBearingScan, data[scan_at][1]).seq
     bad_scan = b'{"stamp_ns": 1, "seq": %d, "observations": [{"range": null, "bearing": 0}]}' % seq  # invalid
-    refused = {odom_at: (KEYS.odom, bad_odom), scan_at: (KEYS.scan, bad_scan)}
+    limit = 4096
+    assert max(len(d) for _, d in data) < limit
+    big_scan = data[big_at][1] + b" " * limit  # the source's own scan, valid but over the limit
+    refused = {odom_at: (KEYS.odom, bad_odom), scan_at: (KEYS.scan, bad_scan), big_at: (KEYS.scan, big_scan)}
     without, reference = _feed([x for i, x in enumerate(data) if i not in refused] + eos, method=method)
     reference += without.end_stream("odom") + without.end_stream("scan")  # their seqs missing, the rest in order
-    assert without.accounting()["odom"]["missing"] == without.accounting()["scan"]["missing"] == 1
+    assert without.accounting()["odom"]["missing"] == 1 and without.accounting()["scan"]["missing"] == 2
     scenario = small_scenario()
     scenario.estimator.method = method
+    scenario.estimator.limits.max_message_bytes = limit
     logic = EstimatorLogic(scenario.estimator, KEYS, scenario.robot.initial_pose)
     out = []
     for i, (k, d) in enumerate(data):
@@ -438,9 +442,10 @@ def test_a_sources_own_refused_message_is_a_drop_that_holds_nothing_up(method):
         out += logic.on_eos(k, d)
     assert out == reference and logic.finished and logic.problems() == []
     acct = logic.accounting()
-    assert acct["odom"]["dropped"] == acct["scan"]["dropped"] == 1
+    assert acct["odom"]["dropped"] == 1 and acct["scan"]["dropped"] == 2
     assert acct["odom"]["missing"] == acct["scan"]["missing"] == 0
-    assert sorted(logic.drops.counts) == [f"{KEYS.odom}: implausible input", f"{KEYS.scan}: invalid message"]
+    assert sorted(logic.drops.counts) == [f"{KEYS.odom}: implausible input", f"{KEYS.scan}: invalid message",
+                                          f"{KEYS.scan}: message too large"]
 
 
 def test_sightings_of_new_landmarks_beyond_the_limit_are_dropped_and_counted():
