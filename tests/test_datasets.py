@@ -116,6 +116,12 @@ def test_victoria_park_import_and_bad_lines(tmp_path):
     bad.write_text("\n".join(text) + "\n")
     with pytest.raises(DatasetError, match=r"vp.txt:8: ODOMETRY needs 11 fields, got 4"):
         import_victoria_park(bad)
+    for line, error in [("ODOMETRY 6 seven 0.1 0 0 1e-4 0 0 4e-6 0 4e-6", r"vp.txt:8: not a whole number: 'seven'"),
+                        ("ODOMETRY 6 7 0.1 0 0 1e-4 0 0 4e-6 0 x", r"vp.txt:8: not a number: 'x'")]:
+        text[7] = line
+        bad.write_text("\n".join(text) + "\n")
+        with pytest.raises(DatasetError, match=error):
+            import_victoria_park(bad)
 
 
 def test_se2_alignment_recovers_a_rigid_transform():
@@ -170,6 +176,14 @@ def test_eval_on_a_real_slice_matches_evo(tmp_path):
      r"barcode \(misread, dropped\) 2\)"),
     ("Robot1_Odometry.dat", "1248444187.3 0.1 0.0\n1e30 0.1 0.0\n", r"Robot1_Odometry.dat:2: time 1e30 s out of range"),
     ("Robot1_Odometry.dat", b"1248444187.3 0.1 0.0\n\xff\xfe 0.1 0.0\n", r"Robot1_Odometry.dat:2: not text"),
+    ("Barcodes.dat", "# header only\n", r"Barcodes.dat: no barcode rows"),
+    ("Barcodes.dat", "1 5\n2 14\n1 41\n", r"Barcodes.dat:3: subject 1 listed again \(first on line 1\)"),
+    ("Barcodes.dat", "1 5\n2 5\n", r"Barcodes.dat:2: barcode 5 is also subject 1's"),
+    ("Barcodes.dat", "1 5.5\n", r"Barcodes.dat:1: barcode '5.5' is not a whole number"),
+    ("Landmark_Groundtruth.dat", "6 1.0 2.0 0 0\n6 1.5 2.0 0 0\n",
+     r"Landmark_Groundtruth.dat:2: subject 6 listed again \(first on line 1\)"),
+    ("Robot1_Measurement.dat", "1248444200.000 14.5 3.0 0.1\n",
+     r"Robot1_Measurement.dat:1: barcode '14.5' is not a whole number"),
 ])
 def test_bad_mrclam_files_are_one_line_errors_naming_file_and_line(tmp_path, name, content, error):
     d = tmp_path / "m"
@@ -177,6 +191,17 @@ def test_bad_mrclam_files_are_one_line_errors_naming_file_and_line(tmp_path, nam
     (d / name).write_bytes(content if isinstance(content, bytes) else content.encode())
     with pytest.raises(DatasetError, match=error):
         import_mrclam(d, 1)
+
+
+def test_a_byte_order_mark_is_not_part_of_the_first_line(tmp_path):
+    """A file saved by a Windows editor starts with a UTF-8 byte order mark: the import is the same."""
+    d = tmp_path / "m"
+    shutil.copytree(MRCLAM, d)
+    before = import_mrclam(d, 1)
+    for name in ("Barcodes.dat", "Landmark_Groundtruth.dat", "Robot1_Odometry.dat", "Robot1_Measurement.dat"):
+        (d / name).write_bytes(b"\xef\xbb\xbf" + (MRCLAM / name).read_bytes())
+    after = import_mrclam(d, 1)
+    assert after.messages == before.messages and after.counts == before.counts
 
 
 def test_bad_victoria_park_arguments_and_zero_covariances_are_refused_and_leave_no_log(tmp_path):

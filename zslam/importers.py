@@ -107,10 +107,11 @@ def _open(path: pathlib.Path):
 
 
 def _lines(f, path: pathlib.Path):
-    """(line number, text) of a file read as bytes: a line that is not UTF-8 is named."""
+    """(line number, text) of a file read as bytes: a line that is not UTF-8 is named; a byte
+    order mark (a Windows editor's) is not part of the first line."""
     for lineno, raw in enumerate(f, 1):
         try:
-            yield lineno, raw.decode("utf-8")
+            yield lineno, raw.decode("utf-8-sig" if lineno == 1 else "utf-8")
         except UnicodeDecodeError:
             raise DatasetError(f"{path.name}:{lineno}: not text (bytes that are not UTF-8)") from None
 
@@ -142,13 +143,44 @@ class MrclamRun:
     counts: dict
 
 
+def _id(text: str, path: pathlib.Path, lineno: int, what: str) -> int:
+    """A subject or barcode number (a finite number already): it must be a whole number."""
+    value = float(text)
+    if not value.is_integer():
+        raise DatasetError(f"{path.name}:{lineno}: {what} {text!r} is not a whole number")
+    return int(value)
+
+
+def _id_table(path: pathlib.Path, ncols: int, what: str, rows: str) -> dict:
+    """The rows of a table keyed by the id in its first column, each id once: id -> (line, rest);
+    ``rows``: what the rows are, for the error of a table with none."""
+    out: dict = {}
+    for lineno, (key, *rest) in _rows(path, ncols):
+        k = _id(key, path, lineno, what)
+        if k in out:
+            raise DatasetError(f"{path.name}:{lineno}: {what} {k} listed again (first on line {out[k][0]})")
+        out[k] = (lineno, rest)
+    if not out:
+        raise DatasetError(f"{path}: no {rows} rows")
+    return out
+
+
 def read_landmark_truth(path) -> dict:
     """An MRCLAM Landmark_Groundtruth.dat: subject -> (x, y)."""
-    path = pathlib.Path(path)
-    landmarks = {int(float(s)): (float(x), float(y)) for _, (s, x, y, _sx, _sy) in _rows(path, 5)}
-    if not landmarks:
-        raise DatasetError(f"{path}: no landmark rows")
-    return landmarks
+    rows = _id_table(pathlib.Path(path), 5, "subject", "landmark")
+    return {s: (float(x), float(y)) for s, (_, (x, y, _sx, _sy)) in rows.items()}
+
+
+def read_barcodes(path: pathlib.Path) -> dict:
+    """An MRCLAM Barcodes.dat: barcode -> subject, each barcode and each subject once."""
+    by_subject = _id_table(path, 2, "subject", "barcode")
+    barcodes: dict = {}
+    for subject, (lineno, (code,)) in by_subject.items():
+        b = _id(code, path, lineno, "barcode")
+        if b in barcodes:
+            raise DatasetError(f"{path.name}:{lineno}: barcode {b} is also subject {barcodes[b]}'s")
+        barcodes[b] = subject
+    return barcodes
 
 
 def run_name(directory: pathlib.Path, robot: int) -> str:
@@ -165,7 +197,7 @@ def read_mrclam(directory, robot: int, progress=None) -> MrclamRun:
         raise DatasetError(f"not a directory: {d}")
     counts: dict = {}
     count = lambda what: counts.__setitem__(what, counts.get(what, 0) + 1)
-    barcode_to_subject = {int(float(b)): int(float(s)) for _, (s, b) in _rows(d / "Barcodes.dat", 2)}
+    barcode_to_subject = read_barcodes(d / "Barcodes.dat")
     landmarks = read_landmark_truth(d / "Landmark_Groundtruth.dat")
     robot_subjects = set(barcode_to_subject.values()) - set(landmarks)
 
@@ -180,7 +212,7 @@ def read_mrclam(directory, robot: int, progress=None) -> MrclamRun:
         for lineno, (t, x, y, th) in table("Groundtruth", 4)[1]:
             ns = _ns(t, gt_path, lineno)
             if gt_t and ns <= gt_t[-1]:
-                count("ground truth rows with a repeated time (dropped)")
+                count("ground truth rows timed at or before the row before (dropped)")
                 continue
             gt_t.append(ns)
             gt.append((float(x), float(y), wrap_angle(float(th))))
@@ -193,7 +225,7 @@ def read_mrclam(directory, robot: int, progress=None) -> MrclamRun:
     scans: dict[int, list[tuple[float, float, int]]] = {}
     for lineno, (t, code, r, b) in ms_rows:
         ns = _ns(t, ms_path, lineno)
-        subject = barcode_to_subject.get(int(float(code)))
+        subject = barcode_to_subject.get(_id(code, ms_path, lineno, "barcode"))
         if subject is None:
             count("measurements of an unknown barcode (misread, dropped)")
         elif subject in robot_subjects:
@@ -211,7 +243,7 @@ def read_mrclam(directory, robot: int, progress=None) -> MrclamRun:
     for lineno, (t, v, w) in od_rows:
         ns = _ns(t, od_path, lineno)
         if od_t and ns <= od_t[-1]:
-            count("odometry rows with a repeated time (dropped)")
+            count("odometry rows timed at or before the row before (dropped)")
             continue
         od_t.append(ns)
         od_u.append((float(v), float(w)))
@@ -404,6 +436,23 @@ odometry_noise_windows = {toml_value(list(noise_windows))}
 """
 
 
+def _whole(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"not a whole number: {text!r}") from None
+
+
+def _reals(texts) -> list[float]:
+    out = []
+    for t in texts:
+        try:
+            out.append(float(t))
+        except ValueError:
+            raise ValueError(f"not a number: {t!r}") from None
+    return out
+
+
 def import_victoria_park(path, step_s: float = 0.1, progress=None, keys: Keys = Keys("zslam"),
                          odometry_noise_scale: float = 3.0) -> ImportResult:
     """``odometry_noise_scale`` multiplies the file's odometry sigmas. They are a smoother's
@@ -429,8 +478,8 @@ def import_victoria_park(path, step_s: float = 0.1, progress=None, keys: Keys = 
                 if kind == "ODOMETRY":
                     if len(parts) != 12:
                         raise ValueError(f"ODOMETRY needs 11 fields, got {len(parts) - 1}")
-                    i, j = int(parts[1]), int(parts[2])
-                    dx, dy, dth, cxx, _cxy, _cxt, cyy, _cyt, ctt = map(float, parts[3:])
+                    i, j = _whole(parts[1]), _whole(parts[2])
+                    dx, dy, dth, cxx, _cxy, _cxt, cyy, _cyt, ctt = _reals(parts[3:])
                     if i != last_pose:  # pose and landmark ids share one space: j need not be i + 1
                         raise ValueError(f"odometry {i}->{j} does not continue from pose {last_pose}")
                     if not all(map(math.isfinite, (dx, dy, dth, cxx, cyy, ctt))):
@@ -451,8 +500,8 @@ def import_victoria_park(path, step_s: float = 0.1, progress=None, keys: Keys = 
                 elif kind == "LANDMARK":
                     if len(parts) != 8:
                         raise ValueError(f"LANDMARK needs 7 fields, got {len(parts) - 1}")
-                    i, lid = int(parts[1]), int(parts[2])
-                    x, y, cxx, _cxy, cyy = map(float, parts[3:])
+                    i, lid = _whole(parts[1]), _whole(parts[2])
+                    x, y, cxx, _cxy, cyy = _reals(parts[3:])
                     if i != last_pose:
                         raise ValueError(f"sighting from pose {i} but the last pose is {last_pose}")
                     r = math.hypot(x, y)
