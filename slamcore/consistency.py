@@ -1,6 +1,7 @@
 """Filter consistency statistics: NEES and NIS with their chi-square acceptance bounds."""
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.special import chdtri
@@ -47,26 +48,71 @@ def covariance_ellipse(mean, cov2, sigma: float = 2.0, points: int = 36) -> np.n
     return np.asarray(mean, dtype=float) + sigma * (circle * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T
 
 
-def ring_run(seed: int, steps: int, configs: dict, dt: float = 0.1) -> dict:
-    """One seeded Monte-Carlo run: a robot on a 5 m circle (1 m/s, 0.2 rad/s) among
-    :func:`~slamcore.simulation.ring_world` landmarks, seen by a 6 m, 180-degree sensor, known
+@dataclass(frozen=True)
+class MonteCarloWorld:
+    """Where a consistency run drives: ``path`` "ring" (a 5 m circle at 1 m/s and 0.2 rad/s among
+    :func:`~slamcore.simulation.ring_world` landmarks, some on the path), "waypoints" (random
+    waypoints, :func:`~slamcore.simulation.waypoint_controls`) or "figure8" (circles at
+    ``max_turn_rate``, alternately left and right), the latter two among ``landmarks`` uniform in
+    the square of ``half_width``; the range-bearing sensor's range and field of view."""
+
+    path: str = "ring"
+    landmarks: int = 20
+    half_width: float = 10.0
+    max_range: float = 6.0
+    fov: float = math.pi
+    speed: float = 1.0
+    max_turn_rate: float = 0.2
+
+
+# The ring, and worlds unlike it: few landmarks (long blind stretches), a narrow field of view,
+# fast turns, many landmarks close together, a long-range sensor seeing all round.
+WORLDS = {
+    "ring": MonteCarloWorld(),
+    "sparse": MonteCarloWorld("waypoints", 6, 10.0, speed=0.8, max_turn_rate=0.5),
+    "narrow-fov": MonteCarloWorld("waypoints", 30, 8.0, 10.0, math.pi / 3, 0.8, 0.5),
+    "fast-turns": MonteCarloWorld("figure8", 20, 6.0, max_turn_rate=1.0),
+    "dense": MonteCarloWorld("waypoints", 60, 5.0, 4.0, speed=0.6, max_turn_rate=0.6),
+    "long-range": MonteCarloWorld("waypoints", 15, 15.0, 20.0, 2.0 * math.pi, 1.0, 0.4),
+}
+
+
+def consistency_run(seed: int, steps: int, configs: dict, dt: float = 0.1,
+                    world: MonteCarloWorld = WORLDS["ring"]) -> dict:
+    """One seeded Monte-Carlo run in ``world`` (by default the ring: a robot on a 5 m circle among
+    landmarks some of which are on its path, seen by a 6 m, 180-degree sensor), known
     association, through one EKF per config (name -> FilterConfig) on the same data, noise as the
     configs declare (the first's). Per config: pose NEES and position error at every step, and the
     final joint map NEES with its dof: of the published covariance (``map_nees``,
     :meth:`~slamcore.ekf.EkfSlam.slam_state`) and of the filter's own (``map_nees_filter``)."""
     from slamcore.ekf import EkfSlam, Observation
-    from slamcore.simulation import Command, RobotSim, SensorModel, ring_world, simulate_scan
+    from slamcore.simulation import (
+        Command,
+        RobotSim,
+        SensorModel,
+        figure_eight_controls,
+        ring_world,
+        simulate_scan,
+        waypoint_controls,
+    )
 
+    if world.path not in ("ring", "waypoints", "figure8"):
+        raise ValueError(f"unknown path {world.path!r}: ring, waypoints or figure8")
     rng = np.random.default_rng(seed)
-    lms = ring_world(rng)
     c0 = next(iter(configs.values()))
-    start = (0.0, -5.0, 0.0)
+    if world.path == "ring":
+        lms, start, controls = ring_world(rng), (0.0, -5.0, 0.0), None
+    else:
+        lms, start = rng.uniform(-world.half_width, world.half_width, (world.landmarks, 2)), (0.0, 0.0, 0.0)
+        controls = (figure_eight_controls(steps, dt, world.speed, world.max_turn_rate) if world.path == "figure8" else
+                    waypoint_controls(rng, steps, dt, 0.8 * world.half_width, world.speed, world.max_turn_rate, start))
     robot = RobotSim(start, [Command(1e9, 1.0, 0.2)], False, c0.v_std, c0.omega_std, rng)
-    sensor = SensorModel(max_range=6.0, fov=math.pi, range_std=c0.range_std, bearing_std=c0.bearing_std)
+    sensor = SensorModel(max_range=world.max_range, fov=world.fov, range_std=c0.range_std,
+                         bearing_std=c0.bearing_std)
     filters = {name: EkfSlam(cfg, start) for name, cfg in configs.items()}
     out = {name: {"nees": np.empty(steps), "err": np.empty(steps)} for name in configs}
     for k in range(steps):
-        v, w = robot.step(k * dt, dt)
+        v, w = robot.step(k * dt, dt) if controls is None else robot.drive(*controls[k], dt)
         obs = [Observation(r, b, lid) for r, b, lid, _ in simulate_scan(sensor, robot.pose, lms, range(len(lms)), rng)]
         for name, f in filters.items():
             f.predict(v, w, dt)

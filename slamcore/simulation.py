@@ -65,7 +65,10 @@ class RobotSim:
 
     def step(self, t_start: float, dt: float) -> tuple[float, float]:
         """Drive over (t_start, t_start + dt]; returns the noisy odometry (v, omega)."""
-        v, omega = command_at(self.commands, t_start, self.repeat)
+        return self.drive(*command_at(self.commands, t_start, self.repeat), dt)
+
+    def drive(self, v: float, omega: float, dt: float) -> tuple[float, float]:
+        """Drive (v, omega) for dt, whatever the schedule says; returns the noisy odometry."""
         self.pose = motion(self.pose, v, omega, dt)
         noise = self.rng.normal(0.0, 1.0, 2)
         return v + self.v_std * noise[0], omega + self.omega_std * noise[1]
@@ -147,6 +150,30 @@ def ring_world(rng: np.random.Generator, count: int = 20, radius: float = 5.0) -
     angles = np.linspace(0, 2 * np.pi, count, endpoint=False)
     r = np.where(np.arange(count) % 4 == 0, radius + rng.uniform(-0.15, 0.15, count), rng.uniform(2.0, 8.0, count))
     return np.stack([r * np.cos(angles), r * np.sin(angles)], axis=1)
+
+
+def waypoint_controls(rng: np.random.Generator, steps: int, dt: float, half_width: float, speed: float,
+                      max_turn_rate: float, start) -> list[tuple[float, float]]:
+    """The (v, omega) of each step of a robot steering from ``start`` at random waypoints in the
+    square of ``half_width`` about the origin (a new one within 1 m of the last): turning at
+    twice its heading error up to ``max_turn_rate``, slowing in turns to 0.2 of ``speed``."""
+    pose = np.array(start, dtype=float)
+    goal = rng.uniform(-half_width, half_width, 2)
+    out = []
+    for _ in range(steps):
+        if math.hypot(goal[0] - pose[0], goal[1] - pose[1]) < 1.0:
+            goal = rng.uniform(-half_width, half_width, 2)
+        err = wrap_angle(math.atan2(goal[1] - pose[1], goal[0] - pose[0]) - pose[2])
+        v, omega = speed * max(0.2, math.cos(err)), max(-max_turn_rate, min(max_turn_rate, 2.0 * err))
+        out.append((v, omega))
+        pose = motion(pose, v, omega, dt)
+    return out
+
+
+def figure_eight_controls(steps: int, dt: float, speed: float, turn_rate: float) -> list[tuple[float, float]]:
+    """Full circles at ``turn_rate``, alternately left and right."""
+    per_circle = max(1, int(2.0 * math.pi / abs(turn_rate) / dt))
+    return [(speed, turn_rate if (k // per_circle) % 2 == 0 else -turn_rate) for k in range(steps)]
 
 
 def sightings_of(rows, r_std: float, b_std: float) -> Sightings:

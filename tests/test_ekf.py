@@ -9,7 +9,7 @@ from nodes.estimator import filter_config
 from schemas.scenario import Estimator
 from slamcore import EkfSlam, FilterConfig, Observation, motion, observe
 from slamcore.angles import wrap_angle
-from slamcore.consistency import chi2_bounds, chi2_quantile, nees, pose_error, ring_run
+from slamcore.consistency import WORLDS, chi2_bounds, chi2_quantile, consistency_run, nees, pose_error
 from slamcore.ekf import _constrain_observability
 from tests import seed_reference as seed
 
@@ -499,7 +499,7 @@ def test_the_default_estimator_stays_consistent_with_landmarks_on_the_path():
     runs, steps = 8, 2000
     default = filter_config(Estimator(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02, gate_prob=None))
     plain = FilterConfig(**{**default.__dict__, "constrain_when_first_estimate_off": 0.0})
-    out = [ring_run(seed_, steps, {"default": default, "fej": plain}) for seed_ in range(runs)]
+    out = [consistency_run(seed_, steps, {"default": default, "fej": plain}) for seed_ in range(runs)]
     lo, hi = chi2_bounds(3, runs)
     mean_nees = {name: np.mean([r[name]["nees"] for r in out], axis=0) for name in ("default", "fej")}
     assert lo <= mean_nees["default"].mean() <= hi, mean_nees["default"].mean()
@@ -511,6 +511,26 @@ def test_the_default_estimator_stays_consistent_with_landmarks_on_the_path():
     own = np.mean([r["default"]["map_nees_filter"] for r in out])
     assert mlo <= published <= mhi, (published, mlo, mhi)
     assert abs(published - dof) < abs(own - dof), (published, own)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("world", ["sparse", "narrow-fov", "fast-turns", "long-range"])
+def test_the_default_estimator_stays_consistent_in_worlds_unlike_the_ring(world):
+    """Seeded runs in worlds the default was not chosen on (slamcore.consistency.WORLDS): six
+    landmarks and long blind stretches, a 60-degree field of view, full circles at 1 rad/s either
+    way, a 20 m sensor seeing all round. The time-averaged pose NEES, the share of steps in its
+    band and the map NEES per dof (over the landmarks each run saw) lie in their 95% bands."""
+    runs, steps = 10, 1500
+    default = filter_config(Estimator(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02, gate_prob=None))
+    out = [consistency_run(seed_, steps, {"default": default}, world=WORLDS[world])["default"] for seed_ in range(runs)]
+    lo, hi = chi2_bounds(3, runs)
+    mean_nees = np.mean([r["nees"] for r in out], axis=0)
+    assert lo <= mean_nees.mean() <= hi, mean_nees.mean()
+    assert np.mean((mean_nees >= lo) & (mean_nees <= hi)) >= 0.9
+    dof = sum(r["map_dof"] for r in out)
+    mlo, mhi = chi2_bounds(1, dof)  # the runs' map NEES summed is chi-square on their summed dof
+    published = sum(r["map_nees"] for r in out) / dof
+    assert mlo <= published <= mhi, (published, mlo, mhi)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
