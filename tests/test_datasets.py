@@ -182,6 +182,8 @@ def test_eval_on_a_real_slice_matches_evo(tmp_path):
     ("Barcodes.dat", "1 5.5\n", r"Barcodes.dat:1: barcode '5.5' is not a whole number"),
     ("Landmark_Groundtruth.dat", "6 1.0 2.0 0 0\n6 1.5 2.0 0 0\n",
      r"Landmark_Groundtruth.dat:2: subject 6 listed again \(first on line 1\)"),
+    ("Robot1_Odometry.dat", "1248444187.3,0.1,0.0\n",
+     r"Robot1_Odometry.dat:1: expected 3 columns, got 1 \(columns are separated by whitespace, not commas\)"),
     ("Robot1_Measurement.dat", "1248444200.000 14.5 3.0 0.1\n",
      r"Robot1_Measurement.dat:1: barcode '14.5' is not a whole number"),
 ])

@@ -84,7 +84,8 @@ def _rows(path: pathlib.Path, ncols: int, progress=None):
                 continue
             parts = s.split()
             if len(parts) != ncols:
-                raise DatasetError(f"{path.name}:{lineno}: expected {ncols} columns, got {len(parts)}")
+                hint = " (columns are separated by whitespace, not commas)" if "," in s else ""
+                raise DatasetError(f"{path.name}:{lineno}: expected {ncols} columns, got {len(parts)}{hint}")
             for p in parts:
                 try:
                     if not math.isfinite(float(p)):
