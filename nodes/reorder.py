@@ -6,8 +6,9 @@
    what is accepted depends only on which messages a stream carried, not on when they arrived.
    A seq that never comes is *missing*: it is named once the stream is declared ended. A seq
    whose only message was refused (a counted drop: implausible, invalid or too large, its
-   header readable) is passed as dropped once the valid message that comes next in seq order is in: over
-   a FIFO transport the seq's own message, had there been a valid one, would have come first.
+   header readable) is passed as dropped once the valid message that comes next in seq order
+   is in: over a FIFO transport the seq's own message, had there been a valid one, would have
+   come first.
 2. :class:`ReorderBuffer` merges the sequenced streams in ``(stamp_ns, stream rank, seq)`` order,
    odom ranked before scan. Each stream's accepted stamps strictly increase; an event is released
    once every other stream's watermark (its last stamp) has reached the event's stamp, or that

@@ -64,6 +64,10 @@ class MonteCarloWorld:
     speed: float = 1.0
     max_turn_rate: float = 0.2
 
+    def __post_init__(self):
+        if self.path not in ("ring", "waypoints", "figure8"):
+            raise ValueError(f"unknown path {self.path!r}: ring, waypoints or figure8")
+
 
 # The ring, and worlds unlike it: few landmarks (long blind stretches), a narrow field of view,
 # fast turns, many landmarks close together, a long-range sensor seeing all round.
@@ -96,8 +100,6 @@ def consistency_run(seed: int, steps: int, configs: dict, dt: float = 0.1,
         waypoint_controls,
     )
 
-    if world.path not in ("ring", "waypoints", "figure8"):
-        raise ValueError(f"unknown path {world.path!r}: ring, waypoints or figure8")
     rng = np.random.default_rng(seed)
     c0 = next(iter(configs.values()))
     if world.path == "ring":
@@ -106,7 +108,7 @@ def consistency_run(seed: int, steps: int, configs: dict, dt: float = 0.1,
         lms, start = rng.uniform(-world.half_width, world.half_width, (world.landmarks, 2)), (0.0, 0.0, 0.0)
         controls = (figure_eight_controls(steps, dt, world.speed, world.max_turn_rate) if world.path == "figure8" else
                     waypoint_controls(rng, steps, dt, 0.8 * world.half_width, world.speed, world.max_turn_rate, start))
-    robot = RobotSim(start, [Command(1e9, 1.0, 0.2)], False, c0.v_std, c0.omega_std, rng)
+    robot = RobotSim(start, [Command(1e9, 1.0, 0.2)] if controls is None else [], False, c0.v_std, c0.omega_std, rng)
     sensor = SensorModel(max_range=world.max_range, fov=world.fov, range_std=c0.range_std,
                          bearing_std=c0.bearing_std)
     filters = {name: EkfSlam(cfg, start) for name, cfg in configs.items()}

@@ -116,7 +116,7 @@ def test_victoria_park_import_and_bad_lines(tmp_path):
     bad.write_text("\n".join(text) + "\n")
     with pytest.raises(DatasetError, match=r"vp.txt:8: ODOMETRY needs 11 fields, got 4"):
         import_victoria_park(bad)
-    for line, error in [("ODOMETRY 6 seven 0.1 0 0 1e-4 0 0 4e-6 0 4e-6", r"vp.txt:8: not a whole number: 'seven'"),
+    for line, error in [("ODOMETRY 6 seven 0.1 0 0 1e-4 0 0 4e-6 0 4e-6", r"vp.txt:8: pose 'seven' is not a whole"),
                         ("ODOMETRY 6 7 0.1 0 0 1e-4 0 0 4e-6 0 x", r"vp.txt:8: not a number: 'x'")]:
         text[7] = line
         bad.write_text("\n".join(text) + "\n")

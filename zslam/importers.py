@@ -144,12 +144,27 @@ class MrclamRun:
     counts: dict
 
 
-def _id(text: str, path: pathlib.Path, lineno: int, what: str) -> int:
-    """A subject or barcode number (a finite number already): it must be a whole number."""
-    value = float(text)
+def _whole(text: str, what: str) -> int:
+    """An id written as an integer, or as a number with no fraction ("5.0"); ValueError if not."""
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
     if not value.is_integer():
-        raise DatasetError(f"{path.name}:{lineno}: {what} {text!r} is not a whole number")
+        raise ValueError(f"{what} {text!r} is not a whole number")
     return int(value)
+
+
+def _id(text: str, path: pathlib.Path, lineno: int, what: str) -> int:
+    """:func:`_whole`, its error naming the file and line."""
+    try:
+        return _whole(text, what)
+    except ValueError as exc:
+        raise DatasetError(f"{path.name}:{lineno}: {exc}") from None
 
 
 def _id_table(path: pathlib.Path, ncols: int, what: str, rows: str) -> dict:
@@ -437,13 +452,6 @@ odometry_noise_windows = {toml_value(list(noise_windows))}
 """
 
 
-def _whole(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise ValueError(f"not a whole number: {text!r}") from None
-
-
 def _reals(texts) -> list[float]:
     out = []
     for t in texts:
@@ -479,7 +487,7 @@ def import_victoria_park(path, step_s: float = 0.1, progress=None, keys: Keys = 
                 if kind == "ODOMETRY":
                     if len(parts) != 12:
                         raise ValueError(f"ODOMETRY needs 11 fields, got {len(parts) - 1}")
-                    i, j = _whole(parts[1]), _whole(parts[2])
+                    i, j = _whole(parts[1], "pose"), _whole(parts[2], "pose")
                     dx, dy, dth, cxx, _cxy, _cxt, cyy, _cyt, ctt = _reals(parts[3:])
                     if i != last_pose:  # pose and landmark ids share one space: j need not be i + 1
                         raise ValueError(f"odometry {i}->{j} does not continue from pose {last_pose}")
@@ -501,7 +509,7 @@ def import_victoria_park(path, step_s: float = 0.1, progress=None, keys: Keys = 
                 elif kind == "LANDMARK":
                     if len(parts) != 8:
                         raise ValueError(f"LANDMARK needs 7 fields, got {len(parts) - 1}")
-                    i, lid = _whole(parts[1]), _whole(parts[2])
+                    i, lid = _whole(parts[1], "pose"), _whole(parts[2], "landmark")
                     x, y, cxx, _cxy, cyy = _reals(parts[3:])
                     if i != last_pose:
                         raise ValueError(f"sighting from pose {i} but the last pose is {last_pose}")
