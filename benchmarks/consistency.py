@@ -21,7 +21,9 @@ from schemas.scenario import Estimator
 from slamcore import FilterConfig
 from slamcore.consistency import WORLDS, consistency_run
 
-VARIANTS = {"ekf": {}, "fej": {"first_estimate_jacobians": True},
+# every variant as the estimator runs it (sightings from within a landmark's spread left unfused:
+# Estimator.max_spread_to_range); "ekf-seed" is the seed's EKF, fusing every sighting
+VARIANTS = {"ekf": {}, "ekf-seed": {"max_spread_to_range": None}, "fej": {"first_estimate_jacobians": True},
             "oc": {"first_estimate_jacobians": True, "observability_constrained": True},
             "fej+oc": {"first_estimate_jacobians": True,
                        "constrain_when_first_estimate_off": Estimator().constrain_when_first_estimate_off},
@@ -42,7 +44,8 @@ def main():
     args = ap.parse_args()
     noise = dict(v_std=0.05 * args.noise_scale, omega_std=0.02 * args.noise_scale,
                  range_std=0.1 * args.sensor_scale, bearing_std=0.02 * args.sensor_scale, gate_prob=None)
-    configs = {name: FilterConfig(**noise, **VARIANTS[name]) for name in args.variants}
+    configs = {name: FilterConfig(**{**noise, "max_spread_to_range": Estimator().max_spread_to_range, **VARIANTS[name]})
+               for name in args.variants}
     world = WORLDS[args.world]
     runs = [consistency_run(args.seed + i, args.steps, configs, world=world) for i in range(args.runs)]
     lo, hi = chi2.ppf([0.025, 0.975], 3 * args.runs) / args.runs

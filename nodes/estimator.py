@@ -66,6 +66,7 @@ def filter_config(cfg: EstimatorConfig) -> FilterConfig:
         turn_bias_walk=cfg.turn_bias_walk,
         invariant=estimator_method(cfg) == "riekf",
         odometry_noise_windows=tuple(tuple(w) for w in cfg.odometry_noise_windows),
+        max_spread_to_range=cfg.max_spread_to_range or None,
     )
 
 
@@ -988,5 +989,6 @@ def _diag(logic: EstimatorLogic, step_us: list[float], final: bool = False, quer
         "turn_bias_rad_s": (logic.ekf.turn_bias if logic.ekf is not None and logic.ekf.config.turn_bias_std is not None
                             else None),
         "odometry_fallbacks": logic.ekf.fallbacks if logic.ekf is not None else 0,
+        "sightings_too_close": logic.ekf.too_close if logic.ekf is not None else 0,
         "state_queries": queries or {},
     })

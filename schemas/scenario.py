@@ -111,6 +111,10 @@ class Estimator(Strict):
     # FEJ: observations of a landmark whose current estimate is further from its first than this
     # fraction of the robot's distance to it take the OC-EKF's Jacobian (slamcore.FilterConfig); 0: never
     constrain_when_first_estimate_off: float = 0.2
+    # ekf/fej/oc/riekf: a sighting of a mapped landmark is not fused when the spread of the
+    # landmark's position relative to the robot is over this many times its predicted range (the
+    # robot may be on its far side: slamcore FilterConfig.max_spread_to_range); 0: fuse every one
+    max_spread_to_range: float = 1.0
     # fastslam2: particle count, the seed of its random generator, and the effective sample size
     # (a fraction of the particles) under which it resamples
     particles: int = 100
@@ -202,6 +206,8 @@ class Scenario(Strict):
             problems.append("estimator.relocalise_window must be 0 (off) or at least 2")
         if not 0.0 <= self.estimator.constrain_when_first_estimate_off < math.inf:
             problems.append("estimator.constrain_when_first_estimate_off must be >= 0")
+        if not 0.0 <= self.estimator.max_spread_to_range < math.inf:
+            problems.append("estimator.max_spread_to_range must be >= 0 (0: off)")
         bias_std, walk = self.estimator.turn_bias_std, self.estimator.turn_bias_walk
         if bias_std is not None and not 0.0 < bias_std < math.inf:
             problems.append("estimator.turn_bias_std must be > 0 (or unset)")

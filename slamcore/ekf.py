@@ -88,6 +88,14 @@ class FilterConfig:
     refuses at least half of a scan's sightings of mapped landmarks, the scan is gated again with
     it added: a slip or a turn the short-term noise does not cover falls back on the full noise
     instead of on the gate.
+    ``max_spread_to_range`` (None: off, the seed's filter) leaves a sighting of a mapped landmark
+    unfused when the spread of the landmark's position relative to the robot (the square root of
+    the trace of its 2x2 covariance) exceeds that many times its predicted range: the robot may be
+    on the far side of the landmark, so the direction to it is unknown, and the linearised model
+    would take the bearing to pin the landmark to within range x bearing sigma (0.2 mm at 1 cm)
+    when it is centimetres off. Such sightings are listed in ``UpdateResult.too_close`` and
+    counted in ``too_close``; the gate never sees them, so they count as neither accepted nor
+    rejected.
     """
 
     v_std: float = 0.1
@@ -105,6 +113,7 @@ class FilterConfig:
     turn_bias_walk: float = 0.0
     invariant: bool = False
     odometry_noise_windows: tuple[tuple[float, float, float], ...] = ()
+    max_spread_to_range: float | None = None
 
     @property
     def robot_states(self) -> int:
@@ -188,6 +197,7 @@ class UpdateResult:
     rejected: list[int] = field(default_factory=list)  # landmark ids of the sightings the gate refused
     new_landmarks: list[int] = field(default_factory=list)
     rejected_observations: list[int] = field(default_factory=list)  # their indices in the scan given
+    too_close: list[int] = field(default_factory=list)  # indices in the scan left unfused: max_spread_to_range
 
 
 SMALL_STATE = 128  # states up to which :meth:`_Covariance.columns` reads whole columns
@@ -332,6 +342,10 @@ class EkfSlam:
         self._since_sighting = math.inf  # seconds of odometry since the last accepted sighting
         self._fallback: np.ndarray | None = None  # (r, r): see FilterConfig.odometry_noise_windows
         self.fallbacks = 0  # scans gated again with the full odometry noise
+        self.too_close = 0  # sightings left unfused by max_spread_to_range
+        if config.max_spread_to_range is not None and not (math.isfinite(config.max_spread_to_range)
+                                                           and config.max_spread_to_range > 0):
+            raise ValueError("max_spread_to_range must be positive (None: off)")
 
     @classmethod
     def from_prior(cls, config: FilterConfig, mean, cov, landmark_ids) -> "EkfSlam":
@@ -623,6 +637,7 @@ class EkfSlam:
         if scan.after:
             second = self._stacked_update(scan.after, r_var, b_var, scan.after_at)
             result = merge_updates(result, second)
+        self.too_close += len(result.too_close)
         return result
 
     def _stacked_update(self, obs, r_var: float, b_var: float, scan_index: list[int]) -> UpdateResult:
@@ -652,11 +667,12 @@ class EkfSlam:
         px, py = self._predicted_xy.tolist()
         near_ratio = cfg.constrain_when_first_estimate_off if fej else 0.0
         h_at, h = [], []  # the nonzero entries of the stacked Jacobian (2k x c, row-major) and their values
-        nu, R, near = [], [], []
+        nu, R, near, ranges = [], [], [], []
         for j, (ob, s) in enumerate(zip(obs, obs_slots)):
             col = col_of[s]
             lx, ly = x[col], x[col + 1]
             r, j00, j01, j10, j11 = range_bearing_entries(lx - xr, ly - yr)
+            ranges.append(r)
             nu += (ob.range - r, wrap_angle(ob.bearing - wrap_angle(math.atan2(ly - yr, lx - xr) - th)))
             if fej:  # at the landmark's first estimate, the robot where the propagation was linearised
                 fx_, fy_ = first[col], first[col + 1]
@@ -679,7 +695,29 @@ class EkfSlam:
             _constrain_observability(sub, oc, self._predicted_xy, fa[oc], fa[oc + 1])
             Hc[rows] = sub
         Pc = self._P.columns(n, cols_arr)  # n x c, the columns of P in the order of cols
-        S = Hc @ Pc[cols_arr] @ Hc.T
+        Pcc = Pc[cols_arr]
+        all_obs, all_index, too_close = obs, scan_index, []
+        if cfg.max_spread_to_range is not None:
+            var, ratio = Pcc.diagonal().tolist(), cfg.max_spread_to_range
+            robot, far = var[0] + var[1], []
+            for s, r in zip(obs_slots, ranges):
+                col = col_of[s]
+                lm = var[col] + var[col + 1]
+                if robot >= 0.0 and lm >= 0.0 and math.sqrt(robot) + math.sqrt(lm) <= ratio * r:
+                    far.append(True)  # the spread of landmark less robot is at most the sum of theirs
+                else:
+                    spread = robot + lm - 2.0 * float(Pcc[col, 0] + Pcc[col + 1, 1])
+                    far.append(not spread > (ratio * r) ** 2)  # one that is not a number: the update refuses it
+            if not all(far):
+                too_close = [i for i, ok in zip(scan_index, far) if not ok]
+                keep = [j for j, ok in enumerate(far) if ok]
+                if not keep:
+                    return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0, too_close=too_close)
+                rows = [i for j in keep for i in (2 * j, 2 * j + 1)]
+                Hc, nu, R = Hc[rows], [nu[i] for i in rows], [R[i] for i in rows]
+                obs, scan_index = [obs[j] for j in keep], [scan_index[j] for j in keep]
+                k = len(obs)
+        S = Hc @ Pcc @ Hc.T
         S.reshape(-1)[:: 2 * k + 1] += R
 
         # individual compatibility gate: Mahalanobis distance in each 2x2 diagonal block of S
@@ -700,9 +738,10 @@ class EkfSlam:
             self._P.buf[:r, :r] += self._fallback
             self._fallback = None
             self.fallbacks += 1
-            return self._stacked_update(obs, r_var, b_var, scan_index)
+            return self._stacked_update(all_obs, r_var, b_var, all_index)
         if not accepted:
-            return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0, [], rejected, rejected_observations=refused)
+            return UpdateResult(np.zeros(0), np.zeros((0, 0)), 0.0, 0, [], rejected, rejected_observations=refused,
+                                too_close=too_close)
         if rejected:
             keep = [i for j, good in enumerate(ok) if good for i in (2 * j, 2 * j + 1)]
             Hc, nu, S = Hc[keep], [nu[i] for i in keep], S[np.ix_(keep, keep)]
@@ -729,7 +768,7 @@ class EkfSlam:
             self._P.add_outer(n, L, -1.0)
         if cfg.invariant:
             self._transport(moved)
-        return UpdateResult(nu, S, nis, len(nu), accepted, rejected, rejected_observations=refused)
+        return UpdateResult(nu, S, nis, len(nu), accepted, rejected, rejected_observations=refused, too_close=too_close)
 
     def _retract(self, step: np.ndarray) -> np.ndarray:
         """Apply an update's correction ``step`` (standard coordinates) as the right-invariant
@@ -853,4 +892,5 @@ def merge_updates(a: UpdateResult, b: UpdateResult) -> UpdateResult:
         a.rejected + b.rejected,
         a.new_landmarks + b.new_landmarks,
         a.rejected_observations + b.rejected_observations,
+        a.too_close + b.too_close,
     )

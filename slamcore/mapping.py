@@ -88,7 +88,7 @@ class ManagedMap:
         res = self.ekf.update(obs, range_std, bearing_std)
         rejected = set(res.rejected)
         assoc = [None if a in rejected else a for a in assoc]
-        self._manage(set(res.accepted) | set(res.new_landmarks))
+        self._manage(set(res.accepted) | set(res.new_landmarks) | {obs[i].landmark_id for i in res.too_close})
         return res, assoc, ignored
 
     def _manage(self, seen: set[int]) -> None:

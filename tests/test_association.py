@@ -94,6 +94,19 @@ def test_map_management_promotes_real_landmarks_and_removes_state_cleanly():
     assert np.linalg.eigvalsh(ekf.cov).min() > 0 and ekf.n == 5
 
 
+def test_a_provisional_landmark_sighted_too_close_to_fuse_is_seen_not_missed():
+    """A return at 8 cm with 10 cm of range noise founds a landmark whose place relative to the
+    robot spreads further than it is away: the next return of it is left unfused
+    (FilterConfig.max_spread_to_range), but it was seen, so it is no miss that deletes it."""
+    ekf = EkfSlam(FilterConfig(max_spread_to_range=1.0))
+    mapped = ManagedMap(ekf, MapPolicy(association="nn", promote_after=3, delete_after=1, min_range=0.05,
+                                       max_range=6.0, fov=math.pi))
+    z = np.array([[0.08, 0.0]])
+    mapped.update(z, 0.1, 0.02)
+    res, assoc, _ = mapped.update(z, 0.1, 0.02)
+    assert res.too_close == [0] and assoc == [0] and ekf.landmark_ids == [0] and mapped.deleted == 0
+
+
 def test_jcbb_pairs_the_closer_of_two_returns_in_one_gate_whatever_their_order():
     """Two returns inside one landmark's gate, at squared distances about 8.8 and 0: both orders
     pair the exact return (lower joint NIS among hypotheses with as many pairings)."""

@@ -614,3 +614,92 @@ def test_rejected_sightings_are_named_by_landmark_and_by_their_index_in_the_scan
     res = f.update([Observation(5.0, 1.0, 3), Observation(3.0, 0.2, 1), Observation(4.0, 0.9, 2)])
     assert res.rejected == [2] and res.rejected_observations == [2]  # id 2, third in the scan
     assert res.accepted == [1] and res.new_landmarks == [3]
+
+
+def _beside_landmark(max_spread_to_range, landmark=(0.01, 0.0)):
+    """A robot at the origin with a landmark estimated at ``landmark``: robot and landmark each
+    known to 2-3 cm, uncorrelated."""
+    cfg = FilterConfig(gate_prob=None, max_spread_to_range=max_spread_to_range)
+    mean = np.array([0.0, 0.0, 0.0, *landmark])
+    cov = np.diag([0.02**2, 0.02**2, 1e-4, 0.03**2, 0.03**2])
+    return EkfSlam.from_prior(cfg, mean, cov, [5])
+
+
+def test_a_sighting_from_within_the_landmarks_spread_is_not_fused():
+    """A landmark estimated 1 cm away whose position relative to the robot spreads 4 cm: the
+    robot may be on its far side, so the sighting's bearing says nothing the linearised model
+    could use. It is left unfused and listed; without the check the same sighting pins the
+    landmark's position relative to the robot to a fraction of a millimetre across the line of
+    sight, while its error there is over twenty times that."""
+    ob = Observation(0.03, 0.52, 5)  # the landmark truly at (0.026, 0.015)
+    guarded = _beside_landmark(1.0)
+    mean, cov = guarded.slam_state()
+    res = guarded.update([ob])
+    assert res.too_close == [0] and res.accepted == [] and res.rejected == [] and guarded.too_close == 1
+    np.testing.assert_array_equal(guarded.slam_state()[0], mean)
+    np.testing.assert_array_equal(guarded.slam_state()[1], cov)
+
+    fused = _beside_landmark(None)
+    res = fused.update([ob])
+    assert res.accepted == [5] and res.too_close == []
+    mean, cov = fused.slam_state()
+    relative_y = np.array([0.0, -1.0, 0.0, 0.0, 1.0])  # across the line of sight the filter predicted
+    sd = math.sqrt(relative_y @ cov @ relative_y)
+    error = relative_y @ mean - 0.015
+    assert sd < 0.0005 and abs(error) > 20 * sd, (sd, error)
+
+
+def test_sightings_from_outside_the_spread_are_fused_and_the_scan_indices_of_the_rest_kept():
+    """The same uncertainty 1 m away is well inside the linearisation: fused as without the
+    check; in a scan with both, the close one's index in the scan is what is listed."""
+    far = _beside_landmark(1.0, (1.0, 0.0))
+    plain = _beside_landmark(None, (1.0, 0.0))
+    ob = Observation(1.02, 0.01, 5)
+    assert far.update([ob]).accepted == [5] and plain.update([ob]).accepted == [5]
+    np.testing.assert_allclose(far.slam_state()[0], plain.slam_state()[0], rtol=0, atol=1e-15)
+
+    cfg = FilterConfig(gate_prob=None, max_spread_to_range=1.0)
+    mean = np.array([0.0, 0.0, 0.0, 2.0, 0.0, 0.01, 0.0, 0.0, 2.0])
+    cov = np.diag([0.02**2, 0.02**2, 1e-4, *[0.03**2] * 6])
+    ekf = EkfSlam.from_prior(cfg, mean, cov, [1, 2, 3])
+    res = ekf.update([Observation(2.0, 0.0, 1), Observation(0.02, 0.3, 2), Observation(2.0, math.pi / 2, 3),
+                      Observation(3.0, -0.5, 4)])
+    assert res.too_close == [1] and res.accepted == [1, 3] and res.new_landmarks == [4]
+
+
+def test_a_landmark_known_relative_to_a_lost_robot_is_fused_however_lost_both_are():
+    """Robot and landmark each 1.4 m uncertain but moving together (after a long blind drive, say):
+    the landmark is known to 1.4 cm relative to the robot, so a sighting 0.5 m away is fused; the
+    spread that counts is the relative one, not the sum of the two."""
+    cfg = FilterConfig(gate_prob=None, max_spread_to_range=1.0)
+    cov = np.zeros((5, 5))
+    cov[np.ix_([0, 1, 3, 4], [0, 1, 3, 4])] = np.kron([[1.0, 1.0], [1.0, 1.0001]], np.eye(2))
+    cov[2, 2] = 1e-4
+    ekf = EkfSlam.from_prior(cfg, np.array([0.0, 0.0, 0.0, 0.5, 0.0]), cov, [5])
+    res = ekf.update([Observation(0.51, 0.01, 5)])
+    assert res.accepted == [5] and res.too_close == [] and ekf.too_close == 0
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, math.inf])
+def test_a_spread_to_range_limit_must_be_positive(bad):
+    with pytest.raises(ValueError, match="max_spread_to_range"):
+        EkfSlam(FilterConfig(max_spread_to_range=bad))
+
+
+@pytest.mark.slow
+def test_a_robot_driving_over_close_landmarks_keeps_its_map_consistent():
+    """Sixty landmarks in 10 x 10 m (two of them 2.3 cm apart in one of these worlds), odometry
+    noise four times the ring's: the robot drives within a centimetre of landmarks. The default
+    estimator's map NEES per dof over the runs lies in its 95% band; with every sighting fused
+    (``max_spread_to_range = 0``) the same runs' map is overconfident, the close pair's relative
+    position held to a millimetre while centimetres off."""
+    runs, steps = 10, 1500
+    noise = dict(v_std=0.2, omega_std=0.08, range_std=0.1, bearing_std=0.02, gate_prob=None)
+    configs = {"default": filter_config(Estimator(**noise)),
+               "all": filter_config(Estimator(**noise, max_spread_to_range=0.0))}
+    out = [consistency_run(seed_, steps, configs, world=WORLDS["dense"]) for seed_ in range(runs)]
+    dof = sum(r["default"]["map_dof"] for r in out)
+    mlo, mhi = chi2_bounds(1, dof)
+    per_dof = {name: sum(r[name]["map_nees"] for r in out) / dof for name in configs}
+    assert mlo <= per_dof["default"] <= mhi, (per_dof, mlo, mhi)
+    assert per_dof["all"] > 2 * mhi, per_dof
