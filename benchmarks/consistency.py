@@ -9,6 +9,7 @@ drives elsewhere (few landmarks, a narrow field of view, fast turns, many landma
 together, a long-range sensor: slamcore.consistency.WORLDS).
 
 Usage: python -m benchmarks.consistency --json [--runs 50] [--steps 2000] [--world sparse]
+       [--max-spread-to-range 1]
 """
 
 import argparse
@@ -21,9 +22,7 @@ from schemas.scenario import Estimator
 from slamcore import FilterConfig
 from slamcore.consistency import WORLDS, consistency_run
 
-# every variant as the estimator runs it (sightings from within a landmark's spread left unfused:
-# Estimator.max_spread_to_range); "ekf-seed" is the seed's EKF, fusing every sighting
-VARIANTS = {"ekf": {}, "ekf-seed": {"max_spread_to_range": None}, "fej": {"first_estimate_jacobians": True},
+VARIANTS = {"ekf": {}, "fej": {"first_estimate_jacobians": True},
             "oc": {"first_estimate_jacobians": True, "observability_constrained": True},
             "fej+oc": {"first_estimate_jacobians": True,
                        "constrain_when_first_estimate_off": Estimator().constrain_when_first_estimate_off},
@@ -41,11 +40,14 @@ def main():
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS))
     ap.add_argument("--world", choices=list(WORLDS), default="ring",
                     help="where the robot drives (slamcore.consistency.WORLDS; default: the ring)")
+    ap.add_argument("--max-spread-to-range", type=float, default=0.0,
+                    help="leave unfused the sightings from within a landmark's spread, for every variant "
+                         "(estimator.max_spread_to_range; default 0: off)")
     args = ap.parse_args()
     noise = dict(v_std=0.05 * args.noise_scale, omega_std=0.02 * args.noise_scale,
-                 range_std=0.1 * args.sensor_scale, bearing_std=0.02 * args.sensor_scale, gate_prob=None)
-    configs = {name: FilterConfig(**{**noise, "max_spread_to_range": Estimator().max_spread_to_range, **VARIANTS[name]})
-               for name in args.variants}
+                 range_std=0.1 * args.sensor_scale, bearing_std=0.02 * args.sensor_scale, gate_prob=None,
+                 max_spread_to_range=args.max_spread_to_range or None)
+    configs = {name: FilterConfig(**noise, **VARIANTS[name]) for name in args.variants}
     world = WORLDS[args.world]
     runs = [consistency_run(args.seed + i, args.steps, configs, world=world) for i in range(args.runs)]
     lo, hi = chi2.ppf([0.025, 0.975], 3 * args.runs) / args.runs

@@ -113,8 +113,9 @@ class Estimator(Strict):
     constrain_when_first_estimate_off: float = 0.2
     # ekf/fej/oc/riekf: a sighting of a mapped landmark is not fused when the spread of the
     # landmark's position relative to the robot is over this many times its predicted range (the
-    # robot may be on its far side: slamcore FilterConfig.max_spread_to_range); 0: fuse every one
-    max_spread_to_range: float = 1.0
+    # robot may be on its far side: slamcore FilterConfig.max_spread_to_range; README, Estimators,
+    # for where it helps and where it does not); 0: off, every sighting fused
+    max_spread_to_range: float = 0.0
     # fastslam2: particle count, the seed of its random generator, and the effective sample size
     # (a fraction of the particles) under which it resamples
     particles: int = 100

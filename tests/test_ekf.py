@@ -687,19 +687,20 @@ def test_a_spread_to_range_limit_must_be_positive(bad):
 
 
 @pytest.mark.slow
-def test_a_robot_driving_over_close_landmarks_keeps_its_map_consistent():
+def test_leaving_sightings_from_within_the_spread_unfused_keeps_a_map_driven_over_consistent():
     """Sixty landmarks in 10 x 10 m (two of them 2.3 cm apart in one of these worlds), odometry
-    noise four times the ring's: the robot drives within a centimetre of landmarks. The default
-    estimator's map NEES per dof over the runs lies in its 95% band; with every sighting fused
-    (``max_spread_to_range = 0``) the same runs' map is overconfident, the close pair's relative
+    noise four times the ring's: the robot drives within a centimetre of landmarks. With
+    sightings from within a landmark's spread left unfused (``max_spread_to_range = 1``) the
+    default estimator's map NEES per dof over the runs lies in its 95% band; with every sighting
+    fused (the default setting, 0) the same runs' map is overconfident, the close pair's relative
     position held to a millimetre while centimetres off."""
     runs, steps = 10, 1500
     noise = dict(v_std=0.2, omega_std=0.08, range_std=0.1, bearing_std=0.02, gate_prob=None)
-    configs = {"default": filter_config(Estimator(**noise)),
-               "all": filter_config(Estimator(**noise, max_spread_to_range=0.0))}
+    configs = {"unfused": filter_config(Estimator(**noise, max_spread_to_range=1.0)),
+               "all": filter_config(Estimator(**noise))}
     out = [consistency_run(seed_, steps, configs, world=WORLDS["dense"]) for seed_ in range(runs)]
-    dof = sum(r["default"]["map_dof"] for r in out)
+    dof = sum(r["unfused"]["map_dof"] for r in out)
     mlo, mhi = chi2_bounds(1, dof)
     per_dof = {name: sum(r[name]["map_nees"] for r in out) / dof for name in configs}
-    assert mlo <= per_dof["default"] <= mhi, (per_dof, mlo, mhi)
+    assert mlo <= per_dof["unfused"] <= mhi, (per_dof, mlo, mhi)
     assert per_dof["all"] > 2 * mhi, per_dof
