@@ -100,12 +100,14 @@ class EstimatorLogic:
         self.log = logger
         self.method = estimator_method(cfg)
         self.particles = particle_filter(cfg, initial_pose) if self.method == "fastslam2" else None
-        if self.particles is not None and cfg.turn_bias_std is not None:
-            self.log.info("estimator.turn_bias_std is not used by fastslam2: its particles have no turn-rate "
-                          "bias state")
-        if self.particles is not None and cfg.odometry_noise_windows:
-            self.log.info("estimator.odometry_noise_windows is not used by fastslam2: its particles take the "
-                          "messages' odometry sigmas")
+        if self.particles is not None:
+            for setting, is_set, why in (
+                    ("turn_bias_std", cfg.turn_bias_std is not None, "its particles have no turn-rate bias state"),
+                    ("odometry_noise_windows", bool(cfg.odometry_noise_windows),
+                     "its particles take the messages' odometry sigmas"),
+                    ("max_spread_to_range", cfg.max_spread_to_range > 0, "its particles fuse every sighting")):
+                if is_set:
+                    self.log.info("estimator.%s is not used by fastslam2: %s", setting, why)
         self.ekf = None if self.particles is not None else EkfSlam(filter_config(cfg), initial_pose)
         self.managed = None if cfg.association == "known" or self.ekf is None else ManagedMap(self.ekf, MapPolicy(
             association=cfg.association, provisional_lifetime=cfg.provisional_lifetime, **map_management(cfg)))

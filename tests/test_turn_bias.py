@@ -147,15 +147,17 @@ def test_a_bad_turn_bias_setting_is_refused(std, walk):
         parse_scenario(SMALL_SCENARIO + f"[estimator]\nturn_bias_std = {std}\nturn_bias_walk = {walk}\n")
 
 
-def test_fastslam2_has_no_turn_bias_state_and_says_so(caplog):
-    """A log imported with the state (MRCLAM) replays with ``--method fastslam2`` too: the
+@pytest.mark.parametrize("setting", ["turn_bias_std = 0.02", "max_spread_to_range = 1.0"])
+def test_fastslam2_runs_without_the_ekf_only_settings_and_says_so(caplog, setting):
+    """A log imported with the turn-rate bias state (MRCLAM), or a scenario that leaves sightings
+    from within a landmark's spread unfused, replays with ``--method fastslam2`` too: the
     particles run as they would without the setting, and the estimator says it is not used."""
     fastslam = SMALL_SCENARIO + '[estimator]\nmethod = "fastslam2"\nparticles = 20\n'
-    with_bias, without = parse_scenario(fastslam + "turn_bias_std = 0.02\n"), parse_scenario(fastslam)
+    with_it, without = parse_scenario(fastslam + setting + "\n"), parse_scenario(fastslam)
     inputs = generate_inputs(without, KEYS)
     with caplog.at_level("INFO"):
-        _, out = run_estimator(with_bias, KEYS, inputs)
-    assert "turn_bias_std is not used by fastslam2" in caplog.text
+        _, out = run_estimator(with_it, KEYS, inputs)
+    assert f"{setting.split()[0]} is not used by fastslam2" in caplog.text
     assert out == run_estimator(without, KEYS, inputs)[1]
 
 
