@@ -12,6 +12,7 @@ import logging
 import os
 import pathlib
 import pickle
+import shutil
 import threading
 import time
 
@@ -868,6 +869,11 @@ class CheckpointStore:
 
     def newest_first(self) -> list[pathlib.Path]:
         return sorted(self.dir.glob("estimator-*.ckpt"), reverse=True)
+
+    def remove(self) -> None:
+        """Delete the directory and its checkpoints (a temporary one whose owner is gone)."""
+        shutil.rmtree(self.dir, ignore_errors=True)
+        log.info("removed the checkpoint directory %s: the process that made it is gone", self.dir)
 
 
 def _resume(session, keys, fresh: EstimatorLogic, checkpoints: CheckpointStore | None, acker, lock,

@@ -60,10 +60,11 @@ def ns(processes):
     _STARTED = None
 
 
-def launch(ns, out, *extra, endpoint=None):
+def launch(ns, out, *extra, endpoint=None, env=None):
     endpoint = endpoint or free_tcp_endpoint()
     argv = [*ZSLAM, "launch", "--ns", ns, "--out", str(out), "--listen", endpoint, *extra]
-    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=None if env is None else {**os.environ, **env})
     if _STARTED is not None:
         _STARTED.append(proc)
     return proc, endpoint
@@ -382,10 +383,10 @@ def test_an_estimator_paused_longer_than_the_stall_timeout_changes_nothing(ns, t
     assert proc.returncode == 0, stderr  # and with flow control, it is in fact complete
 
 
-def _flat_out_pipeline(ns, out, logged: int):
+def _flat_out_pipeline(ns, out, logged: int, env=None):
     """A 3000 s launch at full speed, once its nodes run and ``logged`` bytes are in its log:
     (the launcher, its nodes by PID and start time)."""
-    proc, _ = launch(ns, out, "--rate", "0", "--duration", "3000")
+    proc, _ = launch(ns, out, "--rate", "0", "--duration", "3000", env=env)
     wait_for(lambda: proc.poll() is not None or len(descendants(proc.pid)) >= 4 and out.exists()
              and out.stat().st_size > logged, 120, "a running pipeline")
     nodes = snapshot(proc)
@@ -416,6 +417,8 @@ def test_cli_errors_are_one_line_with_nonzero_exit(tmp_path):
                        (["info", str(tmp_path / "none.mcap")], "no such log"),
                        (["replay", str(bad)], "not a readable MCAP"),
                        (["schema", "Nope"], "unknown message type"),
+                       (["node", "estimator", "--checkpoint-dir-owner", "1"],
+                        "--checkpoint-dir-owner needs --checkpoint-dir"),
                        (["-v", "plot", str(truth_only), "--out", str(tmp_path / "p.png"), "--width", "0"],
                         "--width must be a positive number"),
                        (["diff", str(tmp_path / "none.mcap"), str(truth_only)], "no such log")):
@@ -527,15 +530,19 @@ def test_a_run_the_estimator_keeps_relocalising_replays_byte_identical_in_proces
     assert compare(src, tmp_path / "in.mcap") is None  # and equal to the recorded estimates
 
 
-def test_a_killed_launcher_leaves_no_node_running_and_the_log_readable(ns, tmp_path):
+def test_a_killed_launcher_leaves_no_node_running_no_checkpoints_and_the_log_readable(ns, tmp_path):
     """SIGKILL gives the launcher no chance to stop its nodes: they notice its death themselves
-    (PR_SET_PDEATHSIG), stop in order, and the recorder finishes its file."""
-    out = tmp_path / "run.mcap"
-    proc, nodes = _flat_out_pipeline(ns, out, logged=100_000)
+    (PR_SET_PDEATHSIG), stop in order, and the recorder finishes its file; the estimator removes
+    the checkpoint directory the launcher made for its restarts."""
+    out, tmp = tmp_path / "run.mcap", tmp_path / "tmp"
+    tmp.mkdir()
+    proc, nodes = _flat_out_pipeline(ns, out, logged=100_000, env={"TMPDIR": str(tmp)})
+    assert len(list(tmp.glob("zslam-checkpoints-*"))) == 1
     proc.kill()
     proc.wait()
     wait_for(lambda: still_running(nodes) == [], 60, "the orphaned nodes to stop")
     assert summarize(out)["complete"] is True
+    assert list(tmp.glob("zslam-checkpoints-*")) == []
 
 
 def test_user_password_authentication_keeps_out_a_client_without_credentials_and_no_secret_is_logged(ns, tmp_path):

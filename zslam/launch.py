@@ -203,7 +203,8 @@ async def launch(args) -> int:
             restartable = []
             if args.estimator_restarts:  # a restarted estimator resumes from its last checkpoint
                 checkpoint_dir = tempfile.mkdtemp(prefix="zslam-checkpoints-")
-                restartable = ["--checkpoint-dir", checkpoint_dir, "--checkpoint-every", str(args.checkpoint_every)]
+                restartable = ["--checkpoint-dir", checkpoint_dir, "--checkpoint-dir-owner", str(os.getpid()),
+                               "--checkpoint-every", str(args.checkpoint_every)]
             nodes["estimator"] = Node("estimator", node_argv("estimator", args, endpoint_args,
                                                              scen + estimator_args + restartable), env)
         if "sensor" not in args.elsewhere:

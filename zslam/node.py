@@ -3,6 +3,7 @@ router at the default endpoint unless told otherwise."""
 
 import argparse
 import asyncio
+import os
 
 from nodes.support import add_zenoh_arguments
 from schemas.errors import ZslamError
@@ -42,6 +43,9 @@ def add_arguments(parser) -> None:
                              "from the newest one the recorder's estimates cover (launch makes a private one)")
     parser.add_argument("--checkpoint-every", type=int, default=1000, metavar="N",
                         help="estimator: inputs between checkpoints (default 1000)")
+    parser.add_argument("--checkpoint-dir-owner", type=int, metavar="PID",
+                        help="estimator: the --checkpoint-dir is a temporary one its parent PID made (launch sets "
+                             "it): removed when the node ends after that parent is gone, killed or not")
     parser.add_argument("--throughput", action="store_true",
                         help="estimator: put the pose batched with the other outputs on the node's one "
                              "session, not on a low-latency link (faster flat out, slower per estimate; "
@@ -78,9 +82,17 @@ def run(args) -> int:
 
         threadpool_limits(1)  # one BLAS thread: the pipeline's processes share the cores
         cfg = scenario.estimator
+        if args.checkpoint_dir_owner is not None and not args.checkpoint_dir:
+            raise ZslamError("--checkpoint-dir-owner needs --checkpoint-dir")
         store = estimator.CheckpointStore(args.checkpoint_dir, args.checkpoint_every) if args.checkpoint_dir else None
         body = lambda ctx: estimator.run(ctx, cfg, scenario.robot.initial_pose, slow_ms=args.slow_ms,
                                          resume=args.resume, checkpoints=store)
+        if args.checkpoint_dir_owner is not None and store is not None:
+            try:
+                return asyncio.run(run_node(args.name, args, body))
+            finally:  # its owner would have removed it; one that is gone (a restart is not) cannot
+                if os.getppid() != args.checkpoint_dir_owner:
+                    store.remove()
     elif args.name == "viewer":
         try:
             from nodes import viewer
