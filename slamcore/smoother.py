@@ -40,7 +40,6 @@ from slamcore.consistency import chi2_quantile
 from slamcore.models import (
     motion_increment,
     motion_jacobian_entries,
-    motion_jacobians,
     propagate_pose_covariance,
     range_bearing_jacobian,
 )
@@ -101,12 +100,6 @@ class SmoothedRun:
     converged: bool  # False: an iteration limit was hit, no step lowered the cost, or the gated set kept changing
     cost: float  # final sum of squared normalised residuals (inliers)
     initial_cost: float  # of the initial guess, with every sighting
-
-
-def control_jacobian(controls: Controls) -> np.ndarray:
-    """F_u of :func:`slamcore.models.motion_jacobians` for every control (N, 3, 2), in the frame of
-    the pose its step starts from."""
-    return motion_jacobians(np.zeros((len(controls.v), 3)), controls.v, controls.omega, controls.dt)[1]
 
 
 def _t(m: np.ndarray) -> np.ndarray:

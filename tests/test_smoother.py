@@ -12,14 +12,13 @@ from nodes.mcapwriter import McapRecorder
 from schemas import Keys, MapEstimate, PoseEstimate, decode
 from slamcore import EkfSlam, FilterConfig, Observation, motion, motion_jacobians, observe, smoother
 from slamcore.angles import wrap_angle
-from slamcore.models import motion_increment
+from slamcore.models import motion_increment, motion_jacobian_entries
 from slamcore.simulation import LOOP_COMMANDS, command_at, sightings_of, simulated_run
 from slamcore.smoother import (
     Controls,
     Problem,
     Sightings,
     _Chain,
-    control_jacobian,
     keyframe_odometry,
     marginal_covariances,
     odometry_information,
@@ -47,12 +46,13 @@ def test_the_motion_model_on_arrays_agrees_with_it_on_floats():
     poses = rng.uniform(-3, 3, (50, 3))
     fx, fu = motion_jacobians(poses, v, w, dt)
     dx, dy, dth = motion_increment(v, w, dt)
-    fu0 = control_jacobian(Controls(v, w, dt, np.full(50, V_STD), np.full(50, W_STD)))
+    fu0 = motion_jacobian_entries(0.0, v, w, dt)[2:]  # F_u at the start frame, as step_covariance takes it
     for k in range(50):
         fx_k, fu_k = motion_jacobians(poses[k], v[k], w[k], dt[k])
         np.testing.assert_allclose(fx[k], fx_k, atol=1e-12)
         np.testing.assert_allclose(fu[k], fu_k, atol=1e-12)
-        np.testing.assert_allclose(fu0[k], motion_jacobians((0.0, 0.0, 0.0), v[k], w[k], dt[k])[1], atol=1e-12)
+        fu0_k = motion_jacobians((0.0, 0.0, 0.0), v[k], w[k], dt[k])[1]
+        np.testing.assert_allclose([f[k] for f in fu0], fu0_k[:2].ravel(), atol=1e-12)
         np.testing.assert_allclose([dx[k], dy[k], dth[k]], motion((0.0, 0.0, 0.0), v[k], w[k], dt[k]), atol=1e-12)
 
 
