@@ -1,9 +1,28 @@
-"""Test helpers: the small scenario most tests run (in-process runs live in nodes.inprocess,
-the smoother's simulated runs in slamcore.simulation)."""
+"""Test helpers: the small scenario most tests run, and zslam commands as subprocesses
+(in-process runs live in nodes.inprocess, the smoother's simulated runs in slamcore.simulation)."""
 
-
+import concurrent.futures
+import os
+import pathlib
+import subprocess
+import sys
 
 from schemas.scenario import parse_scenario
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def zslam(*argv, cwd=ROOT, timeout: float = 120) -> subprocess.CompletedProcess:
+    """``zslam ARGV...`` run to its end (killed after ``timeout`` s), its output as text."""
+    return subprocess.run([sys.executable, "-m", "zslam", *map(str, argv)], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def zslam_side_by_side(argvs) -> list[subprocess.CompletedProcess]:
+    """Each command line of ``argvs`` run by :func:`zslam`, as many at once as there are cores
+    (their outputs must not share a path); the results in the same order."""
+    with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        return list(pool.map(lambda argv: zslam(*argv), argvs))
 
 SMALL_SCENARIO = """
 name = "small"

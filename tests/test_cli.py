@@ -9,15 +9,10 @@ import sys
 import pytest
 
 from schemas import Keys
-from tests.helpers import SMALL_SCENARIO, record_run, small_scenario
+from tests.helpers import SMALL_SCENARIO, record_run, small_scenario, zslam, zslam_side_by_side
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 KEYS = Keys("c")
-
-
-def zslam(*argv, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "zslam", *argv], cwd=cwd, capture_output=True, text=True,
-                          timeout=120)
 
 
 def test_scenarios_lists_what_launch_can_run_by_name(tmp_path):
@@ -138,18 +133,20 @@ def test_damaged_logs_give_one_line_errors_or_what_could_be_read_never_a_traceba
     """Every command that reads a log, on every damaged copy: exit 0 with a warning naming the
     damage, or exit 2 with one line saying why; never a traceback (exit 1) and never a hang."""
     whole, damaged = _corpus(tmp_path)
+    runs = []
     for path in damaged:
-        for argv in (["info", path], ["eval", path], ["diff", whole, path], ["export-tum", path, "--out-dir", tmp_path],
-                     ["replay", path, "--in-process", "--out", tmp_path / "r.mcap"],
-                     ["smooth", path, "--out", tmp_path / "s.mcap"], ["plot", path, "--out", tmp_path / "p.png"],
-                     ["view", path, "--rrd", tmp_path / "v.rrd"]):
-            res = zslam(*map(str, argv))
-            where = f"{' '.join(map(str, argv))}: rc {res.returncode}: {res.stderr[-400:]}"
-            assert res.returncode in (0, 1, 2) and "Traceback" not in res.stderr, where
-            assert res.returncode != 1 or argv[0] == "diff", where  # diff: 1 means "different"
-            if res.returncode == 2:
-                lines = [ln for ln in res.stderr.splitlines() if "error" in ln]
-                assert len(lines) == 1 and lines[0].startswith("zslam"), where
+        out = tmp_path / path.stem  # each copy's outputs apart: the commands run side by side
+        out.mkdir()
+        runs += [["info", path], ["eval", path], ["diff", whole, path], ["export-tum", path, "--out-dir", out],
+                 ["replay", path, "--in-process", "--out", out / "r.mcap"], ["smooth", path, "--out", out / "s.mcap"],
+                 ["plot", path, "--out", out / "p.png"], ["view", path, "--rrd", out / "v.rrd"]]
+    for argv, res in zip(runs, zslam_side_by_side(runs)):
+        where = f"{' '.join(map(str, argv))}: rc {res.returncode}: {res.stderr[-400:]}"
+        assert res.returncode in (0, 1, 2) and "Traceback" not in res.stderr, where
+        assert res.returncode != 1 or argv[0] == "diff", where  # diff: 1 means "different"
+        if res.returncode == 2:
+            lines = [ln for ln in res.stderr.splitlines() if "error" in ln]
+            assert len(lines) == 1 and lines[0].startswith("zslam"), where
 
 
 def test_a_bit_flip_in_one_chunk_costs_that_chunk_only(tmp_path):

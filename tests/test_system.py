@@ -36,7 +36,7 @@ from schemas import (
 )
 from schemas.scenario import parse_scenario
 from tests.conftest import descendants, kill_tree, snapshot, still_running
-from tests.helpers import SMALL_SCENARIO, record_run, small_scenario
+from tests.helpers import SMALL_SCENARIO, record_run, small_scenario, zslam_side_by_side
 from zslam.diff import compare
 from zslam.info import summarize
 from zslam.logread import read_log
@@ -411,18 +411,18 @@ def test_cli_errors_are_one_line_with_nonzero_exit(tmp_path):
     rec = McapRecorder(truth_only, Keys("t"))
     rec.write("t/truth/pose", encode(Pose2D(stamp_ns=0, seq=0, x=0.0, y=0.0, theta=0.0)))
     rec.finish()
-    for argv, text in ((["launch", str(bad)], "unknown field `maxrange`"),
-                       (["smooth", str(bad)], "not a readable MCAP"),
-                       (["smooth", str(truth_only)], "no odom or scan channel"),
-                       (["info", str(tmp_path / "none.mcap")], "no such log"),
-                       (["replay", str(bad)], "not a readable MCAP"),
-                       (["schema", "Nope"], "unknown message type"),
-                       (["node", "estimator", "--checkpoint-dir-owner", "1"],
-                        "--checkpoint-dir-owner needs --checkpoint-dir"),
-                       (["-v", "plot", str(truth_only), "--out", str(tmp_path / "p.png"), "--width", "0"],
-                        "--width must be a positive number"),
-                       (["diff", str(tmp_path / "none.mcap"), str(truth_only)], "no such log")):
-        res = subprocess.run([*ZSLAM, *argv], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    cases = ((["launch", str(bad)], "unknown field `maxrange`"),
+             (["smooth", str(bad)], "not a readable MCAP"),
+             (["smooth", str(truth_only)], "no odom or scan channel"),
+             (["info", str(tmp_path / "none.mcap")], "no such log"),
+             (["replay", str(bad)], "not a readable MCAP"),
+             (["schema", "Nope"], "unknown message type"),
+             (["node", "estimator", "--checkpoint-dir-owner", "1"],
+              "--checkpoint-dir-owner needs --checkpoint-dir"),
+             (["-v", "plot", str(truth_only), "--out", str(tmp_path / "p.png"), "--width", "0"],
+              "--width must be a positive number"),
+             (["diff", str(tmp_path / "none.mcap"), str(truth_only)], "no such log"))
+    for (argv, text), res in zip(cases, zslam_side_by_side(argv for argv, _ in cases)):
         assert res.returncode == 2, (argv, res.stderr)  # trouble, as cmp has it: not "different" (1)
         last = res.stderr.strip().splitlines()[-1]
         assert last.startswith("zslam: error: ") and text in last, res.stderr
