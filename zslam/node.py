@@ -63,6 +63,7 @@ def run(args) -> int:
     path, scenario, text = common.load(args.scenario)
     overrides = common.estimator_overrides(args)
     scenario = with_estimator(scenario, overrides)
+    store = None  # the estimator's checkpoints
     if args.name == "sim":
         from nodes import sim
 
@@ -87,12 +88,6 @@ def run(args) -> int:
         store = estimator.CheckpointStore(args.checkpoint_dir, args.checkpoint_every) if args.checkpoint_dir else None
         body = lambda ctx: estimator.run(ctx, cfg, scenario.robot.initial_pose, slow_ms=args.slow_ms,
                                          resume=args.resume, checkpoints=store)
-        if args.checkpoint_dir_owner is not None and store is not None:
-            try:
-                return asyncio.run(run_node(args.name, args, body))
-            finally:  # its owner would have removed it; one that is gone (a restart is not) cannot
-                if os.getppid() != args.checkpoint_dir_owner:
-                    store.remove()
     elif args.name == "viewer":
         try:
             from nodes import viewer
@@ -108,4 +103,8 @@ def run(args) -> int:
         attachments = [(path.name, "application/toml", text.encode())]
         body = lambda ctx: recorder.run(ctx, args.out, meta, attachments, args.expect_eos,
                                         foxglove=args.foxglove, expect_final_diag=args.expect_final_diag)
-    return asyncio.run(run_node(args.name, args, body))
+    try:
+        return asyncio.run(run_node(args.name, args, body))
+    finally:  # a temporary checkpoint directory whose owner died (not one restarting this node)
+        if store is not None and args.checkpoint_dir_owner is not None and os.getppid() != args.checkpoint_dir_owner:
+            store.remove()
