@@ -2,12 +2,15 @@
 (in-process runs live in nodes.inprocess, the smoother's simulated runs in slamcore.simulation)."""
 
 import concurrent.futures
+import functools
+import multiprocessing
 import os
 import pathlib
 import subprocess
 import sys
 
 from schemas.scenario import parse_scenario
+from slamcore.consistency import consistency_run
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -16,6 +19,23 @@ def zslam(*argv, cwd=ROOT, timeout: float = 120) -> subprocess.CompletedProcess:
     """``zslam ARGV...`` run to its end (killed after ``timeout`` s), its output as text."""
     return subprocess.run([sys.executable, "-m", "zslam", *map(str, argv)], cwd=cwd, capture_output=True, text=True,
                           timeout=timeout)
+
+
+def _one_blas_thread() -> None:
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+
+
+def consistency_runs(seeds, steps: int, configs: dict, **kw) -> list[dict]:
+    """:func:`slamcore.consistency.consistency_run` for each seed, as many at once as there are
+    cores, in worker processes that are spawned (never forked from a test process that may hold
+    Zenoh's threads) and stopped on return; the results in seed order, the same as one by one."""
+    seeds = list(seeds)
+    workers = min(len(seeds), os.cpu_count() or 1)
+    with concurrent.futures.ProcessPoolExecutor(workers, multiprocessing.get_context("spawn"),
+                                                initializer=_one_blas_thread) as pool:
+        return list(pool.map(functools.partial(consistency_run, steps=steps, configs=configs, **kw), seeds))
 
 
 def zslam_side_by_side(argvs) -> list[subprocess.CompletedProcess]:

@@ -9,9 +9,10 @@ from nodes.estimator import filter_config
 from schemas.scenario import Estimator
 from slamcore import EkfSlam, FilterConfig, Observation, motion, observe
 from slamcore.angles import wrap_angle
-from slamcore.consistency import WORLDS, chi2_bounds, chi2_quantile, consistency_run, nees, pose_error
+from slamcore.consistency import WORLDS, chi2_bounds, chi2_quantile, nees, pose_error
 from slamcore.ekf import _constrain_observability
 from tests import seed_reference as seed
+from tests.helpers import consistency_runs
 
 SEED_Q_POSE = np.diag([0.02**2, 0.02**2, np.deg2rad(1.0) ** 2])
 SEED_R = np.diag([0.10**2, np.deg2rad(2.0) ** 2])
@@ -499,7 +500,7 @@ def test_the_default_estimator_stays_consistent_with_landmarks_on_the_path():
     runs, steps = 8, 2000
     default = filter_config(Estimator(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02, gate_prob=None))
     plain = FilterConfig(**{**default.__dict__, "constrain_when_first_estimate_off": 0.0})
-    out = [consistency_run(seed_, steps, {"default": default, "fej": plain}) for seed_ in range(runs)]
+    out = consistency_runs(range(runs), steps, {"default": default, "fej": plain})
     lo, hi = chi2_bounds(3, runs)
     mean_nees = {name: np.mean([r[name]["nees"] for r in out], axis=0) for name in ("default", "fej")}
     assert lo <= mean_nees["default"].mean() <= hi, mean_nees["default"].mean()
@@ -522,7 +523,7 @@ def test_the_default_estimator_stays_consistent_in_worlds_unlike_the_ring(world)
     band and the map NEES per dof (over the landmarks each run saw) lie in their 95% bands."""
     runs, steps = 10, 1500
     default = filter_config(Estimator(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02, gate_prob=None))
-    out = [consistency_run(seed_, steps, {"default": default}, world=WORLDS[world])["default"] for seed_ in range(runs)]
+    out = [r["default"] for r in consistency_runs(range(runs), steps, {"default": default}, world=WORLDS[world])]
     lo, hi = chi2_bounds(3, runs)
     mean_nees = np.mean([r["nees"] for r in out], axis=0)
     assert lo <= mean_nees.mean() <= hi, mean_nees.mean()
@@ -698,7 +699,7 @@ def test_leaving_sightings_from_within_the_spread_unfused_keeps_a_map_driven_ove
     noise = dict(v_std=0.2, omega_std=0.08, range_std=0.1, bearing_std=0.02, gate_prob=None)
     configs = {"unfused": filter_config(Estimator(**noise, max_spread_to_range=1.0)),
                "all": filter_config(Estimator(**noise))}
-    out = [consistency_run(seed_, steps, configs, world=WORLDS["dense"]) for seed_ in range(runs)]
+    out = consistency_runs(range(runs), steps, configs, world=WORLDS["dense"])
     dof = sum(r["unfused"]["map_dof"] for r in out)
     mlo, mhi = chi2_bounds(1, dof)
     per_dof = {name: sum(r[name]["map_nees"] for r in out) / dof for name in configs}

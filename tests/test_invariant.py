@@ -10,8 +10,9 @@ from nodes.estimator import filter_config
 from schemas.scenario import Estimator
 from slamcore import EkfSlam, FilterConfig, Observation, motion, observe
 from slamcore.angles import wrap_angle
-from slamcore.consistency import chi2_bounds, consistency_run
+from slamcore.consistency import chi2_bounds
 from slamcore.models import inverse_observation, motion_jacobians, process_noise, range_bearing_jacobian
+from tests.helpers import consistency_runs
 
 NOISE = dict(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02)
 
@@ -135,7 +136,7 @@ def test_the_right_invariant_ekf_keeps_pose_and_map_consistent_past_landmarks_on
     runs, steps = 20, 2000
     default = filter_config(Estimator(**NOISE, gate_prob=None))
     riekf = filter_config(Estimator(**NOISE, gate_prob=None, method="riekf"))
-    out = [consistency_run(100 + k, steps, {"riekf": riekf, "default": default}) for k in range(runs)]
+    out = consistency_runs(range(100, 100 + runs), steps, {"riekf": riekf, "default": default})
     lo, hi = chi2_bounds(3, runs)
     pose_nees = np.mean([r["riekf"]["nees"] for r in out], axis=0)
     assert lo <= pose_nees.mean() <= hi, pose_nees.mean()
