@@ -9,9 +9,8 @@ import sys
 import pytest
 
 from schemas import Keys
-from tests.helpers import SMALL_SCENARIO, record_run, small_scenario, zslam, zslam_side_by_side
+from tests.helpers import ROOT, SMALL_SCENARIO, record_run, small_scenario, zslam, zslam_side_by_side
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 KEYS = Keys("c")
 
 

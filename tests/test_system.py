@@ -36,7 +36,7 @@ from schemas import (
 )
 from schemas.scenario import parse_scenario
 from tests.conftest import descendants, kill_tree, snapshot, still_running
-from tests.helpers import SMALL_SCENARIO, record_run, small_scenario, zslam_side_by_side
+from tests.helpers import ROOT, SMALL_SCENARIO, record_run, small_scenario, zslam_side_by_side
 from zslam.diff import compare
 from zslam.info import summarize
 from zslam.logread import read_log
@@ -44,7 +44,6 @@ from zslam.replay import ReplayInputs, replay_in_process
 
 pytestmark = pytest.mark.system
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 ZSLAM = [sys.executable, "-m", "zslam"]
 
 

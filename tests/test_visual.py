@@ -15,10 +15,9 @@ from nodes.foxglove import FoxgloveChannels
 from nodes.inprocess import generate_inputs, run_estimator
 from nodes.mcapwriter import McapRecorder
 from schemas import Keys
-from tests.helpers import small_scenario
+from tests.helpers import ROOT, small_scenario
 from zslam.logread import read_log
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 KEYS = Keys("v")
 
 
