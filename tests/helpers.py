@@ -38,11 +38,11 @@ def consistency_runs(seeds, steps: int, configs: dict, **kw) -> list[dict]:
         return list(pool.map(functools.partial(consistency_run, steps=steps, configs=configs, **kw), seeds))
 
 
-def zslam_side_by_side(argvs) -> list[subprocess.CompletedProcess]:
-    """Each command line of ``argvs`` run by :func:`zslam`, as many at once as there are cores
-    (their outputs must not share a path); the results in the same order."""
+def zslam_side_by_side(argvs, timeout: float = 120) -> list[subprocess.CompletedProcess]:
+    """Each command line of ``argvs`` run by :func:`zslam` (each killed after ``timeout`` s), as
+    many at once as there are cores (their outputs must not share a path); the results in order."""
     with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-        return list(pool.map(lambda argv: zslam(*argv), argvs))
+        return list(pool.map(lambda argv: zslam(*argv, timeout=timeout), argvs))
 
 SMALL_SCENARIO = """
 name = "small"

@@ -421,7 +421,7 @@ def test_cli_errors_are_one_line_with_nonzero_exit(tmp_path):
              (["-v", "plot", str(truth_only), "--out", str(tmp_path / "p.png"), "--width", "0"],
               "--width must be a positive number"),
              (["diff", str(tmp_path / "none.mcap"), str(truth_only)], "no such log"))
-    for (argv, text), res in zip(cases, zslam_side_by_side(argv for argv, _ in cases)):
+    for (argv, text), res in zip(cases, zslam_side_by_side((argv for argv, _ in cases), timeout=60)):
         assert res.returncode == 2, (argv, res.stderr)  # trouble, as cmp has it: not "different" (1)
         last = res.stderr.strip().splitlines()[-1]
         assert last.startswith("zslam: error: ") and text in last, res.stderr
