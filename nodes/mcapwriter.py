@@ -31,6 +31,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import MCAP0_MAGIC
 
 from schemas import Header, Keys, json_schema
+from schemas.errors import ZslamError
 
 log = logging.getLogger("zslam.mcap")
 
@@ -190,6 +191,27 @@ class ChunkedWriter:
         self._stream.write(MCAP0_MAGIC)
 
 
+def open_for_writing(path: pathlib.Path, mode: str = "wb"):
+    """``path`` opened for writing (its directory made if missing), or a one-line error."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return open(path, mode)
+    except (FileExistsError, NotADirectoryError):  # a file where a directory of the path should be
+        blocker = next(p for p in path.parents if p.exists())
+        raise ZslamError(f"cannot write {path}: {blocker} is not a directory") from None
+    except OSError as exc:
+        raise ZslamError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+def check_writable(path: pathlib.Path) -> None:
+    """The one-line error of :func:`open_for_writing` now, before the work whose output it is
+    (a file that did not exist is not left behind; one that did is not changed)."""
+    existed = path.exists()
+    open_for_writing(path, "ab").close()
+    if not existed:
+        path.unlink()
+
+
 class McapRecorder:
     """Writes messages as received, one channel per key, log/publish time = stamp, sequence = seq."""
 
@@ -198,9 +220,8 @@ class McapRecorder:
         """``foxglove``: a :class:`nodes.foxglove.FoxgloveChannels` whose derived messages are
         written beside the originals (channels in Foxglove's well-known schemas)."""
         self.path = pathlib.Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.keys = keys
-        self._file = open(self.path, "wb")
+        self._file = open_for_writing(self.path)
         self._writer = ChunkedWriter(self._file, chunk_size=256 * 1024)
         self._writer.start(profile="", library="zslam")
         self._schemas: dict[str, int] = {}

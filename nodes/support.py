@@ -2,12 +2,15 @@
 Zenoh options of every command, logging, flow-control options, and counted drops of bad input.
 Importing this never loads Zenoh, so offline commands (info, diff, eval, smooth, ...) start fast."""
 
+import argparse
+import json
 import logging
 import os
 import sys
 
 from schemas import SchemaError, decode
 from schemas.errors import ZslamError
+from schemas.keys import validate_namespace
 
 log = logging.getLogger("zslam")
 
@@ -49,12 +52,33 @@ def setup_logging(name: str, verbose: bool = False) -> None:
     logging.getLogger("zslam").setLevel(logging.DEBUG if verbose else logging.INFO)
 
 
+def namespace_argument(text: str) -> str:
+    """The argparse type of ``--ns``: a namespace the keys accept (no wildcards, no empty chunks)."""
+    try:
+        return validate_namespace(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def endpoint_argument(text: str) -> str:
+    """The argparse type of ``--connect`` and ``--listen``: an endpoint Zenoh can parse (its own
+    rule; Zenoh is loaded only when such an option is given)."""
+    import zenoh
+
+    try:
+        zenoh.Config().insert_json5("connect/endpoints", json.dumps([text]))
+    except Exception:  # zenoh raises its own ZError, with a path into its Rust sources
+        raise argparse.ArgumentTypeError(
+            f"invalid Zenoh endpoint {text!r}: expected <protocol>/<address>, e.g. {DEFAULT_ENDPOINT}") from None
+    return text
+
+
 def add_zenoh_arguments(parser) -> None:
-    parser.add_argument("--ns", default="zslam", help="key namespace (default: zslam)")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+    parser.add_argument("--ns", default="zslam", type=namespace_argument, help="key namespace (default: zslam)")
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=endpoint_argument,
                         help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT}, where "
                              f"`zslam launch` listens)")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", type=endpoint_argument,
                         help="Zenoh endpoint to listen on (peer mode)")
     parser.add_argument("--zenoh-config", metavar="FILE", help="a full Zenoh JSON5 config to start from")
     parser.add_argument("--express", action="store_true",

@@ -17,6 +17,7 @@ NonNegFloat = Annotated[float, msgspec.Meta(ge=0.0)]
 PosFloat = Annotated[float, msgspec.Meta(gt=0.0)]
 Cov3x3 = Annotated[list[float], msgspec.Meta(min_length=9, max_length=9)]
 Cov2x2Upper = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
+MAX_TIME_S = 2**62 / 1e9  # ~146 years: what an int64 nanosecond stamp holds with room to spare
 
 
 class Message(msgspec.Struct):

@@ -12,7 +12,7 @@ import msgspec
 
 from schemas.errors import ScenarioError
 from schemas.finite import check_finite
-from schemas.messages import LandmarkPoint
+from schemas.messages import MAX_TIME_S, LandmarkPoint
 from slamcore.models import check_noise_windows
 
 ASSOCIATIONS = ("known", "nn", "jcbb")  # data association policies of the estimator
@@ -162,6 +162,16 @@ def estimator_method(cfg: Estimator) -> str:
     return "fej" if cfg.first_estimate_jacobians else "ekf"
 
 
+def duration_problem(duration: float) -> str | None:
+    """Why a sim of ``duration`` seconds cannot run, or None: it must be > 0, and short enough
+    that its stamps fit int64 nanoseconds."""
+    if not duration > 0:
+        return "duration must be > 0"
+    if not duration < MAX_TIME_S:
+        return f"duration must be under {MAX_TIME_S:.4g} s (stamps are int64 nanoseconds)"
+    return None
+
+
 class Scenario(Strict):
     name: str = "scenario"
     seed: int = 0
@@ -179,10 +189,12 @@ class Scenario(Strict):
         except ValueError as exc:  # NaN or infinity in a TOML file: every setting is a finite number
             raise ValueError(str(exc).replace("`$.", "`")) from None
         problems = _value_problems(self)
-        if self.duration <= 0:
-            problems.append("duration must be > 0")
+        if problem := duration_problem(self.duration):
+            problems.append(problem)
         if self.rate_hz <= 0:
             problems.append("rate_hz must be > 0")
+        elif self.rate_hz > 1e9:
+            problems.append("rate_hz must be at most 1e9 (stamps are whole nanoseconds)")
         if self.sensor.every_ticks < 1:
             problems.append("sensor.every_ticks must be >= 1")
         if not 0.0 <= self.sensor.min_range < self.sensor.max_range:

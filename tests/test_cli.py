@@ -249,3 +249,62 @@ def test_a_node_opens_a_low_latency_link_only_as_a_client_on_zslams_own_config_a
     own = tmp_path / "zenoh.json5"
     own.write_text("{}")
     assert low_latency_config("client", connect, parser.parse_args(["estimator", "--zenoh-config", str(own)])) is None
+
+
+def test_a_bad_namespace_endpoint_or_duration_is_refused_before_anything_starts(tmp_path):
+    """Each of these was a traceback (Zenoh's ZError for the endpoint and the key expression, the
+    keys' ValueError for the namespace, an OverflowError in the sim for a duration past int64
+    nanoseconds, the query's ValueError for a timeout of NaN), an exit 0 that printed nothing
+    (``echo --count 0``) or a replay at a negative rate taken as flat out: now refused where the
+    command line or scenario is read, before any session is opened, exit 2."""
+    fast = tmp_path / "fast.toml"
+    fast.write_text("rate_hz = 3e9\n")
+    cases = ((["launch", "--listen", "foo"], "argument --listen: invalid Zenoh endpoint 'foo'"),
+             (["get", "--connect", "tcp/"], "argument --connect: invalid Zenoh endpoint 'tcp/'"),
+             (["router", "--listen", "7447"], "argument --listen: invalid Zenoh endpoint '7447'"),
+             (["replay", str(tmp_path / "x.mcap"), "--ns", "a/*"], "argument --ns: invalid namespace 'a/*'"),
+             (["node", "estimator", "--ns", "a//b"], "argument --ns: invalid namespace 'a//b'"),
+             (["import", "victoria-park", str(tmp_path), "--out", str(tmp_path / "v.mcap"), "--ns", "x/"],
+              "argument --ns: invalid namespace 'x/'"),
+             (["launch", "--duration", "1e308"], "zslam: error: --duration must be under 4.612e+09 s"),
+             (["node", "sim", "--duration", "inf"], "zslam: error: --duration must be under"),
+             (["launch", str(fast)], "rate_hz must be at most 1e9"),
+             (["echo", "a//b"], "zslam: error: invalid key expression 'zslam/a//b': empty chunks are forbidden"),
+             (["get", "x/**/", "--ns", "n"], "zslam: error: invalid key expression 'n/x/**/'"),
+             (["echo", "estimate/pose", "--count", "0"], "zslam: error: --count must be >= 1, got 0"),
+             (["get", "--timeout", "nan"], "zslam: error: --timeout must be a positive number of seconds, got nan"),
+             (["replay", str(tmp_path / "x.mcap"), "--rate", "-1"], "zslam: error: --rate must be >= 0"),
+             (["node", "sim", "--rate", "nan"], "zslam: error: --rate must be >= 0"))
+    for (argv, text), res in zip(cases, zslam_side_by_side((argv for argv, _ in cases), timeout=60)):
+        assert res.returncode == 2 and "Traceback" not in res.stderr, (argv, res.stderr)
+        assert text in res.stderr.strip().splitlines()[-1], (argv, res.stderr)
+
+
+def test_the_endpoint_check_is_zenohs_own_and_passes_every_transport_it_parses():
+    from nodes.support import endpoint_argument
+
+    for good in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tls/localhost:7447", "udp/127.0.0.1:7447",
+                 "quic/127.0.0.1:7447", "unixsock-stream//tmp/z.sock", "tcp/127.0.0.1:7447#iface=lo"):
+        assert endpoint_argument(good) == good
+    for bad in ("", "foo", "tcp", "tcp/"):
+        with pytest.raises(Exception, match="invalid Zenoh endpoint"):
+            endpoint_argument(bad)
+
+
+def test_an_output_that_cannot_be_written_is_one_line_before_the_work_and_never_a_hang(tmp_path):
+    """An output under a plain file: each command says so in one line, exit 2. The replay over
+    Zenoh used to raise with its session open, and its process never exited; launch failed as
+    "node recorder exited during start-up"; smooth failed after its whole solve."""
+    log = tmp_path / "run.mcap"
+    record_run(log, small_scenario(), KEYS, {"scenario_toml": SMALL_SCENARIO})
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    out = blocker / "x.mcap"
+    cases = ((["replay", log, "--in-process", "--out", out], out), (["replay", log, "--out", out], out),
+             (["smooth", log, "--out", out], out),
+             (["export-tum", log, "--out-dir", blocker / "tum"], blocker / "tum" / "estimate.tum"),
+             (["launch", "--out", out, "--listen", "tcp/127.0.0.1:1", "--duration", "1"], out))
+    for (argv, path), res in zip(cases, zslam_side_by_side((argv for argv, _ in cases), timeout=60)):
+        assert res.returncode == 2, (argv, res.stderr)
+        assert res.stderr.strip() == f"zslam: error: cannot write {path}: {blocker} is not a directory", res.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file", "run.mcap"]  # nothing half-written

@@ -252,6 +252,8 @@ def test_the_scenario_loader_refuses_anything_it_cannot_take_with_a_scenario_err
     ("[robot]\ncommands = [{ duration = -1.0, v = 1.0, omega = 0.0 }]\n", "durations must be >= 0"),
     ("[world.random]\ncount = 3\narea = [5.0, 0.0, 1.0, 4.0]\n", "xmin < xmax"),
     ("[estimator]\nstall_timeout = 0.0\n", "map_period and stall_timeout must be > 0"),
+    ("duration = 1e12\n", "duration must be under 4.612e+09 s (stamps are int64 nanoseconds)"),
+    ("rate_hz = 3e9\n", "rate_hz must be at most 1e9"),
     ("[estimator]\nmax_spread_to_range = -1.0\n", "estimator.max_spread_to_range must be >= 0 (0: off)"),
     ("[estimator]\npromote_after = 0\n", "promote_after, delete_after and provisional_lifetime must be >= 1"),
     ("[estimator.limits]\nmin_std = 0.0\n", "min_std in (0, 1)"),

@@ -20,6 +20,7 @@ import json
 import pathlib
 import secrets
 
+from nodes.support import namespace_argument
 from schemas.errors import ZslamError
 from schemas.keys import validate_namespace
 from zslam.common import write_file
@@ -107,7 +108,8 @@ def add_arguments(parser) -> None:
                           "get estimate/state), one config per node with its own random password, and client.json5 "
                           "for an outside viewer. Then: zslam launch --zenoh-config DIR.")
     parser.add_argument("--out", required=True, help="directory to write into (created)")
-    parser.add_argument("--ns", default="zslam", help="the pipeline's key namespace (default: zslam)")
+    parser.add_argument("--ns", default="zslam", type=namespace_argument,
+                        help="the pipeline's key namespace (default: zslam)")
 
 
 def run(args) -> int:

@@ -2,6 +2,7 @@
 
 import importlib.metadata
 import json
+import math
 import os
 import pathlib
 import sys
@@ -147,3 +148,9 @@ def write_file(path: pathlib.Path, data: bytes, private: bool = False) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o644)
     with os.fdopen(fd, "wb") as f:
         f.write(data)
+
+
+def check_rate(rate: float) -> None:
+    """``--rate`` as launch, replay and the sim take it: a finite number >= 0 (0: as fast as possible)."""
+    if not (rate >= 0 and math.isfinite(rate)):
+        raise ZslamError("--rate must be >= 0 (0: as fast as possible)")

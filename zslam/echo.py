@@ -3,24 +3,37 @@ unless it already starts with it."""
 
 import asyncio
 import json
+import re
 import signal
 
 from nodes.support import DEFAULT_ENDPOINT, add_zenoh_arguments
 from schemas import Keys, SchemaError, decode
+from schemas.errors import ZslamError
 
 
 def in_namespace(key: str, ns: str) -> str:
-    """``key`` under namespace ``ns`` (as given if it already starts with it)."""
-    return key if key == ns or key.startswith(ns + "/") else f"{ns}/{key.lstrip('/')}"
+    """``key`` under namespace ``ns`` (as given if it already starts with it), checked by Zenoh's
+    rules for key expressions (a one-line error, before any session is opened)."""
+    import zenoh
+
+    full = key if key == ns or key.startswith(ns + "/") else f"{ns}/{key.lstrip('/')}"
+    try:
+        zenoh.KeyExpr(full)
+    except Exception as exc:  # zenoh raises its own ZError, with a path into its Rust sources
+        reason = re.sub(r"\s+at /\S+$", "", str(exc)).split("`: ", 1)[-1]
+        raise ZslamError(f"invalid key expression {full!r}: {reason}") from None
+    return full
 
 
 async def echo(args) -> int:
     from nodes.runtime import Inbox, open_session, zenoh_config
 
+    if args.count is not None and args.count < 1:
+        raise ZslamError(f"--count must be >= 1, got {args.count}")
+    key = in_namespace(args.key, args.ns)
     connect = args.connect or [DEFAULT_ENDPOINT]
     conf = zenoh_config("client", connect, (), args.zenoh_config)
     session = await asyncio.to_thread(open_session, conf)
-    key = in_namespace(args.key, args.ns)
     keys = Keys(args.ns)
     loop = asyncio.get_running_loop()
     inbox = Inbox(loop)

@@ -3,6 +3,7 @@ estimate's stamps, dead reckoning) for ``evo_ape``."""
 
 import pathlib
 
+from nodes.mcapwriter import open_for_writing
 from zslam.evaluate import Evaluation
 
 
@@ -14,8 +15,8 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     ev = Evaluation(args.log)
     out = pathlib.Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     for which in ("estimate", "truth", "dead_reckoning"):
-        (out / f"{which}.tum").write_text("\n".join(ev.tum_lines(which)) + "\n")
+        with open_for_writing(out / f"{which}.tum") as f:
+            f.write(("\n".join(ev.tum_lines(which)) + "\n").encode())
     print(f"wrote estimate.tum, truth.tum (at the estimate stamps), dead_reckoning.tum to {out}")
     return 0

@@ -3,6 +3,7 @@ state, ``estimate/state``) and print every reply as a JSON line."""
 
 import asyncio
 import json
+import math
 
 from nodes.support import DEFAULT_ENDPOINT, add_zenoh_arguments
 from schemas.errors import ZslamError
@@ -13,9 +14,11 @@ async def get(args) -> int:
     """Query KEY (default estimate/state) once and print every reply as a JSON line."""
     from nodes.runtime import open_session, zenoh_config
 
+    if not (args.timeout > 0 and math.isfinite(args.timeout)):
+        raise ZslamError(f"--timeout must be a positive number of seconds, got {args.timeout}")
+    key = in_namespace(args.key, args.ns)
     conf = zenoh_config("client", args.connect or [DEFAULT_ENDPOINT], (), args.zenoh_config)
     session = await asyncio.to_thread(open_session, conf)
-    key = in_namespace(args.key, args.ns)
     try:
         replies = await asyncio.to_thread(lambda: list(session.get(key, timeout=args.timeout)))
     finally:

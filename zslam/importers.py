@@ -27,6 +27,7 @@ import msgspec
 import numpy as np
 
 from nodes.mcapwriter import McapRecorder
+from nodes.support import namespace_argument
 from schemas import (
     Keys,
     LandmarkLayout,
@@ -48,6 +49,7 @@ from schemas.calibration import (
     toml_value,
 )
 from schemas.errors import CalibrationError, DatasetError, ZslamError
+from schemas.messages import MAX_TIME_S
 from slamcore.angles import interpolate_poses, wrap_angle
 from slamcore.calibration import (
     camera_calibration,
@@ -95,9 +97,6 @@ def _rows(path: pathlib.Path, ncols: int, progress=None):
             if progress and lineno % 20000 == 0:
                 progress(lineno)
             yield lineno, parts
-
-
-MAX_TIME_S = 2**62 / 1e9  # ~146 years: what an int64 nanosecond stamp holds with room to spare
 
 
 def _open(path: pathlib.Path):
@@ -598,7 +597,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--odometry-noise-scale", type=float, default=3.0,
                         help="victoria-park: factor on the file's odometry sigmas (default 3)")
     parser.add_argument("--out", required=True, help="MCAP file to write")
-    parser.add_argument("--ns", default="zslam", help="key namespace of the log (default: zslam)")
+    parser.add_argument("--ns", default="zslam", type=namespace_argument,
+                        help="key namespace of the log (default: zslam)")
 
 
 def run(args) -> int:

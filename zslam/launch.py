@@ -23,6 +23,7 @@ import time
 import zenoh
 
 from nodes import world
+from nodes.mcapwriter import check_writable
 from nodes.runtime import open_session, zenoh_config
 from nodes.support import DEFAULT_ENDPOINT, PARENT_ENV, add_zenoh_arguments, log
 from schemas import (
@@ -35,7 +36,7 @@ from schemas import (
     decode,
 )
 from schemas.errors import ScenarioError, ZslamError
-from schemas.scenario import with_estimator
+from schemas.scenario import duration_problem, with_estimator
 from zslam import common
 from zslam.logread import LogCheck, LogReader
 
@@ -129,17 +130,17 @@ async def launch(args) -> int:
     path, scenario, text = common.load(args.scenario)
     scenario = with_estimator(scenario, common.estimator_overrides(args))  # checked before anything starts
     if args.duration is not None:
-        if not (args.duration > 0 and math.isfinite(args.duration)):
-            raise ZslamError("--duration must be > 0")
+        if problem := duration_problem(args.duration):
+            raise ZslamError(f"--{problem}")
         scenario.duration = args.duration
-    if args.rate < 0 or not math.isfinite(args.rate):
-        raise ZslamError("--rate must be >= 0 (0: as fast as possible)")
+    common.check_rate(args.rate)
     try:
         world.landmarks(scenario)  # a world that cannot be built stops here, before any node or log
     except ScenarioError as exc:
         raise ScenarioError(f"{path}: {exc}") from None
     keys = Keys(args.ns)
     out = pathlib.Path(args.out) if args.out else default_log_path()
+    check_writable(out)  # here, not as the recorder's failure to start
     if args.connect:
         endpoint_args = sum((["--connect", e] for e in args.connect), [])
         own = common.zenoh_config_of(args.zenoh_config, "launcher") if args.zenoh_config else None

@@ -221,38 +221,46 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
     else:
         endpoints = [free_tcp_endpoint()]
         conf = zenoh_config("router", (), endpoints, zenoh_config_file)
-    session = await asyncio.to_thread(open_session, conf)
-    loop = asyncio.get_running_loop()
-    inbox = Inbox(loop)
-    alive = asyncio.Event()
-    live = session.liveliness().declare_subscriber(
-        keys.alive("estimator"), lambda s: loop.call_soon_threadsafe(alive.set), history=True)
-    subs = [inbox.subscribe(session, keys.estimates), inbox.subscribe(session, keys.eos("estimator")),
-            inbox.subscribe(session, keys.diag("estimator"))]
-    pubs = Publishers(session)
-    fc = FlowControl(session, keys, {"estimator": ["odom", "scan"]})
-    rec = McapRecorder(out_path, keys, output_metadata(inputs, command_line, "zenoh"))
-    inputs.copy_truth(rec)
-    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
-        f.write(inputs.scenario_text)
-        scenario_file = f.name
-    argv = [sys.executable, "-m", "zslam", "node", "estimator", "--ns", keys.ns,
-            *sum((["--connect", e] for e in endpoints), [])]
-    if inputs.scenario_text:
-        argv += ["--scenario", scenario_file]
-    argv += common.override_argv(inputs.overrides)
-    if zenoh_config_file:
-        argv += ["--zenoh-config", zenoh_config_file]
-    if rate <= 0:  # flat out: throughput over each estimate's latency
-        argv += ["--throughput"]
-    if estimator_slow_ms:
-        argv += ["--slow-ms", str(estimator_slow_ms)]
-    proc = subprocess.Popen(argv, env={**os.environ, "OPENBLAS_NUM_THREADS": "1", PARENT_ENV: str(os.getpid())},
-                            stdin=subprocess.DEVNULL,
-                            start_new_session=True)
-    order = inputs.delivery_order(jitter_window)
-    record = _Record(rec, keys)
-    try:
+    async with contextlib.AsyncExitStack() as stack:  # everything opened is closed however this ends: a
+        # session left open keeps the process from exiting
+        session = await asyncio.to_thread(open_session, conf)
+        stack.callback(session.close)
+        loop = asyncio.get_running_loop()
+        inbox = Inbox(loop)
+        alive = asyncio.Event()
+        live = session.liveliness().declare_subscriber(
+            keys.alive("estimator"), lambda s: loop.call_soon_threadsafe(alive.set), history=True)
+        stack.callback(live.undeclare)
+        for key in (keys.estimates, keys.eos("estimator"), keys.diag("estimator")):
+            stack.callback(inbox.subscribe(session, key).undeclare)
+        pubs = Publishers(session)
+        stack.callback(pubs.undeclare)
+        fc = FlowControl(session, keys, {"estimator": ["odom", "scan"]})
+        stack.callback(fc.close)
+        rec = McapRecorder(out_path, keys, output_metadata(inputs, command_line, "zenoh"))
+        stack.callback(rec.finish)
+        inputs.copy_truth(rec)
+        with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
+            f.write(inputs.scenario_text)
+            scenario_file = f.name
+        stack.callback(os.unlink, scenario_file)
+        argv = [sys.executable, "-m", "zslam", "node", "estimator", "--ns", keys.ns,
+                *sum((["--connect", e] for e in endpoints), [])]
+        if inputs.scenario_text:
+            argv += ["--scenario", scenario_file]
+        argv += common.override_argv(inputs.overrides)
+        if zenoh_config_file:
+            argv += ["--zenoh-config", zenoh_config_file]
+        if rate <= 0:  # flat out: throughput over each estimate's latency
+            argv += ["--throughput"]
+        if estimator_slow_ms:
+            argv += ["--slow-ms", str(estimator_slow_ms)]
+        proc = subprocess.Popen(argv, env={**os.environ, "OPENBLAS_NUM_THREADS": "1", PARENT_ENV: str(os.getpid())},
+                                stdin=subprocess.DEVNULL,
+                                start_new_session=True)
+        stack.push_async_callback(_stop_estimator, proc)
+        order = inputs.delivery_order(jitter_window)
+        record = _Record(rec, keys)
         await _wait(alive, proc, 60.0, "estimator did not come up")
         await pubs.wait_matching(pubs.declare({keys.odom: "Odometry", keys.scan: "RangeBearingScan",
                                                keys.eos("replay"): "EndOfStream"}))
@@ -280,24 +288,6 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
             rec.write(key, pubs.put(key, msg))
         await _until_done(rec_task, record, proc, fc, silence_limit)
         seconds = time.perf_counter() - t0
-    finally:
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            await asyncio.to_thread(proc.wait, 5.0)  # it exits by itself after its end of stream
-        if proc.poll() is None:
-            proc.send_signal(2)
-            try:
-                await asyncio.wait_for(asyncio.to_thread(proc.wait), 10)
-            except TimeoutError:
-                proc.kill()
-                proc.wait()
-        rec.finish()
-        fc.close()
-        for s in subs:
-            s.undeclare()
-        live.undeclare()
-        pubs.undeclare()
-        session.close()
-        os.unlink(scenario_file)
     return {"events": len(order), "seconds": seconds, "estimator_exit": proc.returncode,
             "problems": record.problems()}
 
@@ -318,6 +308,19 @@ async def _until_done(rec_task, record: "_Record", proc, fc, silence_limit: floa
         if time.monotonic() - record.last_message > silence_limit:
             raise ZslamError(f"nothing from the estimator for {silence_limit:.0f} s (not even diagnostics)")
     rec_task.result()
+
+
+async def _stop_estimator(proc) -> None:
+    """Wait for the estimator to exit (it does by itself after its end of stream), else stop it."""
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        await asyncio.to_thread(proc.wait, 5.0)
+    if proc.poll() is None:
+        proc.send_signal(2)
+        try:
+            await asyncio.wait_for(asyncio.to_thread(proc.wait), 10)
+        except TimeoutError:
+            proc.kill()
+            proc.wait()
 
 
 def _stamp_or_none(data: bytes) -> int | None:
@@ -384,6 +387,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    common.check_rate(args.rate)
     inputs = ReplayInputs(args.log, args.scenario, args.ns, common.estimator_overrides(args))
     out = pathlib.Path(args.out) if args.out else default_out(args.log)
     if out.resolve() == pathlib.Path(args.log).resolve():

@@ -6,7 +6,7 @@ import signal
 import threading
 
 from nodes.runtime import open_session, zenoh_config
-from nodes.support import DEFAULT_ENDPOINT, log
+from nodes.support import DEFAULT_ENDPOINT, endpoint_argument, log
 from zslam import common
 
 
@@ -14,7 +14,7 @@ def add_arguments(parser) -> None:
     parser.description = ("Runs a Zenoh router listening on --listen (default " + DEFAULT_ENDPOINT + "; give "
                           "e.g. tcp/0.0.0.0:7447 to serve other hosts) until Ctrl-C. Scouting stays off; "
                           "--zenoh-config starts from a full Zenoh JSON5 config (authentication, TLS).")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", type=endpoint_argument,
                         help=f"endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})")
     parser.add_argument("--zenoh-config", metavar="FILE", help="a full Zenoh JSON5 config to start from")
 

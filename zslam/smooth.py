@@ -19,7 +19,7 @@ import time
 import msgspec
 import numpy as np
 
-from nodes.mcapwriter import McapRecorder
+from nodes.mcapwriter import McapRecorder, check_writable
 from nodes.support import log
 from schemas import (
     FilterStats,
@@ -198,6 +198,7 @@ def run(args) -> int:
     out = pathlib.Path(args.out) if args.out else default_out(args.log)
     if out.resolve() == pathlib.Path(args.log).resolve():
         raise ZslamError("--out must differ from the log being smoothed")
+    check_writable(out)
     filtering = common.Progress("filter", len(inputs.events), " events")
     smoothing = common.Progress("smooth", 0, " iterations")
 
