@@ -254,7 +254,8 @@ def test_a_node_opens_a_low_latency_link_only_as_a_client_on_zslams_own_config_a
 def test_a_bad_namespace_endpoint_or_duration_is_refused_before_anything_starts(tmp_path):
     """Each of these was a traceback (Zenoh's ZError for the endpoint and the key expression, the
     keys' ValueError for the namespace, an OverflowError in the sim for a duration past int64
-    nanoseconds, the query's ValueError for a timeout of NaN), an exit 0 that printed nothing
+    nanoseconds, the query's ValueError for a timeout of NaN, matplotlib's for a PNG too large or
+    a dpi its fonts cannot take), an exit 0 that printed nothing
     (``echo --count 0``) or a replay at a negative rate taken as flat out: now refused where the
     command line or scenario is read, before any session is opened, exit 2."""
     fast = tmp_path / "fast.toml"
@@ -274,7 +275,9 @@ def test_a_bad_namespace_endpoint_or_duration_is_refused_before_anything_starts(
              (["echo", "estimate/pose", "--count", "0"], "zslam: error: --count must be >= 1, got 0"),
              (["get", "--timeout", "nan"], "zslam: error: --timeout must be a positive number of seconds, got nan"),
              (["replay", str(tmp_path / "x.mcap"), "--rate", "-1"], "zslam: error: --rate must be >= 0"),
-             (["node", "sim", "--rate", "nan"], "zslam: error: --rate must be >= 0"))
+             (["node", "sim", "--rate", "nan"], "zslam: error: --rate must be >= 0"),
+             (["plot", "x.mcap", "--out", "p.png", "--width", "99999999"], "--width must be at most 16384 pixels"),
+             (["plot", "x.mcap", "--out", "p.png", "--dpi", "5"], "zslam: error: --dpi must be 10 to 2000, got 5"))
     for (argv, text), res in zip(cases, zslam_side_by_side((argv for argv, _ in cases), timeout=60)):
         assert res.returncode == 2 and "Traceback" not in res.stderr, (argv, res.stderr)
         assert text in res.stderr.strip().splitlines()[-1], (argv, res.stderr)

@@ -16,12 +16,16 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, help="PNG file to write")
     parser.add_argument("--width", type=int, default=1600, help="pixels (default 1600)")
     parser.add_argument("--height", type=int, default=900, help="pixels (default 900)")
-    parser.add_argument("--dpi", type=int, default=100)
+    parser.add_argument("--dpi", type=int, default=100, help=f"the text's scale, {DPI[0]} to {DPI[1]} (default 100)")
 
 
 def run(args) -> int:
     require_viz("matplotlib", "matplotlib", "plot")
     return _plot(args)
+
+
+MAX_PIXELS = 16384  # a side of the PNG (matplotlib refuses 2^23; this is 1 GB of RGBA at 16384^2)
+DPI = (10, 2000)
 
 
 def _plot(args) -> int:
@@ -33,9 +37,13 @@ def _plot(args) -> int:
 
     from zslam.evaluate import Evaluation
 
-    for name in ("width", "height", "dpi"):
+    for name in ("width", "height"):
         if getattr(args, name) <= 0:
             raise ZslamError(f"--{name} must be a positive number of pixels, got {getattr(args, name)}")
+        if getattr(args, name) > MAX_PIXELS:
+            raise ZslamError(f"--{name} must be at most {MAX_PIXELS} pixels, got {getattr(args, name)}")
+    if not DPI[0] <= args.dpi <= DPI[1]:  # the text's scale: fonts fail below, memory runs out far above
+        raise ZslamError(f"--dpi must be {DPI[0]} to {DPI[1]}, got {args.dpi}")
     ev = Evaluation(args.log, require_truth=False)
     name = pathlib.Path(args.log).stem
     fig = plt.figure(figsize=(args.width / args.dpi, args.height / args.dpi), dpi=args.dpi)
