@@ -3,7 +3,7 @@
 import numpy as np
 
 from schemas.errors import ScenarioError
-from schemas.scenario import Scenario
+from schemas.scenario import MAX_RANDOM_LANDMARKS, Scenario
 from slamcore.simulation import Command, RobotSim, SensorModel, random_landmarks
 
 # one independent random stream per source, spawned from the scenario seed
@@ -25,7 +25,8 @@ def landmarks(scenario: Scenario) -> tuple[list[int], np.ndarray]:
     if rnd is not None and rnd.count > 0:
         start = max(ids, default=-1) + 1
         try:
-            extra = random_landmarks(rng_for(scenario, _WORLD), rnd.count, rnd.area, rnd.min_separation)
+            extra = random_landmarks(rng_for(scenario, _WORLD), rnd.count, rnd.area, rnd.min_separation,
+                                     max_tries=MAX_RANDOM_LANDMARKS)
         except ValueError as exc:
             raise ScenarioError(f"world.random: {exc}") from None
         ids += list(range(start, start + rnd.count))

@@ -24,6 +24,9 @@ class Strict(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     pass
 
 
+MAX_RANDOM_LANDMARKS = 100_000  # the tries nodes.world gives the placement: it cannot place more
+
+
 class RandomLandmarks(Strict):
     """``count`` landmarks uniform in ``area`` = [xmin, ymin, xmax, ymax], at least
     ``min_separation`` apart, drawn from the scenario seed."""
@@ -258,6 +261,11 @@ def _value_problems(sc: "Scenario") -> list[str]:
             problems.append(f"{where}.fov must be in (0, 2 pi]")
     if sen.clutter_rate < 0 or not 0.0 <= sen.outlier_prob <= 1.0:
         problems.append("sensor needs clutter_rate >= 0 and outlier_prob in [0, 1]")
+    elif sen.clutter_rate > lim.max_observations:
+        problems.append(f"sensor.clutter_rate must be at most estimator.limits.max_observations "
+                        f"({lim.max_observations}): the estimator refuses a scan with more returns")
+    if sc.seed < 0 or est.seed < 0:
+        problems.append("seed and estimator.seed must be >= 0")
     if any(c.duration < 0 for c in sc.robot.commands):
         problems.append("robot.commands durations must be >= 0")
     rnd = sc.world.random
@@ -265,6 +273,8 @@ def _value_problems(sc: "Scenario") -> list[str]:
                                                                             and rnd.area[1] < rnd.area[3])):
         problems.append("world.random needs count >= 0, min_separation >= 0 and area [xmin, ymin, xmax, ymax] "
                         "with xmin < xmax, ymin < ymax")
+    elif rnd is not None and rnd.count > MAX_RANDOM_LANDMARKS:
+        problems.append(f"world.random.count must be at most {MAX_RANDOM_LANDMARKS}")
     if est.map_period <= 0 or est.stall_timeout <= 0:
         problems.append("estimator.map_period and stall_timeout must be > 0")
     if min(est.promote_after, est.delete_after, est.provisional_lifetime) < 1:

@@ -17,17 +17,26 @@ from slamcore.smoother import Controls, Sightings
 
 def random_landmarks(rng: np.random.Generator, count: int, area, min_separation: float = 0.0,
                      max_tries: int = 100_000) -> np.ndarray:
-    """``count`` points uniform in ``area`` = (xmin, ymin, xmax, ymax), pairwise >= min_separation."""
+    """``count`` points uniform in ``area`` = (xmin, ymin, xmax, ymax), pairwise >= min_separation:
+    each draw is kept if no kept point is closer (only those within two cells of a grid with cells
+    at least ``min_separation`` wide can be)."""
     xmin, ymin, xmax, ymax = area
     points: list[tuple[float, float]] = []
+    cells: dict[tuple[int, int], list[tuple[float, float]]] = {}
+    cell = max(min_separation, max(xmax - xmin, ymax - ymin) / 4096)  # at most 4096 cells a side
     tries = 0
     while len(points) < count:
         tries += 1
         if tries > max_tries:
             raise ValueError(f"cannot place {count} landmarks {min_separation} m apart in {area}")
         p = (float(rng.uniform(xmin, xmax)), float(rng.uniform(ymin, ymax)))
-        if all(math.hypot(p[0] - q[0], p[1] - q[1]) >= min_separation for q in points):
-            points.append(p)
+        if min_separation > 0.0:
+            cx, cy = math.floor((p[0] - xmin) / cell), math.floor((p[1] - ymin) / cell)
+            near = (q for i in range(cx - 2, cx + 3) for j in range(cy - 2, cy + 3) for q in cells.get((i, j), ()))
+            if any(math.hypot(p[0] - q[0], p[1] - q[1]) < min_separation for q in near):
+                continue
+            cells.setdefault((cx, cy), []).append(p)
+        points.append(p)
     return np.array(points).reshape(count, 2)
 
 

@@ -119,3 +119,49 @@ def test_wrapping_any_angle_lands_in_range_a_whole_number_of_turns_away(a):
     if -math.pi < a <= math.pi:
         assert w == a  # in-range angles are left exact
     assert wrap_angles(np.full(20, a))[0] == w == wrap_angles(np.array([a]))[0]  # both array paths agree
+
+
+def _all_pairs_placement(rng, count, area, min_separation, max_tries=100_000):
+    """The rule random_landmarks keeps, checked against every point placed so far."""
+    points, tries = [], 0
+    while len(points) < count:
+        tries += 1
+        if tries > max_tries:
+            return None
+        p = (float(rng.uniform(area[0], area[2])), float(rng.uniform(area[1], area[3])))
+        if all(math.hypot(p[0] - q[0], p[1] - q[1]) >= min_separation for q in points):
+            points.append(p)
+    return np.array(points).reshape(count, 2)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_landmark_placement_checks_only_nearby_cells_and_draws_the_same_world_as_all_pairs(seed):
+    from slamcore.simulation import random_landmarks
+
+    pick = np.random.default_rng(100 + seed)
+    count, sep = int(pick.integers(1, 400)), float(pick.choice([0.0, 0.07, 0.5, 1.0, 1.9]))
+    area = (-10.0, -5.0, 10.0, 15.0)
+    expected = _all_pairs_placement(np.random.default_rng(seed), count, area, sep, max_tries=3000)
+    try:
+        got = random_landmarks(np.random.default_rng(seed), count, area, sep, max_tries=3000)
+    except ValueError:
+        got = None
+    assert (got is None) == (expected is None)
+    if got is not None:
+        np.testing.assert_array_equal(got, expected)
+
+
+def test_the_largest_random_world_a_scenario_allows_is_placed():
+    """100,000 landmarks took the all-pairs check hours (a launch that never started); a
+    separation of 1e-300 in an area 1e300 from the origin would overflow a grid of that size."""
+    from scipy.spatial import cKDTree
+
+    from schemas.scenario import MAX_RANDOM_LANDMARKS
+    from slamcore.simulation import random_landmarks
+
+    pts = random_landmarks(np.random.default_rng(0), MAX_RANDOM_LANDMARKS, (0.0, 0.0, 1000.0, 1000.0), 0.0)
+    assert pts.shape == (MAX_RANDOM_LANDMARKS, 2)
+    spaced = random_landmarks(np.random.default_rng(1), 20_000, (0.0, 0.0, 1000.0, 1000.0), 1.0)
+    dist, _ = cKDTree(spaced).query(spaced, k=2)
+    assert dist[:, 1].min() >= 1.0  # each point's nearest other point
+    assert random_landmarks(np.random.default_rng(2), 5, (1e300, 0.0, 1.0000001e300, 1.0), 1e-300).shape == (5, 2)
