@@ -24,6 +24,7 @@ class Strict(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     pass
 
 
+MAX_STD = 1e6  # m, rad, m/s, rad/s: a noise model's sigma
 MAX_RANDOM_LANDMARKS = 100_000  # the tries nodes.world gives the placement: it cannot place more
 
 
@@ -256,6 +257,11 @@ def _value_problems(sc: "Scenario") -> list[str]:
                         f"({lim.min_std})")
     if min(est.initial_pose_std) < 0 or min(est.pose_noise_std or (0.0,)) < 0:
         problems.append("estimator.initial_pose_std and pose_noise_std must be >= 0")
+    sigmas = (odo.v_std, odo.omega_std, sen.range_std, sen.bearing_std, est.v_std, est.omega_std, est.range_std,
+              est.bearing_std, *est.initial_pose_std, *(est.pose_noise_std or ()), est.turn_bias_std or 0.0,
+              est.turn_bias_walk)
+    if max(sigmas) > MAX_STD:  # the covariances they make would overflow, or carry no information
+        problems.append(f"every sigma (odometry, sensor, estimator) must be at most {MAX_STD:g}")
     for where, fov in (("sensor", sen.fov), ("estimator", est.fov)):
         if not 0.0 < fov <= 2 * math.pi:
             problems.append(f"{where}.fov must be in (0, 2 pi]")

@@ -255,6 +255,8 @@ def test_the_scenario_loader_refuses_anything_it_cannot_take_with_a_scenario_err
     ("duration = 1e12\n", "duration must be under 4.612e+09 s (stamps are int64 nanoseconds)"),
     ("rate_hz = 3e9\n", "rate_hz must be at most 1e9"),
     ("seed = -1\n", "seed and estimator.seed must be >= 0"),
+    ("[estimator]\ninitial_pose_std = [1e300, 0.1, 0.1]\n", "every sigma (odometry, sensor, estimator) must be at"),
+    ("[odometry]\nomega_std = 1e7\n", "every sigma (odometry, sensor, estimator) must be at most 1e+06"),
     ("[estimator]\nseed = -3\n", "seed and estimator.seed must be >= 0"),
     ("[sensor]\nclutter_rate = 1e9\n", "sensor.clutter_rate must be at most estimator.limits.max_observations (10000)"),
     ("[world.random]\ncount = 10000000\narea = [0.0, 0.0, 10.0, 10.0]\n", "world.random.count must be at most 100000"),
