@@ -403,6 +403,24 @@ def test_ctrl_c_stops_every_node_of_a_flat_out_run(ns, tmp_path):
     assert summarize(out)["complete"] is True  # the recorder finished its file
 
 
+def test_ctrl_c_stops_a_replay_over_zenoh_and_its_estimator_and_finishes_the_output(ns, tmp_path):
+    """The estimator cannot finish without the replay's end of stream, so on Ctrl-C the replay
+    stops it at once (it used to wait 5 s for it first)."""
+    log, out = tmp_path / "run.mcap", tmp_path / "replayed.mcap"
+    record_run(log, small_scenario(), Keys(ns), {"scenario_toml": SMALL_SCENARIO})
+    proc = subprocess.Popen([*ZSLAM, "replay", str(log), "--rate", "0.5", "--out", str(out)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: proc.poll() is not None or descendants(proc.pid) and out.exists(), 120, "a running replay")
+    nodes = snapshot(proc)
+    assert nodes, "the estimator runs"
+    time.sleep(1.0)  # inputs on their way
+    proc.send_signal(signal.SIGINT)
+    rc, _, stderr = finish(proc, timeout=60)
+    assert rc == 130, stderr
+    assert still_running(nodes) == []
+    assert summarize(out)["complete"] is True  # a finished file of what came before the stop
+
+
 def test_cli_errors_are_one_line_with_nonzero_exit(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[sensor]\nmaxrange = 3\n")

@@ -258,7 +258,8 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
         proc = subprocess.Popen(argv, env={**os.environ, "OPENBLAS_NUM_THREADS": "1", PARENT_ENV: str(os.getpid())},
                                 stdin=subprocess.DEVNULL,
                                 start_new_session=True)
-        stack.push_async_callback(_stop_estimator, proc)
+        eos_sent = False  # until then the estimator cannot finish by itself: stop it at once
+        stack.push_async_callback(lambda: _stop_estimator(proc, 5.0 if eos_sent else 0.0))
         order = inputs.delivery_order(jitter_window)
         record = _Record(rec, keys)
         await _wait(alive, proc, 60.0, "estimator did not come up")
@@ -286,6 +287,7 @@ async def replay_zenoh(inputs: ReplayInputs, out_path, rate: float = 0.0, comman
         await fc.drained()  # every input taken: a seq the estimator lacks now is lost, not late
         for key, msg in inputs.eos_messages():
             rec.write(key, pubs.put(key, msg))
+        eos_sent = True
         await _until_done(rec_task, record, proc, fc, silence_limit)
         seconds = time.perf_counter() - t0
     return {"events": len(order), "seconds": seconds, "estimator_exit": proc.returncode,
@@ -310,10 +312,11 @@ async def _until_done(rec_task, record: "_Record", proc, fc, silence_limit: floa
     rec_task.result()
 
 
-async def _stop_estimator(proc) -> None:
-    """Wait for the estimator to exit (it does by itself after its end of stream), else stop it."""
+async def _stop_estimator(proc, grace: float) -> None:
+    """Give the estimator ``grace`` seconds to exit (it does by itself after its end of stream),
+    then stop it."""
     with contextlib.suppress(subprocess.TimeoutExpired):
-        await asyncio.to_thread(proc.wait, 5.0)
+        await asyncio.to_thread(proc.wait, grace)
     if proc.poll() is None:
         proc.send_signal(2)
         try:
