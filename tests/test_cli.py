@@ -295,18 +295,24 @@ def test_the_endpoint_check_is_zenohs_own_and_passes_every_transport_it_parses()
 
 
 def test_an_output_that_cannot_be_written_is_one_line_before_the_work_and_never_a_hang(tmp_path):
-    """An output under a plain file: each command says so in one line, exit 2. The replay over
-    Zenoh used to raise with its session open, and its process never exited; launch failed as
-    "node recorder exited during start-up"; smooth failed after its whole solve."""
+    """An output under a plain file: each command says so in one line, exit 2, before its work.
+    The replay over Zenoh used to raise with its session open, and its process never exited;
+    launch failed as "node recorder exited during start-up"; smooth, plot, view and calibrate
+    failed after their work (calibrate and plot with a traceback)."""
     log = tmp_path / "run.mcap"
     record_run(log, small_scenario(), KEYS, {"scenario_toml": SMALL_SCENARIO})
     blocker = tmp_path / "a-file"
     blocker.write_text("")
     out = blocker / "x.mcap"
+    mrclam = ROOT / "tests" / "data" / "mrclam_slice"
     cases = ((["replay", log, "--in-process", "--out", out], out), (["replay", log, "--out", out], out),
              (["smooth", log, "--out", out], out),
              (["export-tum", log, "--out-dir", blocker / "tum"], blocker / "tum" / "estimate.tum"),
-             (["launch", "--out", out, "--listen", "tcp/127.0.0.1:1", "--duration", "1"], out))
+             (["launch", "--out", out, "--listen", "tcp/127.0.0.1:1", "--duration", "1"], out),
+             (["plot", log, "--out", blocker / "p.png"], blocker / "p.png"),
+             (["view", log, "--rrd", blocker / "v.rrd"], blocker / "v.rrd"),
+             (["import", "mrclam", mrclam, "--robot", "1", "--out", out], out),
+             (["calibrate", "mrclam", mrclam, "--robot", "1", "--out", blocker / "c.toml"], blocker / "c.toml"))
     for (argv, path), res in zip(cases, zslam_side_by_side((argv for argv, _ in cases), timeout=60)):
         assert res.returncode == 2, (argv, res.stderr)
         assert res.stderr.strip() == f"zslam: error: cannot write {path}: {blocker} is not a directory", res.stderr

@@ -22,11 +22,13 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    from nodes.mcapwriter import check_writable
     from zslam import common
     from zslam.importers import fit_calibration, read_mrclam
 
     if not 1 <= args.robot <= 5:
         raise ZslamError("--robot must be 1..5")
+    check_writable(pathlib.Path(args.out))  # before the fit, not after
     progress = common.Progress(f"reading {pathlib.Path(args.path).name}", 0, " lines")
     try:
         run_ = read_mrclam(args.path, args.robot, lambda n: progress.update(n))

@@ -26,7 +26,7 @@ from decimal import Decimal, InvalidOperation
 import msgspec
 import numpy as np
 
-from nodes.mcapwriter import McapRecorder
+from nodes.mcapwriter import McapRecorder, check_writable
 from nodes.support import namespace_argument
 from schemas import (
     Keys,
@@ -605,6 +605,7 @@ def run(args) -> int:
     from zslam import common
 
     keys = Keys(args.ns)
+    check_writable(pathlib.Path(args.out))  # before reading the files, not after
     progress = common.Progress(f"reading {pathlib.Path(args.path).name}", 0, " lines")
     tick = lambda n: progress.update(n)
     try:

@@ -35,6 +35,7 @@ def _plot(args) -> int:
     import matplotlib.pyplot as plt
     from matplotlib.gridspec import GridSpec
 
+    from nodes.mcapwriter import check_writable
     from zslam.evaluate import Evaluation
 
     for name in ("width", "height"):
@@ -44,6 +45,8 @@ def _plot(args) -> int:
             raise ZslamError(f"--{name} must be at most {MAX_PIXELS} pixels, got {getattr(args, name)}")
     if not DPI[0] <= args.dpi <= DPI[1]:  # the text's scale: fonts fail below, memory runs out far above
         raise ZslamError(f"--dpi must be {DPI[0]} to {DPI[1]}, got {args.dpi}")
+    out = pathlib.Path(args.out)
+    check_writable(out)
     ev = Evaluation(args.log, require_truth=False)
     name = pathlib.Path(args.log).stem
     fig = plt.figure(figsize=(args.width / args.dpi, args.height / args.dpi), dpi=args.dpi)
@@ -95,8 +98,6 @@ def _plot(args) -> int:
     ax_n.set_xlabel("time [s]")
     ax_n.grid(alpha=0.3)
     fig.tight_layout()
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=args.dpi)
     plt.close(fig)
     print(f"wrote {out} ({args.width}x{args.height})")

@@ -3,6 +3,7 @@ writes an .rrd file), through the same :class:`~nodes.rerun_logger.RerunLogger` 
 
 import pathlib
 
+from nodes.mcapwriter import check_writable
 from nodes.rerun_logger import RerunLogger, has_display, open_recording
 from schemas.errors import ZslamError
 from zslam.common import Progress, require_viz
@@ -49,6 +50,7 @@ def _view(args) -> int:
         print("opened the Rerun viewer")
         return 0
     rrd = pathlib.Path(args.rrd or pathlib.Path(args.log).with_suffix(".rrd"))
+    check_writable(rrd)
     write_rerun(args.log, rrd)
     why = "" if args.rrd else " (no display here: open it with `rerun FILE` where there is one)"
     print(f"wrote {rrd}{why}")
