@@ -150,6 +150,12 @@ def write_file(path: pathlib.Path, data: bytes, private: bool = False) -> None:
         f.write(data)
 
 
+def check_seconds(option: str, value: float) -> None:
+    """A time option (``--wait``, ``--timeout``): a finite number of seconds > 0."""
+    if not (value > 0 and math.isfinite(value)):
+        raise ZslamError(f"--{option} must be a positive number of seconds, got {value}")
+
+
 def check_rate(rate: float) -> None:
     """``--rate`` as launch, replay and the sim take it: a finite number >= 0 (0: as fast as possible)."""
     if not (rate >= 0 and math.isfinite(rate)):

@@ -3,10 +3,10 @@ state, ``estimate/state``) and print every reply as a JSON line."""
 
 import asyncio
 import json
-import math
 
 from nodes.support import DEFAULT_ENDPOINT, add_zenoh_arguments
 from schemas.errors import ZslamError
+from zslam import common
 from zslam.echo import in_namespace
 
 
@@ -14,8 +14,7 @@ async def get(args) -> int:
     """Query KEY (default estimate/state) once and print every reply as a JSON line."""
     from nodes.runtime import open_session, zenoh_config
 
-    if not (args.timeout > 0 and math.isfinite(args.timeout)):
-        raise ZslamError(f"--timeout must be a positive number of seconds, got {args.timeout}")
+    common.check_seconds("timeout", args.timeout)
     key = in_namespace(args.key, args.ns)
     conf = zenoh_config("client", args.connect or [DEFAULT_ENDPOINT], (), args.zenoh_config)
     session = await asyncio.to_thread(open_session, conf)

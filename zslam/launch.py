@@ -150,8 +150,7 @@ async def launch(args) -> int:
         endpoint_args = sum((["--connect", e] for e in listen), [])
         own = common.zenoh_config_of(args.zenoh_config, "router") if args.zenoh_config else None
         conf = zenoh_config("router", (), listen, own, low_latency=not args.zenoh_config)
-    if not (args.wait > 0 and math.isfinite(args.wait)):
-        raise ZslamError("--wait must be > 0")
+    common.check_seconds("wait", args.wait)
     if args.estimator_restarts < 0:
         raise ZslamError("--estimator-restarts must be >= 0")
     if args.checkpoint_every < 1:
