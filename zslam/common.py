@@ -8,7 +8,14 @@ import pathlib
 import sys
 
 from schemas.errors import ZslamError
-from schemas.scenario import ASSOCIATIONS, ESTIMATOR_OVERRIDES, METHODS, ScenarioError, load_scenario
+from schemas.scenario import (
+    ASSOCIATIONS,
+    ESTIMATOR_OVERRIDES,
+    METHODS,
+    ScenarioError,
+    duration_problem,
+    load_scenario,
+)
 
 REPO_SCENARIOS = pathlib.Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -148,6 +155,15 @@ def write_file(path: pathlib.Path, data: bytes, private: bool = False) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o644)
     with os.fdopen(fd, "wb") as f:
         f.write(data)
+
+
+def override_duration(scenario, duration: float | None) -> None:
+    """``--duration`` (launch, the sim node): the scenario's duration replaced, checked as the
+    file's own is (None: keep it)."""
+    if duration is not None:
+        if problem := duration_problem(duration):
+            raise ZslamError(f"--{problem}")
+        scenario.duration = duration
 
 
 def check_seconds(option: str, value: float) -> None:

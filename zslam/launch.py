@@ -36,7 +36,7 @@ from schemas import (
     decode,
 )
 from schemas.errors import ScenarioError, ZslamError
-from schemas.scenario import duration_problem, with_estimator
+from schemas.scenario import with_estimator
 from zslam import common
 from zslam.logread import LogCheck, LogReader
 
@@ -129,10 +129,7 @@ def node_argv(name: str, args, endpoint_args: list[str], extra: list[str]) -> li
 async def launch(args) -> int:
     path, scenario, text = common.load(args.scenario)
     scenario = with_estimator(scenario, common.estimator_overrides(args))  # checked before anything starts
-    if args.duration is not None:
-        if problem := duration_problem(args.duration):
-            raise ZslamError(f"--{problem}")
-        scenario.duration = args.duration
+    common.override_duration(scenario, args.duration)
     common.check_rate(args.rate)
     try:
         world.landmarks(scenario)  # a world that cannot be built stops here, before any node or log

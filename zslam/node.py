@@ -7,7 +7,7 @@ import os
 
 from nodes.support import add_zenoh_arguments
 from schemas.errors import ZslamError
-from schemas.scenario import duration_problem, with_estimator
+from schemas.scenario import with_estimator
 from zslam import common
 
 NODES = ("sim", "sensor", "estimator", "recorder", "viewer")
@@ -68,10 +68,7 @@ def run(args) -> int:
         from nodes import sim
 
         common.check_rate(args.rate)
-        if args.duration is not None:
-            if problem := duration_problem(args.duration):
-                raise ZslamError(f"--{problem}")
-            scenario.duration = args.duration
+        common.override_duration(scenario, args.duration)
         flow = parse_flow(args.flow)
         body = lambda ctx: sim.run(ctx, scenario, args.rate, args.wait_for, flow, args.flow_grace)
     elif args.name == "sensor":
