@@ -2,8 +2,8 @@
 
 Prints one JSON line per landmark count with the median step time, the dense seed-style
 reference's time on the same inputs, the memory floor (one in-place pass over P of the same size)
-and the in-place rank-2k BLAS update alone, both timed between the steps, and the step's peak
-traced memory.
+and the in-place rank-2k BLAS update alone, both timed between the steps, the step's peak
+traced memory, and which OpenBLAS kernels ran (OPENBLAS_CORETYPE overrides the library's own pick).
 
 Usage, from the repository root: python -m benchmarks.ekf_step --json [--sizes 10 100]
 """
@@ -15,7 +15,7 @@ import time
 import tracemalloc
 
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from slamcore import EkfSlam, FilterConfig, Observation, observe
 from slamcore.blas import syrk_lower
@@ -132,9 +132,11 @@ def main():
     ap.add_argument("--blas-threads", type=int, default=1,
                     help="BLAS threads for engine and reference alike (1: what the nodes use)")
     args = ap.parse_args()
+    # the kernels OpenBLAS runs (its own pick for this CPU, or OPENBLAS_CORETYPE's) set the rank-k update's pace
+    kernels = sorted({str(lib.get("architecture")) for lib in threadpool_info() if lib["user_api"] == "blas"})
     with threadpool_limits(args.blas_threads):
         for n in args.sizes:
-            print(json.dumps({**run(n), "blas_threads": args.blas_threads}), flush=True)
+            print(json.dumps({**run(n), "blas_threads": args.blas_threads, "blas_kernels": kernels}), flush=True)
 
 
 if __name__ == "__main__":
