@@ -246,17 +246,18 @@ class _Covariance:
         return blk
 
     def columns(self, n: int, cols: np.ndarray) -> np.ndarray:
-        """Full columns ``cols`` (n x len(cols)): rows above a column come from its row (read
-        whole: contiguous), rows at or below it from the column itself (read strided: one cache
-        line per entry, so only the half that is needed is read)."""
+        """Full columns ``cols`` (n x len(cols); above SMALL_STATE states a transposed view of a
+        new array): rows above a column come from its row (read whole: contiguous), rows at or
+        below it from the column itself (read strided: one cache line per entry, so only the half
+        that is needed is read)."""
         self._settle(n)
         P = self.buf
         if n <= SMALL_STATE:  # two gathers and a select cost less than a copy per column here
             return np.where(_ROWS[:n, None] >= cols, P[:n].take(cols, axis=1), P.take(cols, axis=0)[:, :n].T)
-        out = P[cols, :n].T.copy()
+        rows = P[cols, :n]  # the columns as rows, so that each strided read is written contiguously
         for j, c in enumerate(cols.tolist()):
-            out[c:, j] = P[c:n, c]
-        return out
+            rows[j, c:] = P[c:n, c]
+        return rows.T
 
     def landmark_entries(self, n: int) -> np.ndarray:
         """(N, 3) [cxx, cxy, cyy] of the 2x2 blocks after the robot block."""

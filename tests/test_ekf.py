@@ -73,20 +73,25 @@ def test_engine_reproduces_seed_demo(joseph):
 
 
 def random_filter(rng, n_landmarks, config=FilterConfig()):
-    """A filter whose state holds ``n_landmarks`` around the robot with a random SPD covariance."""
+    """A filter whose state holds ``n_landmarks`` around the robot with a random SPD covariance,
+    and NaN in its buffer's upper triangle, which the filter keeps stale."""
     n = 3 + 2 * n_landmarks
     mean = np.concatenate([[0.3, -0.2, 0.4], rng.uniform(-8, 8, 2 * n_landmarks)])
     A = rng.normal(size=(n, n)) * 0.1
     cov = A @ A.T + np.eye(n) * 0.05
-    return EkfSlam.from_prior(config, mean, cov, landmark_ids=[100 + 7 * i for i in range(n_landmarks)])
+    ekf = EkfSlam.from_prior(config, mean, cov, landmark_ids=[100 + 7 * i for i in range(n_landmarks)])
+    ekf._P.buf[np.triu_indices(ekf._P.capacity, 1)] = np.nan  # not the state's: nothing may read it
+    return ekf
 
 
-def test_predicts_in_a_row_equal_the_seeds_dense_predicts_through_every_read_of_the_state():
+# 70 landmarks: a state above SMALL_STATE, where the covariance's columns are read another way
+@pytest.mark.parametrize("n_landmarks", [5, 70])
+def test_predicts_in_a_row_equal_the_seeds_dense_predicts_through_every_read_of_the_state(n_landmarks):
     """Predicts defer the robot-landmark covariance (the product of their Jacobians is applied
     once): after any number of them, every way of reading or changing the state sees the seed's
     dense F P F^T + Q, step by step."""
     rng = np.random.default_rng(5)
-    ekf = random_filter(rng, 5, SEED_CONFIG)
+    ekf = random_filter(rng, n_landmarks, SEED_CONFIG)
     y, P = ekf.mean.copy(), ekf.cov.copy()
     R = np.diag([SEED_CONFIG.range_std ** 2, SEED_CONFIG.bearing_std ** 2])
 
@@ -120,12 +125,13 @@ def test_predicts_in_a_row_equal_the_seeds_dense_predicts_through_every_read_of_
     np.testing.assert_allclose(ekf.cov, P[np.ix_(keep, keep)], atol=1e-9, rtol=0)
 
 
-def test_stacked_update_equals_dense_stacked_and_one_by_one_at_same_linearisation():
+@pytest.mark.parametrize("n_landmarks", [6, 70])
+def test_stacked_update_equals_dense_stacked_and_one_by_one_at_same_linearisation(n_landmarks):
     rng = np.random.default_rng(11)
-    ekf = random_filter(rng, 6, FilterConfig(gate_prob=None))
+    ekf = random_filter(rng, n_landmarks, FilterConfig(gate_prob=None))
     y0, P0 = ekf.mean.copy(), ekf.cov.copy()
     R = np.diag([0.1**2, 0.02**2])
-    slots = [0, 2, 3, 5]
+    slots = [0, 2, 3, 5] if n_landmarks < 10 else [0, 2, 31, 69]
     zs = [observe(y0[:3], y0[3 + 2 * s : 5 + 2 * s]) + rng.normal(0, [0.1, 0.02]) for s in slots]
     res = ekf.update([Observation(z[0], z[1], 100 + 7 * s) for z, s in zip(zs, slots)])
 
