@@ -24,7 +24,7 @@ The gauge is fixed by the prior on the initial pose (seed section 6).
 """
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -569,29 +569,32 @@ class EkfSlam:
             extra = (sv * sv * max(0.0, 1.0 - qv), sw * sw * max(0.0, 1.0 - qw))
             sv, sw = sv * math.sqrt(qv), sw * math.sqrt(qw)
         pose_var = None if cfg.pose_noise_std is None else [s * s for s in cfg.pose_noise_std]
+        robot_cov = None
         if self._P.r == 4:
-            prepared = self._prepare_with_bias(new_pose, a, b, u, dt, sv, sw)
+            robot_cov, F = self._predict_with_bias(a, b, u, dt, sv, sw)
+            pose_cov = robot_cov[:3, :3].copy()
+            total = float(robot_cov.sum())
         else:
             prr = propagate_pose_covariance(self._P.buf[:3, :3].tolist(), a, b, u, dt, sv * sv, sw * sw, pose_var)
-            if not math.isfinite(sum(new_pose.tolist()) + sum(prr[0]) + sum(prr[1]) + sum(prr[2])):
-                raise np.linalg.LinAlgError("the predicted state is not finite")
-            prepared = PreparedPredict(new_pose, np.array(prr),
-                                       np.array([[1.0, 0.0, a], [0.0, 1.0, b], [0.0, 0.0, 1.0]]), self._version)
-        if extra is not None:
-            # the difference to the full noise goes through the same Jacobian as the covariance
-            F, r = prepared.motion, self._P.r
-            fallback = None if self._fallback is None else F @ self._fallback @ F.T
-            if extra[0] > 0.0 or extra[1] > 0.0:
-                fu = np.zeros((r, 2))
-                fu[:3] = [[u[0], u[1]], [u[2], u[3]], [0.0, dt]]
-                added = (fu * extra) @ fu.T
-                fallback = added if fallback is None else fallback + added
-            prepared = replace(prepared, since_sighting=self._since_sighting + dt, fallback=fallback)
-        return prepared
+            pose_cov, F = np.array(prr), np.array([[1.0, 0.0, a], [0.0, 1.0, b], [0.0, 0.0, 1.0]])
+            total = sum(prr[0]) + sum(prr[1]) + sum(prr[2])
+        if not math.isfinite(sum(new_pose.tolist()) + total):  # a NaN or infinity anywhere makes the sum one
+            raise np.linalg.LinAlgError("the predicted state is not finite")
+        if extra is None:
+            return PreparedPredict(new_pose, pose_cov, F, self._version, robot_cov)
+        # the difference to the full noise goes through the same Jacobian as the covariance
+        fallback = None if self._fallback is None else F @ self._fallback @ F.T
+        if extra[0] > 0.0 or extra[1] > 0.0:
+            fu = np.zeros((self._P.r, 2))
+            fu[:3] = [[u[0], u[1]], [u[2], u[3]], [0.0, dt]]
+            added = (fu * extra) @ fu.T
+            fallback = added if fallback is None else fallback + added
+        return PreparedPredict(new_pose, pose_cov, F, self._version, robot_cov, self._since_sighting + dt, fallback)
 
-    def _prepare_with_bias(self, new_pose, a, b, u, dt, v_std, omega_std) -> "PreparedPredict":
-        """The predict of the 4-state robot block [x, y, theta, b]: the bias enters as the turn
-        rate does (its Jacobian is F_u's omega column), and it drifts by ``turn_bias_walk``."""
+    def _predict_with_bias(self, a, b, u, dt, v_std, omega_std) -> tuple[np.ndarray, np.ndarray]:
+        """The predicted covariance of the 4-state robot block [x, y, theta, b] and its Jacobian:
+        the bias enters as the turn rate does (its Jacobian is F_u's omega column), and it drifts
+        by ``turn_bias_walk``."""
         u00, u01, u10, u11 = u
         F = np.array([[1.0, 0.0, a, u01], [0.0, 1.0, b, u11], [0.0, 0.0, 1.0, dt], [0.0, 0.0, 0.0, 1.0]])
         P = self._P.block(0, 4)
@@ -600,10 +603,7 @@ class EkfSlam:
                                   self.config.pose_noise_std)
         Q[3, 3] = self.config.turn_bias_walk ** 2 * dt
         robot_cov = F @ P @ F.T + Q
-        robot_cov = 0.5 * (robot_cov + robot_cov.T)
-        if not (np.all(np.isfinite(new_pose)) and np.all(np.isfinite(robot_cov))):
-            raise np.linalg.LinAlgError("the predicted state is not finite")
-        return PreparedPredict(new_pose, robot_cov[:3, :3].copy(), F, self._version, robot_cov)
+        return 0.5 * (robot_cov + robot_cov.T), F
 
     def apply_predict(self, prepared: "PreparedPredict") -> None:
         """Apply a prepared predict; refused if the state changed since it was prepared."""

@@ -7,6 +7,7 @@ written with ``sinc`` so the straight-line limit ``omega -> 0`` is continuous (t
 ``(v/w)(sin(th + w dt) - sin th)`` cancels catastrophically near ``w = 0``).
 """
 
+import functools
 import math
 
 import numpy as np
@@ -146,16 +147,31 @@ def short_window_noise(windows, since: float) -> tuple[float, float]:
     first ratio squared, after the last 1. Where the sigma grows faster than with the square root
     of the time the factor exceeds 1 towards the last window: the steps must add more than the
     white model to reach its variance there. Never below the smallest ratio squared."""
-    return tuple(_variance_factor([(w[0], w[c]) for w in windows], since) for c in (1, 2))
+    if not isinstance(windows, tuple):
+        windows = tuple(map(tuple, windows))
+    v_curve, omega_curve = _variance_curves(windows)
+    return _variance_factor(v_curve, since), _variance_factor(omega_curve, since)
 
 
-def _variance_factor(knots, t: float) -> float:
-    if t <= knots[0][0]:
-        return knots[0][1] ** 2
-    floor = min(r * r for _, r in knots)
-    for (w0, r0), (w1, r1) in zip(knots, knots[1:]):
+@functools.lru_cache(maxsize=64)
+def _variance_curves(windows) -> tuple:
+    """Per ratio (v, omega) of :func:`short_window_noise`'s windows: the first knot, the floor and
+    each segment between two windows with its exponent beta (computed once per windows)."""
+    curves = []
+    for c in (1, 2):
+        knots = [(w[0], w[c]) for w in windows]
+        segments = tuple((w0, r0, w1, 2.0 * math.log(r1 / r0) / math.log(w1 / w0))
+                         for (w0, r0), (w1, r1) in zip(knots, knots[1:]))
+        curves.append((knots[0], min(r * r for _, r in knots), segments))
+    return tuple(curves)
+
+
+def _variance_factor(curve, t: float) -> float:
+    (first_window, first_ratio), floor, segments = curve
+    if t <= first_window:
+        return first_ratio ** 2
+    for w0, r0, w1, beta in segments:
         if t <= w1:
-            beta = 2.0 * math.log(r1 / r0) / math.log(w1 / w0)
             return max(floor, r0 * r0 * (t / w0) ** beta * (1.0 + beta))
     return 1.0
 

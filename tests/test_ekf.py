@@ -235,6 +235,26 @@ def test_covariance_stays_positive_definite_over_10k_steps():
     assert np.all(np.isfinite(ekf.mean))
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # NumPy's, on the way to the refusal
+@pytest.mark.parametrize("turn_bias_std", [None, 0.01])
+@pytest.mark.parametrize("windows", [(), ((1.0, 0.5, 0.5), (10.0, 1.0, 1.0))])
+@pytest.mark.parametrize("step", [(1e308, 0.1, 10.0), (0.5, 0.1, 0.1, math.inf), (0.5, 0.1, 0.1, None, math.nan)])
+def test_a_predict_that_is_not_finite_is_refused_and_changes_nothing(turn_bias_std, windows, step):
+    """A step whose pose or covariance would not be finite (a pose beyond the floats' range, an
+    infinite or NaN control sigma) raises before anything changes, with or without the turn-rate
+    bias state and the short-term odometry noise."""
+    ekf = EkfSlam(FilterConfig(turn_bias_std=turn_bias_std, odometry_noise_windows=windows), (0.3, -0.2, 0.4))
+    ekf.update([Observation(4.0, 0.3, 1), Observation(6.0, -0.8, 2)])
+    ekf.predict(0.5, 0.1, 0.1)
+    mean, cov = ekf.mean.copy(), ekf.cov
+    with pytest.raises(np.linalg.LinAlgError, match="not finite"):
+        ekf.predict(*step)
+    np.testing.assert_array_equal(ekf.mean, mean)
+    np.testing.assert_array_equal(ekf.cov, cov)
+    ekf.predict(0.5, 0.1, 0.1)  # and the next step goes on from there
+    assert np.all(np.isfinite(ekf.mean)) and np.all(np.isfinite(ekf.cov))
+
+
 def test_gate_rejects_outliers_and_counts_them():
     rng = np.random.default_rng(16)
     ekf = random_filter(rng, 4, FilterConfig(gate_prob=0.99))
