@@ -147,9 +147,10 @@ def short_window_noise(windows, since: float) -> tuple[float, float]:
     first ratio squared, after the last 1. Where the sigma grows faster than with the square root
     of the time the factor exceeds 1 towards the last window: the steps must add more than the
     white model to reach its variance there. Never below the smallest ratio squared."""
-    if not isinstance(windows, tuple):
-        windows = tuple(map(tuple, windows))
-    v_curve, omega_curve = _variance_curves(windows)
+    try:
+        v_curve, omega_curve = _variance_curves(windows)
+    except TypeError:  # windows as lists (unhashable): the same windows as tuples
+        v_curve, omega_curve = _variance_curves(tuple(map(tuple, windows)))
     return _variance_factor(v_curve, since), _variance_factor(omega_curve, since)
 
 
