@@ -568,13 +568,13 @@ class EkfSlam:
             qv, qw = short_window_noise(cfg.odometry_noise_windows, self._since_sighting)
             extra = (sv * sv * max(0.0, 1.0 - qv), sw * sw * max(0.0, 1.0 - qw))
             sv, sw = sv * math.sqrt(qv), sw * math.sqrt(qw)
-        pose_var = None if cfg.pose_noise_std is None else [s * s for s in cfg.pose_noise_std]
         robot_cov = None
         if self._P.r == 4:
             robot_cov, F = self._predict_with_bias(a, b, u, dt, sv, sw)
             pose_cov = robot_cov[:3, :3].copy()
             total = float(robot_cov.sum())
         else:
+            pose_var = None if cfg.pose_noise_std is None else [s * s for s in cfg.pose_noise_std]
             prr = propagate_pose_covariance(self._P.buf[:3, :3].tolist(), a, b, u, dt, sv * sv, sw * sw, pose_var)
             pose_cov, F = np.array(prr), np.array([[1.0, 0.0, a], [0.0, 1.0, b], [0.0, 0.0, 1.0]])
             total = sum(prr[0]) + sum(prr[1]) + sum(prr[2])
