@@ -3,13 +3,15 @@
 Prints one JSON line per landmark count with the median step time, the dense seed-style
 reference's time on the same inputs, the memory floor (one in-place pass over P of the same size)
 and the in-place rank-2k BLAS update alone, both timed between the steps, the step's peak
-traced memory, and which OpenBLAS kernels ran (OPENBLAS_CORETYPE overrides the library's own pick).
+traced memory and page faults (fresh pages of memory, each faulted in), and which OpenBLAS
+kernels ran (OPENBLAS_CORETYPE overrides the library's own pick).
 
 Usage, from the repository root: python -m benchmarks.ekf_step --json [--sizes 10 100]
 """
 
 import argparse
 import json
+import resource
 import statistics
 import time
 import tracemalloc
@@ -44,17 +46,21 @@ def make_scan(rng, mean, n_landmarks):
     return obs
 
 
+def minor_faults() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
 def time_engine(ekf, scans, control, block=5):
     """Median step time, and the medians of the two anchors timed in turns with the steps (blocks
     of ``block`` runs each, so that all three see the same machine, and the steps of a block find
     P where a run of the filter leaves it): one in-place pass over a matrix the size of P (the
     memory floor) and the in-place rank-2k BLAS update alone (the arithmetic floor of the
-    step's update)."""
+    step's update); and the steps' page faults, per step."""
     n = ekf.n
     floor_matrix = np.ones((n, n))
     rank_k = np.zeros((n, n))
     factor = np.random.default_rng(1).normal(size=(n, 2 * K_OBSERVED))
-    times, floors, updates = [], [], []
+    times, floors, updates, faults = [], [], [], 0
     for start in range(0, len(scans), block):
         for _ in range(block):
             t0 = time.perf_counter()
@@ -65,11 +71,13 @@ def time_engine(ekf, scans, control, block=5):
             syrk_lower(rank_k, n, factor, -1e-9)
             updates.append(time.perf_counter() - t0)
         for obs in scans[start:start + block]:
+            f0 = minor_faults()
             t0 = time.perf_counter()
             ekf.predict(*control)
             ekf.update(obs)
             times.append(time.perf_counter() - t0)
-    return statistics.median(times), statistics.median(floors), statistics.median(updates)
+            faults += minor_faults() - f0
+    return statistics.median(times), statistics.median(floors), statistics.median(updates), faults / len(scans)
 
 
 def time_dense(mean, cov, scans, control):
@@ -106,7 +114,7 @@ def run(n_landmarks, seed=0):
     scans = [make_scan(rng, mean, n_landmarks) for _ in range(steps)]
     ekf = EkfSlam.from_prior(CONFIG, mean, cov, range(n_landmarks))
     ekf.update(scans[0])  # warm up
-    step_s, floor_s, rank_k_s = time_engine(ekf, scans, control)
+    step_s, floor_s, rank_k_s, faults = time_engine(ekf, scans, control)
     dense_s = time_dense(mean, cov, scans[:dense_steps], control)
     peak = peak_of_step(ekf, scans[0], control)
     p_bytes = cov.nbytes
@@ -119,6 +127,7 @@ def run(n_landmarks, seed=0):
         "floor_ratio": round(step_s / floor_s, 2),
         "rank_k_update_ms": round(rank_k_s * 1e3, 4),
         "rank_k_update_over_floor": round(rank_k_s / floor_s, 2),
+        "page_faults_per_step": round(faults, 2),
         "peak_mb": round(peak / 2**20, 3),
         "p_mb": round(p_bytes / 2**20, 3),
         "peak_over_p": round(peak / p_bytes, 4),

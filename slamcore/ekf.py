@@ -204,6 +204,30 @@ SMALL_STATE = 128  # states up to which :meth:`_Covariance.columns` reads whole 
 _ROWS = np.arange(SMALL_STATE)
 
 
+class _Workspace:
+    """Memory kept for one of a step's temporaries that grow with the state (the columns read,
+    the gain factor): above glibc's mmap threshold (128 KB) a fresh array is fresh pages, and
+    faulting them in costs about 2 us a page here, some 0.3 ms a step at 1000 landmarks."""
+
+    SMALL = 16384  # entries (128 KB) below which a fresh array comes from the heap: None is returned
+
+    def __init__(self):
+        self._buf = np.empty(0)
+
+    def __reduce__(self):  # a copy or a checkpoint of the filter holds none of it
+        return _Workspace, ()
+
+    def get(self, rows: int, cols: int) -> np.ndarray | None:
+        """A C-contiguous (rows, cols) view of the kept memory (valid until the next ``get``), or
+        None where a fresh array costs less."""
+        size = rows * cols
+        if size < self.SMALL:
+            return None
+        if self._buf.size < size:
+            self._buf = np.empty(max(size, 2 * self._buf.size))
+        return self._buf[:size].reshape(rows, cols)
+
+
 class _Covariance:
     """The state covariance in a capacity-sized buffer, of which only the lower triangle of the
     leading n x n block is valid (the upper one is stale): the in-place rank-k updates touch only
@@ -218,6 +242,7 @@ class _Covariance:
         self.buf = np.zeros((size, size))
         self.r = robot
         self._motion: np.ndarray | None = None  # Fk .. F1 not yet applied to rows r.. of columns 0..r-1
+        self._settled = _Workspace()
 
     @property
     def capacity(self) -> int:
@@ -228,7 +253,7 @@ class _Covariance:
         if self._motion is not None:
             r = self.r
             cross = self.buf[r:n, :r]
-            cross[...] = cross @ self._motion.T
+            cross[...] = np.matmul(cross, self._motion.T, out=self._settled.get(n - r, r))
             self._motion = None
 
     def full(self, n: int) -> np.ndarray:
@@ -245,16 +270,18 @@ class _Covariance:
             blk[:i, i] = blk[i, :i]
         return blk
 
-    def columns(self, n: int, cols: np.ndarray) -> np.ndarray:
+    def columns(self, n: int, cols: np.ndarray, into: _Workspace | None = None) -> np.ndarray:
         """Full columns ``cols`` (n x len(cols); above SMALL_STATE states a transposed view of a
-        new array): rows above a column come from its row (read whole: contiguous), rows at or
-        below it from the column itself (read strided: one cache line per entry, so only the half
-        that is needed is read)."""
+        new array, or of ``into``'s memory): rows above a column come from its row (read whole:
+        contiguous), rows at or below it from the column itself (read strided: one cache line per
+        entry, so only the half that is needed is read)."""
         self._settle(n)
         P = self.buf
         if n <= SMALL_STATE:  # two gathers and a select cost less than a copy per column here
             return np.where(_ROWS[:n, None] >= cols, P[:n].take(cols, axis=1), P.take(cols, axis=0)[:, :n].T)
-        rows = P[cols, :n]  # the columns as rows, so that each strided read is written contiguously
+        out = into.get(len(cols), n) if into is not None else None
+        # the columns as rows, so that each strided read is written contiguously
+        rows = P[cols, :n] if out is None else np.take(P[:, :n], cols, axis=0, out=out, mode="clip")
         for j, c in enumerate(cols.tolist()):
             rows[j, c:] = P[c:n, c]
         return rows.T
@@ -321,6 +348,7 @@ class EkfSlam:
         size = r + 2 * max(0, capacity)
         self._mean = np.zeros(size)
         self._P = _Covariance(size, r)
+        self._read, self._gain = _Workspace(), _Workspace()  # a scan update's columns of P and its L
         self._n = r
         self._mean[:3] = initial_pose
         self._mean[2] = wrap_angle(self._mean[2])
@@ -695,7 +723,7 @@ class EkfSlam:
             fa = np.array(first)
             _constrain_observability(sub, oc, self._predicted_xy, fa[oc], fa[oc + 1])
             Hc[rows] = sub
-        Pc = self._P.columns(n, cols_arr)  # n x c, the columns of P in the order of cols
+        Pc = self._P.columns(n, cols_arr, self._read)  # n x c, the columns of P in the order of cols
         Pcc = Pc[cols_arr]
         all_obs, all_index, too_close = obs, scan_index, []
         if cfg.max_spread_to_range is not None:
@@ -750,7 +778,9 @@ class EkfSlam:
         chol_inv = _inverse_cholesky(S)  # C^-1 (lower), S = C C^T
         white = chol_inv @ nu
         nis = float(white @ white)
-        L = Pc @ (Hc.T @ chol_inv.T)  # P H^T C^-T (n x m, C-contiguous; one pass over Pc): K S K^T = L L^T
+        HtC = Hc.T @ chol_inv.T
+        L = np.matmul(Pc, HtC, out=self._gain.get(n, HtC.shape[1]))  # P H^T C^-T (n x m, C-contiguous; one pass
+        # over Pc): K S K^T = L L^T
         step = L @ white
         if not math.isfinite(float(step @ step) + nis):  # any entry of L that is not finite makes one of step so
             raise np.linalg.LinAlgError("the update is not finite")  # before anything changes

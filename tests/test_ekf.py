@@ -1,6 +1,8 @@
 """EKF-SLAM engine: agreement with the seed, stacked updates, symmetry, gauge and consistency."""
 
+import copy
 import math
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -10,7 +12,7 @@ from schemas.scenario import Estimator
 from slamcore import EkfSlam, FilterConfig, Observation, motion, observe
 from slamcore.angles import wrap_angle
 from slamcore.consistency import WORLDS, chi2_bounds, chi2_quantile, nees, pose_error
-from slamcore.ekf import _constrain_observability
+from slamcore.ekf import _constrain_observability, _Workspace
 from tests import seed_reference as seed
 from tests.helpers import consistency_runs
 
@@ -84,12 +86,21 @@ def random_filter(rng, n_landmarks, config=FilterConfig()):
     return ekf
 
 
+def reuse_memory_at_any_size(monkeypatch):
+    """Every temporary that a large state keeps memory for kept at any size (as at 1000 landmarks)."""
+    monkeypatch.setattr(_Workspace, "SMALL", 1)
+
+
 # 70 landmarks: a state above SMALL_STATE, where the covariance's columns are read another way
+@pytest.mark.parametrize("reuse", [False, True])
 @pytest.mark.parametrize("n_landmarks", [5, 70])
-def test_predicts_in_a_row_equal_the_seeds_dense_predicts_through_every_read_of_the_state(n_landmarks):
+def test_predicts_in_a_row_equal_the_seeds_dense_predicts_through_every_read_of_the_state(n_landmarks, reuse,
+                                                                                         monkeypatch):
     """Predicts defer the robot-landmark covariance (the product of their Jacobians is applied
     once): after any number of them, every way of reading or changing the state sees the seed's
     dense F P F^T + Q, step by step."""
+    if reuse:
+        reuse_memory_at_any_size(monkeypatch)
     rng = np.random.default_rng(5)
     ekf = random_filter(rng, n_landmarks, SEED_CONFIG)
     y, P = ekf.mean.copy(), ekf.cov.copy()
@@ -125,8 +136,11 @@ def test_predicts_in_a_row_equal_the_seeds_dense_predicts_through_every_read_of_
     np.testing.assert_allclose(ekf.cov, P[np.ix_(keep, keep)], atol=1e-9, rtol=0)
 
 
+@pytest.mark.parametrize("reuse", [False, True])
 @pytest.mark.parametrize("n_landmarks", [6, 70])
-def test_stacked_update_equals_dense_stacked_and_one_by_one_at_same_linearisation(n_landmarks):
+def test_stacked_update_equals_dense_stacked_and_one_by_one_at_same_linearisation(n_landmarks, reuse, monkeypatch):
+    if reuse:
+        reuse_memory_at_any_size(monkeypatch)
     rng = np.random.default_rng(11)
     ekf = random_filter(rng, n_landmarks, FilterConfig(gate_prob=None))
     y0, P0 = ekf.mean.copy(), ekf.cov.copy()
@@ -153,6 +167,45 @@ def test_stacked_update_equals_dense_stacked_and_one_by_one_at_same_linearisatio
         P = (np.eye(y.size) - K @ Hi) @ P
     np.testing.assert_allclose(ekf.mean, y, atol=1e-9, rtol=0)
     np.testing.assert_allclose(ekf.cov, P, atol=1e-9, rtol=0)
+
+
+def test_a_large_map_step_keeps_memory_for_its_temporaries_and_gives_the_same_bits(monkeypatch):
+    """At 500 landmarks a scan update's columns of P (23 x 1003) and its gain factor (1003 x 20)
+    are over 128 KB: fresh arrays of that size are fresh pages, each faulted in. The filter keeps
+    memory for them instead; the step is the seed's dense update, bit for bit what fresh arrays
+    give, and traces no allocation of their size. A copy keeps none of that memory."""
+    rng = np.random.default_rng(13)
+    ekf = random_filter(rng, 500, FilterConfig(gate_prob=None))
+    y0, P0 = ekf.mean.copy(), ekf.cov.copy()
+    R = np.diag([0.1**2, 0.02**2])
+
+    def scan(slots):
+        zs = [observe(ekf.mean[:3], ekf.mean[3 + 2 * s : 5 + 2 * s]) + rng.normal(0, [0.1, 0.02]) for s in slots]
+        return zs, [Observation(z[0], z[1], 100 + 7 * s) for z, s in zip(zs, slots)]
+
+    slots = list(range(3, 500, 50))
+    zs, obs = scan(slots)
+    fresh = copy.deepcopy(ekf)
+    assert all(w._buf.size == 0 for w in (fresh._read, fresh._gain))
+    ekf.update(obs)
+    with monkeypatch.context() as m:
+        m.setattr(_Workspace, "SMALL", 10**12)
+        fresh.update(obs)
+    assert np.array_equal(ekf.mean, fresh.mean) and np.array_equal(ekf.cov, fresh.cov)
+    y_ref, P_ref, *_ = seed.stacked_update(y0, P0, zs, slots, R)
+    np.testing.assert_allclose(ekf.mean, y_ref, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(ekf.cov, P_ref, atol=1e-9, rtol=0)
+
+    _, obs = scan(list(range(9, 500, 50)))
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        ekf.predict(0.5, 0.05, 0.1)
+        ekf.update(obs)
+        peak = tracemalloc.get_traced_memory()[1] - base
+    finally:
+        tracemalloc.stop()
+    assert peak < 20 * ekf.n * 8 / 2  # under half the gain factor's size
 
 
 def test_joseph_and_standard_forms_agree():
