@@ -2,7 +2,7 @@
 publication order, and a fresh estimator over recorded inputs. What tests and benchmarks drive
 when they need a run without processes; the same classes the nodes run."""
 
-from nodes.estimator import EstimatorLogic
+from nodes.estimator import EstimatorLogic, one_blas_thread
 from nodes.sensor import SensorLogic
 from nodes.sim import SimLogic
 from schemas import Keys, encode
@@ -28,13 +28,15 @@ def generate_inputs(scenario, keys: Keys):
 
 
 def run_estimator(scenario, keys: Keys, inputs, eos=True, prepare_ahead=True):
-    """Feed (key, bytes) inputs to a fresh EstimatorLogic; returns (logic, outputs)."""
+    """Feed (key, bytes) inputs to a fresh EstimatorLogic (with one BLAS thread, as the estimator
+    node); returns (logic, outputs)."""
     logic = EstimatorLogic(scenario.estimator, keys, scenario.robot.initial_pose, prepare_ahead=prepare_ahead)
     outputs = []
-    for key, data in inputs:
-        if key in (keys.odom, keys.scan):
-            outputs += logic.on_input(key, data)
-        elif eos and "/eos/" in key:
-            outputs += logic.on_eos(key, data)
-    outputs += logic.finish()
+    with one_blas_thread():
+        for key, data in inputs:
+            if key in (keys.odom, keys.scan):
+                outputs += logic.on_input(key, data)
+            elif eos and "/eos/" in key:
+                outputs += logic.on_eos(key, data)
+        outputs += logic.finish()
     return logic, outputs

@@ -11,10 +11,12 @@ import textwrap
 
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
+from threadpoolctl import threadpool_limits
 
 from nodes.inprocess import generate_inputs, run_estimator
 from nodes.mcapwriter import ChunkedWriter, McapRecorder
 from schemas import Keys, Odometry, encode
+from schemas.scenario import parse_scenario
 from tests.helpers import small_scenario
 from zslam.diff import compare
 from zslam.info import summarize
@@ -105,6 +107,37 @@ def test_in_process_replay_reproduces_the_estimates(tmp_path):
     replay_in_process(ReplayInputs(tmp_path / "a.mcap", scenario_override=None), tmp_path / "b.mcap")
     # the log stores only a minimal scenario attachment; its [estimator] defaults are the run's too
     assert compare(tmp_path / "a.mcap", tmp_path / "b.mcap") is None
+
+
+LARGE_MAP = """
+name = "large map"
+seed = 7
+duration = 45.0
+rate_hz = 10.0
+[world.random]
+count = 600
+area = [-4.0, -4.0, 17.0, 17.0]
+min_separation = 0.6
+[robot]
+commands = [{ duration = 10.0, v = 1.0, omega = 0.0 }, { duration = 2.0, v = 1.0, omega = 0.7853981633974483 }]
+[sensor]
+max_range = 2.5
+"""
+
+
+def test_a_large_map_gives_the_same_bytes_whatever_blas_threads_the_process_has(tmp_path):
+    """OpenBLAS splits the products of a large map (here about 310 landmarks) over its threads,
+    and their last bits change with the count. The estimator runs with one thread wherever it runs
+    (the node, a replay in-process, ``run_estimator``), so in a process with two a run and an
+    in-process replay give the bytes of a run made with one."""
+    scenario = parse_scenario(LARGE_MAP)
+    with threadpool_limits(limits=1, user_api="blas"):
+        write_run(tmp_path / "one.mcap", scenario)
+    with threadpool_limits(limits=2, user_api="blas"):
+        write_run(tmp_path / "two.mcap", scenario)
+        replay_in_process(ReplayInputs(tmp_path / "one.mcap"), tmp_path / "replayed.mcap")
+    assert compare(tmp_path / "one.mcap", tmp_path / "two.mcap") is None
+    assert compare(tmp_path / "one.mcap", tmp_path / "replayed.mcap") is None
 
 
 def test_a_recorder_reads_its_own_file_back_up_to_its_last_flush(tmp_path):

@@ -77,11 +77,9 @@ def run(args) -> int:
         flow = parse_flow(args.flow)
         body = lambda ctx: sensor.run(ctx, scenario, flow, args.flow_grace)
     elif args.name == "estimator":
-        from threadpoolctl import threadpool_limits
-
         from nodes import estimator
 
-        threadpool_limits(1)  # one BLAS thread: the pipeline's processes share the cores
+        estimator.one_blas_thread()  # for the process: the same bits as a replay, and the cores stay shared
         cfg = scenario.estimator
         if args.checkpoint_dir_owner is not None and not args.checkpoint_dir:
             raise ZslamError("--checkpoint-dir-owner needs --checkpoint-dir")

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from nodes.estimator import EstimatorLogic
+from nodes.estimator import EstimatorLogic, one_blas_thread
 from nodes.mcapwriter import McapRecorder
 from nodes.reorder import RANKS, format_runs, gaps, run_length
 from nodes.support import PARENT_ENV, add_zenoh_arguments, log
@@ -168,17 +168,19 @@ def estimator_logic(inputs: ReplayInputs) -> EstimatorLogic:
 
 
 def feed(logic: EstimatorLogic, inputs: ReplayInputs, order, progress: common.Progress | None = None):
-    """The (stream, bytes) inputs in ``order`` straight into ``logic``: yields (input key, input
-    bytes, the outputs it released) per input, then (None, None, the end-of-stream outputs)."""
-    for i, (stream, data) in enumerate(order):
-        key = inputs.key(stream)
-        yield key, data, logic.on_input(key, data)
-        if progress and i % 500 == 0:
-            progress.update(i)
-    tail = []
-    for stream in ("odom", "scan"):
-        tail += logic.end_stream(stream, inputs.last_seq[stream])
-    yield None, None, tail + logic.finish()
+    """The (stream, bytes) inputs in ``order`` straight into ``logic`` (with one BLAS thread, as
+    the estimator node): yields (input key, input bytes, the outputs it released) per input, then
+    (None, None, the end-of-stream outputs)."""
+    with one_blas_thread():
+        for i, (stream, data) in enumerate(order):
+            key = inputs.key(stream)
+            yield key, data, logic.on_input(key, data)
+            if progress and i % 500 == 0:
+                progress.update(i)
+        tail = []
+        for stream in ("odom", "scan"):
+            tail += logic.end_stream(stream, inputs.last_seq[stream])
+        yield None, None, tail + logic.finish()
 
 
 def replay_in_process(inputs: ReplayInputs, out_path, command_line: str = "", jitter_window: int = 0,
