@@ -50,16 +50,6 @@ log = logging.getLogger("zslam.estimator")
 GAP_LIMIT = 4096  # messages held behind a missing seq before it is given up as lost
 
 
-def one_blas_thread():
-    """One BLAS thread for the estimator's arithmetic, wherever it runs (a node, a replay in-process,
-    a test): OpenBLAS splits the larger products of a big map over its threads, and the last bits
-    of the estimates change with their number (a 320-landmark run replayed in-process with two
-    threads differed from its log). A context manager, or a call once for the whole process."""
-    from threadpoolctl import threadpool_limits
-
-    return threadpool_limits(limits=1, user_api="blas")
-
-
 def filter_config(cfg: EstimatorConfig) -> FilterConfig:
     return FilterConfig(
         v_std=cfg.v_std,

@@ -2,10 +2,11 @@
 publication order, and a fresh estimator over recorded inputs. What tests and benchmarks drive
 when they need a run without processes; the same classes the nodes run."""
 
-from nodes.estimator import EstimatorLogic, one_blas_thread
+from nodes.estimator import EstimatorLogic
 from nodes.sensor import SensorLogic
 from nodes.sim import SimLogic
 from schemas import Keys, encode
+from slamcore.blas import one_blas_thread
 
 
 def generate_inputs(scenario, keys: Keys):

@@ -14,6 +14,7 @@ import ctypes
 
 import numpy as np
 import scipy.linalg.cython_blas as _cython_blas
+from threadpoolctl import threadpool_limits
 
 _c_int_p = ctypes.POINTER(ctypes.c_int)
 _c_double_p = ctypes.c_void_p  # arrays go in by address (a.ctypes.data): a cast costs more than the call
@@ -47,6 +48,15 @@ _dsyr2k = _function(
 )
 _ONE = ctypes.c_double(1.0)
 NATIVE = _dsyrk is not None and _dsyr2k is not None  # False: the NumPy fallback is in use
+
+
+def one_blas_thread():
+    """One BLAS thread, as a context manager or (called once) for the whole process. OpenBLAS
+    splits the larger products and factorisations (from about 120 rows) over its threads, and
+    their last bits change with the count, so whatever runs the estimator's arithmetic (a node, a
+    replay in-process, a test, the relocaliser's fixes) does it with one: the same bits everywhere
+    (a 320-landmark run replayed in-process with two threads had differed from its log)."""
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def _ptr(a: np.ndarray) -> int:

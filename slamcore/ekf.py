@@ -779,8 +779,8 @@ class EkfSlam:
         white = chol_inv @ nu
         nis = float(white @ white)
         HtC = Hc.T @ chol_inv.T
-        L = np.matmul(Pc, HtC, out=self._gain.get(n, HtC.shape[1]))  # P H^T C^-T (n x m, C-contiguous; one pass
-        # over Pc): K S K^T = L L^T
+        # L = P H^T C^-T (n x m, C-contiguous; one pass over Pc): K S K^T = L L^T
+        L = np.matmul(Pc, HtC, out=self._gain.get(n, HtC.shape[1]))
         step = L @ white
         if not math.isfinite(float(step @ step) + nis):  # any entry of L that is not finite makes one of step so
             raise np.linalg.LinAlgError("the update is not finite")  # before anything changes

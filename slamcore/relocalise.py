@@ -18,9 +18,9 @@ from collections import deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from slamcore.angles import wrap_angle, wrap_angles
+from slamcore.blas import one_blas_thread
 from slamcore.consistency import chi2_quantile, nees, pose_error
 from slamcore.ekf import EkfSlam, FilterConfig, Observation, UpdateResult
 from slamcore.mapping import RejectionStreaks
@@ -207,11 +207,10 @@ class Relocaliser:
         return _Window(flat, scan_of, d, d_cov, ekf)
 
     def assess(self, ekf: EkfSlam, due: list[int], recent: int, suspect_since: int | None = None) -> Verdict:
-        """:meth:`_assess` with one BLAS thread. LAPACK's LU and Cholesky factorisations round
-        differently with the number of threads (OpenBLAS splits them from about 120 rows, which
-        a window's stacked sightings reach), so the fix would depend on the process it is made
-        in: a replay in-process would differ from the same replay over Zenoh in the last bits."""
-        with threadpool_limits(limits=1, user_api="blas"):
+        """:meth:`_assess` with one BLAS thread (:func:`slamcore.blas.one_blas_thread`): a window's
+        stacked sightings reach the sizes whose LU and Cholesky factorisations OpenBLAS splits over
+        its threads, so the fix would otherwise depend on the process it is made in."""
+        with one_blas_thread():
             return self._assess(ekf, due, recent, suspect_since)
 
     def _assess(self, ekf: EkfSlam, due: list[int], recent: int, suspect_since: int | None) -> Verdict:
@@ -263,7 +262,7 @@ class Relocaliser:
         """Landmarks mapped since ``fix.suspect_since`` whose sightings in the window fit it better when
         moved with the robot (by the rigid motion from the filter's pose to the fix) than where they
         are: they were mapped from the pose that was lost. (One BLAS thread, as :meth:`assess`.)"""
-        with threadpool_limits(limits=1, user_api="blas"):
+        with one_blas_thread():
             return self._mapped_from_lost_pose(ekf, fix)
 
     def _mapped_from_lost_pose(self, ekf: EkfSlam, fix: Fix) -> list[int]:

@@ -78,8 +78,9 @@ def run(args) -> int:
         body = lambda ctx: sensor.run(ctx, scenario, flow, args.flow_grace)
     elif args.name == "estimator":
         from nodes import estimator
+        from slamcore.blas import one_blas_thread
 
-        estimator.one_blas_thread()  # for the process: the same bits as a replay, and the cores stay shared
+        one_blas_thread()  # for the process: the same bits as a replay, and the cores stay shared
         cfg = scenario.estimator
         if args.checkpoint_dir_owner is not None and not args.checkpoint_dir:
             raise ZslamError("--checkpoint-dir-owner needs --checkpoint-dir")

@@ -18,13 +18,14 @@ import time
 
 import numpy as np
 
-from nodes.estimator import EstimatorLogic, one_blas_thread
+from nodes.estimator import EstimatorLogic
 from nodes.mcapwriter import McapRecorder
 from nodes.reorder import RANKS, format_runs, gaps, run_length
 from nodes.support import PARENT_ENV, add_zenoh_arguments, log
 from schemas import EndOfStream, Header, Keys, SchemaError, decode, encode
 from schemas.errors import ZslamError
 from schemas.scenario import Scenario, with_estimator
+from slamcore.blas import one_blas_thread
 from zslam import common
 from zslam.logread import LogCheck, estimator_overrides_of, read_log, scenario_of
 
