@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 from schemas.scenario import parse_scenario
+from slamcore.blas import one_blas_thread
 from slamcore.consistency import consistency_run
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -21,12 +22,6 @@ def zslam(*argv, cwd=ROOT, timeout: float = 120) -> subprocess.CompletedProcess:
                           timeout=timeout)
 
 
-def _one_blas_thread() -> None:
-    from threadpoolctl import threadpool_limits
-
-    threadpool_limits(1)
-
-
 def consistency_runs(seeds, steps: int, configs: dict, **kw) -> list[dict]:
     """:func:`slamcore.consistency.consistency_run` for each seed, as many at once as there are
     cores, in worker processes that are spawned (never forked from a test process that may hold
@@ -34,7 +29,7 @@ def consistency_runs(seeds, steps: int, configs: dict, **kw) -> list[dict]:
     seeds = list(seeds)
     workers = min(len(seeds), os.cpu_count() or 1)
     with concurrent.futures.ProcessPoolExecutor(workers, multiprocessing.get_context("spawn"),
-                                                initializer=_one_blas_thread) as pool:
+                                                initializer=one_blas_thread) as pool:
         return list(pool.map(functools.partial(consistency_run, steps=steps, configs=configs, **kw), seeds))
 
 
