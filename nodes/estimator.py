@@ -41,6 +41,7 @@ from schemas.errors import SchemaError, ZslamError
 from schemas.scenario import Estimator as EstimatorConfig
 from schemas.scenario import estimator_method
 from slamcore import EkfSlam, FilterConfig, Observation, UpdateResult
+from slamcore.causal import CausalSolve
 from slamcore.fastslam import FastSlam2, ParticleConfig, UnknownAssociation
 from slamcore.mapping import ManagedMap, MapPolicy
 from slamcore.relocalise import MapUpkeep
@@ -106,7 +107,8 @@ class EstimatorLogic:
                     ("turn_bias_std", cfg.turn_bias_std is not None, "its particles have no turn-rate bias state"),
                     ("odometry_noise_windows", bool(cfg.odometry_noise_windows),
                      "its particles take the messages' odometry sigmas"),
-                    ("max_spread_to_range", cfg.max_spread_to_range > 0, "its particles fuse every sighting")):
+                    ("max_spread_to_range", cfg.max_spread_to_range > 0, "its particles fuse every sighting"),
+                    ("reanchor_on_repair", cfg.reanchor_on_repair, "its particles are not re-anchored")):
                 if is_set:
                     self.log.info("estimator.%s is not used by fastslam2: %s", setting, why)
         self.ekf = None if self.particles is not None else EkfSlam(filter_config(cfg), initial_pose)
@@ -116,7 +118,14 @@ class EstimatorLogic:
                                  filter_config(cfg))
                        if cfg.association == "known" and cfg.remap_after_rejections > 0 else None)
         self._odometry_sink = self.upkeep.odometry_sink if self.upkeep is not None else None
-        self.remapped = self.relocalised = 0
+        self.remapped = self.relocalised = self.reanchored = 0
+        # known association, ekf/fej/oc/riekf: after a scan that re-mapped or relocalised, the
+        # filter takes the causal batch solve over everything so far (slamcore.causal)
+        self.causal = (CausalSolve(initial_pose, cfg.initial_pose_std, cfg.pose_noise_std, cfg.gate_prob)
+                       if cfg.reanchor_on_repair and self.upkeep is not None and self.ekf is not None else None)
+        if cfg.reanchor_on_repair and self.ekf is not None and self.causal is None:
+            self.log.info("estimator.reanchor_on_repair is not used: it needs known association and map upkeep "
+                          "(remap_after_rejections > 0)")
         self.buffer = ReorderBuffer(INPUT_STREAMS)
         self.sequencers = {s: StreamSequencer() for s in INPUT_STREAMS}
         self.consumed = {s: 0 for s in INPUT_STREAMS}
@@ -393,6 +402,7 @@ class EstimatorLogic:
                 self.prepared_used += 1
                 _, _, step, data = prepared
                 self.ekf.apply_predict(step)
+                self._record_odometry(msg)
                 if self._odometry_sink is not None:
                     self._odometry_sink((msg.v, self.ekf.turn_rate(msg.omega), msg.dt, msg.v_std, msg.omega_std))
                 pose = self._pose_message(msg.stamp_ns, step.pose, step.pose_cov)
@@ -401,6 +411,7 @@ class EstimatorLogic:
                     # the turn rate the filter applies (before the predict: the bias it turns with)
                     omega = self.ekf.turn_rate(msg.omega) if self.ekf is not None else msg.omega
                     self.filter.predict(msg.v, msg.omega, msg.dt, msg.v_std, msg.omega_std)
+                    self._record_odometry(msg)
                     if self._odometry_sink is not None:
                         self._odometry_sink((msg.v, omega, msg.dt, msg.v_std, msg.omega_std))
                 except np.linalg.LinAlgError as err:
@@ -476,7 +487,10 @@ class EstimatorLogic:
             obs.append(Observation(o.range, o.bearing, o.landmark_id, o.range_std, o.bearing_std))
         res = self.filter.update(obs, msg.range_std, msg.bearing_std)
         if self.upkeep is not None:
+            repairs = self.remapped + self.relocalised
             self._keep_map(msg, obs, res)
+            if self.causal is not None:
+                self._reanchor(msg, obs, res, self.remapped + self.relocalised > repairs)
         rejected = set(res.rejected)
         return res, [None if a in rejected else a for a in assoc], 0
 
@@ -502,6 +516,29 @@ class EstimatorLogic:
         if done.waiting:
             self.log.debug("landmarks %s rejected %d scans in a row while the robot looks lost: kept (scan seq %d)",
                            done.waiting, after, msg.seq)
+
+    def _record_odometry(self, msg) -> None:
+        if self.causal is not None:
+            cfg = self.cfg
+            self.causal.odometry(msg.v, msg.omega, msg.dt, cfg.v_std if msg.v_std is None else msg.v_std,
+                                 cfg.omega_std if msg.omega_std is None else msg.omega_std, self.ekf.pose)
+
+    def _reanchor(self, msg, obs, res, repaired: bool) -> None:
+        """Record the scan for the causal solve; after a repair, re-anchor the filter on it."""
+        r_std = self.cfg.range_std if msg.range_std is None else msg.range_std
+        b_std = self.cfg.bearing_std if msg.bearing_std is None else msg.bearing_std
+        self.causal.scan(obs, r_std * r_std, b_std * b_std, res.accepted)
+        if not repaired:
+            return
+        try:
+            solved = self.causal.solve_into(self.ekf)
+        except (np.linalg.LinAlgError, ValueError) as err:
+            self.log.warning("causal solve failed, the filter goes on without it (scan seq %d): %s", msg.seq, err)
+            return
+        if solved is not None:
+            self.reanchored += 1
+            self.log.info("re-anchored on the causal solve of %d poses and %d landmarks (%d iterations; scan seq %d)",
+                          len(solved.poses), len(solved.landmark_ids), solved.iterations, msg.seq)
 
     def _published_ids(self) -> list[int]:
         return self.managed.landmark_ids if self.managed is not None else self.filter.landmark_ids
@@ -994,6 +1031,7 @@ def _diag(logic: EstimatorLogic, step_us: list[float], final: bool = False, quer
         "prepared_steps_discarded": logic.prepared_discarded,
         "landmarks_remapped": logic.remapped,
         "relocalised": logic.relocalised,
+        "reanchored": logic.reanchored,
         "turn_bias_rad_s": (logic.ekf.turn_bias if logic.ekf is not None and logic.ekf.config.turn_bias_std is not None
                             else None),
         "odometry_fallbacks": logic.ekf.fallbacks if logic.ekf is not None else 0,

@@ -135,6 +135,10 @@ class Estimator(Strict):
     # (a lost robot), the last this many scans with sightings relocalise it against the map instead
     # of re-mapping (slamcore.relocalise.MapUpkeep); 0: never
     relocalise_window: int = 40
+    # known association, ekf/fej/oc/riekf: after a scan on which the map was repaired (a landmark
+    # re-mapped, the robot relocalised), the filter takes the pose, the map and their covariance
+    # from the smoother run over every input so far (slamcore.causal; docs/real-data.md)
+    reanchor_on_repair: bool = False
     # ekf/fej/oc: estimate a turn-rate bias of the odometry (the robot turns at omega + b) as a
     # state with this prior 1-sigma [rad/s], drifting by turn_bias_walk [rad/s per sqrt(s)]; unset: no
     # state (fastslam2 has none: its particles run without it, and say so when it is set)
@@ -296,7 +300,8 @@ def _value_problems(sc: "Scenario") -> list[str]:
     return problems
 
 
-ESTIMATOR_OVERRIDES = ("method", "association", "particles")  # what a command line may change
+# what a command line may change
+ESTIMATOR_OVERRIDES = ("method", "association", "particles", "reanchor_on_repair")
 
 
 def with_estimator(scenario: Scenario, overrides: dict) -> Scenario:

@@ -308,6 +308,11 @@ class _Covariance:
         self.buf[:3, :3] = pose_cov
         self.buf[3:n, :3] = 0.0
 
+    def reset(self, n: int, P: np.ndarray) -> None:
+        """A whole new n x n covariance (symmetric)."""
+        self._motion = None
+        self.buf[:n, :n] = P
+
     def append(self, n: int, rows: np.ndarray, block: np.ndarray) -> None:
         """Two new rows at index n: their covariance with the first n (2 x n) and their own block."""
         self._settle(n)
@@ -515,6 +520,42 @@ class EkfSlam:
         self._fallback = None
         self._mean[:2] = pose[:2]
         self._mean[2] = wrap_angle(pose[2])
+        self._predicted_xy[:] = pose[:2]
+
+    def reanchor(self, pose, landmark_ids, landmarks, cov) -> None:
+        """Take the pose and the landmarks ``landmark_ids`` (with positions ``landmarks``, (L, 2))
+        from an estimate made outside the filter with all the data so far (a causal batch solve),
+        with their joint covariance ``cov`` (3 + 2L square, pose first, landmarks in that order).
+        Landmarks the estimate lacks and the turn-rate bias keep their mean and variance and lose
+        their correlations; FEJ's first estimates become the new means (the covariance is
+        linearised there)."""
+        pose = np.asarray(pose, dtype=float)
+        landmarks = np.asarray(landmarks, dtype=float).reshape(-1, 2)
+        cov = np.asarray(cov, dtype=float)
+        m = 3 + 2 * len(landmarks)
+        if (pose.shape != (3,) or len(landmark_ids) != len(landmarks) or cov.shape != (m, m)
+                or not (np.all(np.isfinite(pose)) and np.all(np.isfinite(landmarks)) and np.all(np.isfinite(cov)))):
+            raise ValueError("reanchor needs a finite pose (3,), landmarks (L, 2) and their covariance (3 + 2L square)")
+        n = self._n
+        index = np.full(n, -1)  # each state's row in ``cov``
+        index[:3] = [0, 1, 2]
+        for j, lid in enumerate(landmark_ids):
+            s = self._slot.get(int(lid))
+            if s is not None:
+                index[s:s + 2] = [3 + 2 * j, 4 + 2 * j]
+                self._mean[s:s + 2] = landmarks[j]
+        kept = np.flatnonzero(index < 0)
+        variances = self._P.full(n).diagonal()[kept]
+        taken = np.flatnonzero(index >= 0)
+        P = np.zeros((n, n))
+        P[np.ix_(taken, taken)] = 0.5 * (cov + cov.T)[np.ix_(index[taken], index[taken])]
+        P[kept, kept] = variances
+        self._version += 1
+        self._P.reset(n, P)
+        self._fallback = None
+        self._mean[:2] = pose[:2]
+        self._mean[2] = wrap_angle(pose[2])
+        self._first[:n] = self._mean[:n]
         self._predicted_xy[:] = pose[:2]
 
     def reanchor_landmark(self, landmark_id: int, lost_pose, r_var: float, b_var: float) -> None:

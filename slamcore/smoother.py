@@ -96,6 +96,7 @@ class SmoothedRun:
     landmark_covs: np.ndarray  # (L, 2, 2) marginal covariances
     outliers: np.ndarray  # (M,) bool: sightings left out
     chi2: np.ndarray  # (M,) normalised squared residual of each sighting at the solution
+    end_cov: np.ndarray  # (3 + 2L, 3 + 2L) joint covariance of the last pose and the landmarks, in that order
     iterations: int
     converged: bool  # False: an iteration limit was hit, no step lowered the cost, or the gated set kept changing
     cost: float  # final sum of squared normalised residuals (inliers)
@@ -559,6 +560,21 @@ def marginal_covariances(diag, upper, chol, Y, S, cross: bool = False):
     return (sigma, lm_covs, between) if cross else (sigma, lm_covs)
 
 
+def _end_covariance(last_cov: np.ndarray, Y: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """The joint covariance of the last pose and the landmarks from the Schur complement at the
+    solution (H = [[A, B], [B^T, C]], Y = A^-1 B, S = C - B^T Y): the landmarks' block is S^-1,
+    theirs with the last pose -Y_last S^-1, and the pose's own its marginal ``last_cov``."""
+    m = len(S)
+    out = np.zeros((3 + m, 3 + m))
+    out[:3, :3] = last_cov
+    if m:
+        s_inv = np.linalg.inv(S)
+        s_inv = 0.5 * (s_inv + s_inv.T)
+        cross = -Y[-3:] @ s_inv
+        out[:3, 3:], out[3:, :3], out[3:, 3:] = cross, cross.T, s_inv
+    return out
+
+
 def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init_poses, init_landmarks: dict,
            pose_noise_std=None, gate_prob: float | None = 0.999, trusted=None, max_iterations: int = 100,
            max_gate_rounds: int = 5, on_iteration=None, keyframes: bool = True,
@@ -613,14 +629,16 @@ def smooth(prior_pose, prior_std, controls: Controls, sightings: Sightings, init
         *_, (chol, Y, S) = solve_normal_equations(diag, upper, bp, B, C, bl)
         key_covs, lm_covs, key_cross = marginal_covariances(diag, upper, chol, Y, S, cross=True)
         pose_covs = at_solution.marginals(key_poses, key_covs, key_cross)
+        end_cov = _end_covariance(key_covs[-1], Y, S)  # the last node is a key node
     else:
         poses, landmarks, converged = _solve_gated(prob, poses, landmarks, w_odom, gate, max_iterations,
                                                    max_gate_rounds, count, relative_decrease)
         diag, upper, bp, B, C, bl = prob.system(poses, landmarks, w_odom)
         *_, (chol, Y, S) = solve_normal_equations(diag, upper, bp, B, C, bl)
         pose_covs, lm_covs = marginal_covariances(diag, upper, chol, Y, S)
+        end_cov = _end_covariance(pose_covs[-1], Y, S)
     return SmoothedRun(poses, pose_covs, ids, landmarks, lm_covs, ~prob.active,
-                       prob.sighting_chi2(poses, landmarks), iterations, converged,
+                       prob.sighting_chi2(poses, landmarks), end_cov, iterations, converged,
                        prob.cost(poses, landmarks, w_odom), initial_cost)
 
 

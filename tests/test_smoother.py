@@ -174,6 +174,10 @@ def test_step_and_marginal_covariances_equal_the_dense_solution(monkeypatch):
     for j in range(len(lm_covs)):
         i = 3 * n + 2 * j
         np.testing.assert_allclose(lm_covs[j], Hinv[i:i + 2, i:i + 2], rtol=1e-7, atol=1e-14)
+    # the joint covariance of the last pose and the map, cross terms included
+    end = [*range(3 * n - 3, 3 * n), *range(3 * n, len(H))]
+    np.testing.assert_allclose(smoother._end_covariance(pose_covs[-1], Y, S), Hinv[np.ix_(end, end)], rtol=1e-7,
+                               atol=1e-14)
 
 
 def _simulate(rng, steps=300, dt=0.1):

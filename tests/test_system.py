@@ -547,6 +547,26 @@ def test_a_run_the_estimator_keeps_relocalising_replays_byte_identical_in_proces
     assert compare(src, tmp_path / "in.mcap") is None  # and equal to the recorded estimates
 
 
+def test_a_lost_robot_re_anchored_on_the_causal_solve_replays_byte_identical_in_process_and_over_zenoh(ns, tmp_path):
+    """``zslam replay LOG --reanchor-on-repair``: the filter takes the causal solve after each
+    repair; in-process and over Zenoh the same bytes, other estimates than the log's, and the
+    setting is stored in the new log, so replaying that log again gives its bytes again."""
+    src = tmp_path / "lost.mcap"
+    record_run(src, parse_scenario(LOST_SCENARIO), Keys(ns), {"scenario_toml": LOST_SCENARIO})
+    for out, extra in (("in.mcap", ("--in-process",)), ("zenoh.mcap", ())):
+        res = _replay(src, tmp_path / out, "--reanchor-on-repair", *extra)
+        assert res.returncode == 0, res.stderr
+        assert "re-anchored on the causal solve" in res.stderr
+    assert compare(tmp_path / "in.mcap", tmp_path / "zenoh.mcap") is None
+    assert compare(src, tmp_path / "in.mcap") is not None
+    diag = [json.loads(d) for k, _, _, d in read_log(tmp_path / "zenoh.mcap").messages
+            if k == f"{ns}/diag/estimator"]
+    assert diag[-1]["final"] and diag[-1]["reanchored"] > 0
+    res = _replay(tmp_path / "in.mcap", tmp_path / "again.mcap", "--in-process")
+    assert res.returncode == 0, res.stderr
+    assert compare(tmp_path / "in.mcap", tmp_path / "again.mcap") is None
+
+
 def test_a_killed_launcher_leaves_no_node_running_no_checkpoints_and_the_log_readable(ns, tmp_path):
     """SIGKILL gives the launcher no chance to stop its nodes: they notice its death themselves
     (PR_SET_PDEATHSIG), stop in order, and the recorder finishes its file; the estimator removes

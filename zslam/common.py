@@ -82,13 +82,18 @@ def run_metadata(scenario, scenario_text: str, command_line: str, ns: str,
 
 
 def add_estimator_arguments(parser) -> None:
-    """--method, --particles and --association: the estimator settings a command line may override."""
+    """--method, --particles, --association and --reanchor-on-repair: the estimator settings a command
+    line may override."""
     parser.add_argument("--method", choices=METHODS,
                         help="estimator: ekf (the seed's), fej (FEJ-EKF), oc (observability-constrained EKF), "
                              "riekf (right-invariant EKF) or fastslam2 (default: the scenario's)")
     parser.add_argument("--particles", type=int, help="fastslam2: particle count (default: the scenario's)")
     parser.add_argument("--association", choices=ASSOCIATIONS,
                         help="estimator's data association (default: the scenario's)")
+    parser.add_argument("--reanchor-on-repair", action="store_const", const=True,
+                        help="estimator (known association, ekf/fej/oc/riekf): after a scan that re-mapped a "
+                             "landmark or relocalised the robot, take the smoother's answer over every input so "
+                             "far (estimator.reanchor_on_repair; default: the scenario's)")
 
 
 def estimator_overrides(args) -> dict:
@@ -98,7 +103,11 @@ def estimator_overrides(args) -> dict:
 
 def override_argv(overrides: dict) -> list[str]:
     """The node command-line flags that carry ``overrides``."""
-    return [a for k, v in sorted(overrides.items()) for a in (f"--{k}", str(v))]
+    argv = []
+    for k, v in sorted(overrides.items()):
+        flag = "--" + k.replace("_", "-")
+        argv += [flag] if v is True else [flag, str(v)]  # True: a switch (--reanchor-on-repair)
+    return argv
 
 
 class Progress:

@@ -1,0 +1,143 @@
+"""The filter re-anchored on a causal batch solve (slamcore.causal, EkfSlam.reanchor): what the
+filter takes, that the solve sees the filter's own inputs (on a nearly linear run it hands the
+filter back its own estimate), and that on a seeded lost robot it leaves a better map."""
+
+import math
+
+import numpy as np
+import pytest
+
+from slamcore import EkfSlam, FilterConfig, Observation, observe
+from slamcore.causal import CausalSolve
+from slamcore.relocalise import MapUpkeep
+from slamcore.simulation import simulated_run, slipping_ring
+from zslam.evaluate import map_score
+
+
+def _filter_with_landmarks(turn_bias_std=None):
+    cfg = FilterConfig(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02, turn_bias_std=turn_bias_std)
+    ekf = EkfSlam(cfg)
+    marks = {7: (2.0, 1.0), 3: (1.0, -2.0), 9: (-1.5, 2.5)}
+    for _ in range(3):
+        ekf.predict(0.5, 0.1, 0.1)
+        ekf.update([Observation(*observe(ekf.pose, m).tolist(), lid) for lid, m in marks.items()])
+    return ekf
+
+
+def test_reanchor_takes_the_pose_the_map_and_their_joint_covariance():
+    """The pose, the given landmarks (in any order) and their joint covariance become the
+    filter's; a landmark not given and the turn-rate bias keep their mean and variance,
+    uncorrelated; the next predict starts from there."""
+    ekf = _filter_with_landmarks(turn_bias_std=0.01)
+    bias, bias_var, kept_mean, kept_cov = ekf.turn_bias, ekf.cov[3, 3], *ekf.landmark(9)
+    rng = np.random.default_rng(0)
+    ids = [3, 7]  # not the slot order
+    a = rng.normal(size=(7, 7))
+    joint = a @ a.T + 7 * np.eye(7)
+    pose, lms = np.array([0.4, -0.2, 0.3]), np.array([[1.1, -2.1], [2.05, 0.9]])
+    ekf.reanchor(pose, ids, lms, joint)
+    np.testing.assert_allclose(ekf.pose, pose)
+    np.testing.assert_allclose(ekf.pose_cov, joint[:3, :3])
+    rows = {lid: ekf.landmark_ids.index(lid) for lid in ids}
+    cov = ekf.cov
+    for j, lid in enumerate(ids):
+        mean, lm_cov = ekf.landmark(lid)
+        np.testing.assert_allclose(mean, lms[j])
+        np.testing.assert_allclose(lm_cov, joint[3 + 2 * j:5 + 2 * j, 3 + 2 * j:5 + 2 * j])
+        s = 4 + 2 * rows[lid]  # after the 4-state robot block
+        np.testing.assert_allclose(cov[:3, s:s + 2], joint[:3, 3 + 2 * j:5 + 2 * j])
+    s3, s7 = 4 + 2 * rows[3], 4 + 2 * rows[7]
+    np.testing.assert_allclose(cov[s3:s3 + 2, s7:s7 + 2], joint[3:5, 5:7])
+    assert ekf.turn_bias == bias and cov[3, 3] == bias_var
+    assert not cov[3, :3].any() and not cov[3, 4:].any()
+    s9 = 4 + 2 * ekf.landmark_ids.index(9)
+    np.testing.assert_allclose(ekf.landmark(9)[0], kept_mean)
+    np.testing.assert_allclose(np.diag(ekf.landmark(9)[1]), np.diag(kept_cov))
+    assert not np.delete(cov[s9:s9 + 2], [s9, s9 + 1], axis=1).any()
+    ekf.predict(1.0, 0.0, 0.1)
+    assert ekf.pose[0] == pytest.approx(0.4 + 0.1 * math.cos(0.3))
+
+
+@pytest.mark.parametrize("bad", ["pose", "size", "nan"])
+def test_reanchor_refuses_what_is_not_a_finite_pose_map_and_covariance(bad):
+    ekf = _filter_with_landmarks()
+    mean, cov = ekf.pose.copy(), ekf.cov
+    pose, lms, joint = np.zeros(3), np.zeros((2, 2)), np.eye(7)
+    if bad == "pose":
+        pose = np.zeros(2)
+    elif bad == "size":
+        joint = np.eye(6)
+    else:
+        joint[4, 4] = math.nan
+    with pytest.raises(ValueError):
+        ekf.reanchor(pose, [3, 7], lms, joint)
+    np.testing.assert_array_equal(ekf.pose, mean)
+    np.testing.assert_array_equal(ekf.cov, cov)
+
+
+def test_a_nearly_linear_run_is_handed_back_its_own_estimate():
+    """The solve is fed the filter's own controls, sightings and noise, node by node: on a nearly
+    linear problem its answer is the filter's posterior, so re-anchoring changes the pose and
+    the map by a few hundredths of a sigma and the covariance by under 1%."""
+    rng = np.random.default_rng(5)
+    v_std, w_std, r_std, b_std, q = 1e-3, 1e-3, 1e-3, 1e-4, (2e-3, 2e-3, 1e-3)
+    controls, rows, _, _ = simulated_run(rng, 120, 0.1, v_std, w_std, r_std, b_std)
+    cfg = FilterConfig(v_std=v_std, omega_std=w_std, range_std=r_std, bearing_std=b_std, pose_noise_std=q)
+    ekf = EkfSlam(cfg)
+    solve = CausalSolve((0.0, 0.0, 0.0), cfg.initial_pose_std, q, cfg.gate_prob)
+    by_node = {}
+    for node, lid, r, b in rows:
+        by_node.setdefault(node, []).append(Observation(r, b, int(lid)))
+    for k in range(len(controls.v)):
+        ekf.predict(controls.v[k], controls.omega[k], controls.dt[k])
+        solve.odometry(controls.v[k], controls.omega[k], controls.dt[k], v_std, w_std, ekf.pose)
+        if k + 1 in by_node:
+            res = ekf.update(by_node[k + 1])
+            solve.scan(by_node[k + 1], r_std ** 2, b_std ** 2, res.accepted + res.new_landmarks)
+    before_pose, before_cov = ekf.pose.copy(), ekf.cov
+    before = {lid: ekf.landmark(lid) for lid in ekf.landmark_ids}
+    res = solve.solve_into(ekf)
+    assert res is not None and res.converged and not res.outliers.any()
+
+    def apart(a, b, cov):
+        d = a - b
+        return math.sqrt(d @ np.linalg.solve(cov, d))
+
+    assert apart(ekf.pose, before_pose, before_cov[:3, :3]) < 0.02
+    for lid, (mean, cov) in before.items():
+        assert apart(ekf.landmark(lid)[0], mean, cov) < 0.02
+    np.testing.assert_allclose(ekf.cov, before_cov, rtol=0.01, atol=1e-3 * np.abs(before_cov).max())
+
+
+def _lost_robot(seed: int, reanchor: bool) -> float:
+    """A seeded slipping ring whose odometry under-reports its turns by 30% from step 600, through
+    the estimator's map upkeep, re-anchored on the causal solve after each repair or not: the
+    final map's aligned RMSE."""
+    cfg = FilterConfig(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02, first_estimate_jacobians=True)
+    landmarks, start, run = slipping_ring(np.random.default_rng(seed), cfg.v_std, cfg.omega_std, cfg.range_std,
+                                          cfg.bearing_std, slip=0.0, turn_scale=0.7, steps=1100)
+    ekf, upkeep = EkfSlam(cfg, start), MapUpkeep(3, 40, cfg)
+    solve = CausalSolve(start, cfg.initial_pose_std, None, cfg.gate_prob) if reanchor else None
+    for v, w, dt, scan, _ in run:
+        ekf.predict(v, w, dt)
+        upkeep.odometry(v, w, dt)
+        obs = [Observation(r, b, lid) for r, b, lid, _ in scan]
+        res = ekf.update(obs)
+        done = upkeep.after_scan(ekf, obs, res, cfg.range_std ** 2, cfg.bearing_std ** 2)
+        if solve is not None:
+            solve.odometry(v, w, dt, cfg.v_std, cfg.omega_std, ekf.pose)
+            solve.scan(obs, cfg.range_std ** 2, cfg.bearing_std ** 2, res.accepted + res.new_landmarks)
+            if done.remapped or done.fix is not None:
+                solve.solve_into(ekf)
+    truth = {i: tuple(xy) for i, xy in enumerate(landmarks.tolist())}
+    return map_score(dict(zip(ekf.landmark_ids, map(tuple, ekf.landmark_means.tolist()))), truth)["map_aligned_rmse_m"]
+
+
+def test_a_lost_robot_re_anchored_after_each_repair_ends_with_a_better_map():
+    """Seeded lost robots (not the benchmark's seeds): re-anchored on the causal solve after each
+    re-map or fix, the final maps are better than the filter's alone in the median, and none is
+    much worse."""
+    plain = np.array([_lost_robot(seed, False) for seed in range(40, 46)])
+    anchored = np.array([_lost_robot(seed, True) for seed in range(40, 46)])
+    assert np.median(anchored) < np.median(plain), (plain, anchored)
+    assert np.all(anchored <= plain + 0.05), (plain, anchored)
