@@ -527,7 +527,7 @@ class EstimatorLogic:
         """Record the scan for the causal solve; after a repair, re-anchor the filter on it."""
         r_std = self.cfg.range_std if msg.range_std is None else msg.range_std
         b_std = self.cfg.bearing_std if msg.bearing_std is None else msg.bearing_std
-        self.causal.scan(obs, r_std * r_std, b_std * b_std, res.accepted)
+        self.causal.scan(obs, r_std * r_std, b_std * b_std, res.accepted + res.new_landmarks)
         if not repaired:
             return
         try:

@@ -27,7 +27,7 @@ class CausalSolve:
         self._controls: list[tuple[float, float, float, float, float]] = []  # v, omega, dt and their stds
         self._poses: list[tuple[float, float, float]] = [self.initial_pose]  # the filter's, one per node
         self._sightings: list[tuple[int, int, float, float, float, float]] = []  # node, id, r, b, r_std, b_std
-        self._trusted: list[bool] = []  # the filter's gate accepted it
+        self._trusted: list[bool] = []  # the filter fused it (or mapped its landmark from it)
 
     def odometry(self, v: float, omega: float, dt: float, v_std: float, omega_std: float, pose) -> None:
         """One odometry step as the smoother takes it (the message's turn rate and stds) and the
@@ -37,7 +37,9 @@ class CausalSolve:
         self._poses.append((x, y, th))
 
     def scan(self, observations: list[Observation], r_var: float, b_var: float, accepted) -> None:
-        """One scan's sightings (known association), at the node of the latest odometry step."""
+        """One scan's sightings (known association), at the node of the latest odometry step;
+        those of ``accepted`` (the gate's, and the landmarks the scan mapped) are solved with first,
+        the others once the solve's own gate takes them (:func:`slamcore.smoother.smooth`)."""
         node, good = len(self._controls), set(accepted)
         for ob in observations:
             rv, bv = ob.variances(r_var, b_var)
