@@ -132,12 +132,15 @@ def consistency_run(seed: int, steps: int, configs: dict, dt: float = 0.1,
     return out
 
 
-def lost_robot_run(seed: int, config, remap_after: int, window: int, **slipping) -> dict:
+def lost_robot_run(seed: int, config, remap_after: int, window: int, reanchor: bool = False, **slipping) -> dict:
     """One seeded run of :func:`~slamcore.simulation.slipping_ring` (``slipping``: its slip,
     slip_at, steps, turn_scale) through an EKF with the estimator's map upkeep
     (:class:`~slamcore.relocalise.MapUpkeep`: re-mapping after ``remap_after`` rejections,
-    relocalising from ``window`` scans, 0: never). The position error at every step, the fixes
-    (step, Fix, true pose), the landmarks re-mapped, and the final map with the true one."""
+    relocalising from ``window`` scans, 0: never), and with ``reanchor`` re-anchored on the causal
+    solve after each repair (:class:`~slamcore.causal.CausalSolve`, as the estimator's
+    ``reanchor_on_repair``). The position error at every step, the fixes (step, Fix, true pose),
+    the landmarks re-mapped, and the final map with the true one."""
+    from slamcore.causal import CausalSolve
     from slamcore.ekf import EkfSlam, Observation
     from slamcore.relocalise import MapUpkeep
     from slamcore.simulation import slipping_ring
@@ -147,12 +150,20 @@ def lost_robot_run(seed: int, config, remap_after: int, window: int, **slipping)
                                           cfg.bearing_std, **slipping)
     ekf = EkfSlam(cfg, start)
     upkeep = MapUpkeep(remap_after, window, cfg)
+    solve = CausalSolve(start, cfg.initial_pose_std, cfg.pose_noise_std, cfg.gate_prob) if reanchor else None
     errors, fixes, remapped = np.empty(len(run)), [], 0
+    r_var, b_var = cfg.range_std ** 2, cfg.bearing_std ** 2
     for k, (v, w, dt, scan, truth) in enumerate(run):
         ekf.predict(v, w, dt)
         upkeep.odometry(v, w, dt)
         obs = [Observation(r, b, lid) for r, b, lid, _ in scan]
-        done = upkeep.after_scan(ekf, obs, ekf.update(obs), cfg.range_std ** 2, cfg.bearing_std ** 2)
+        res = ekf.update(obs)
+        done = upkeep.after_scan(ekf, obs, res, r_var, b_var)
+        if solve is not None:
+            solve.odometry(v, w, dt, cfg.v_std, cfg.omega_std, ekf.pose)
+            solve.scan(obs, r_var, b_var, res.accepted + res.new_landmarks)
+            if done.remapped or done.fix is not None:
+                solve.solve_into(ekf)
         remapped += len(done.remapped)
         if done.fix is not None:
             fixes.append((k, done.fix, truth))

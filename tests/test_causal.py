@@ -9,8 +9,8 @@ import pytest
 
 from slamcore import EkfSlam, FilterConfig, Observation, observe
 from slamcore.causal import CausalSolve
-from slamcore.relocalise import MapUpkeep
-from slamcore.simulation import simulated_run, slipping_ring
+from slamcore.consistency import lost_robot_run
+from slamcore.simulation import simulated_run
 from zslam.evaluate import map_score
 
 
@@ -114,23 +114,9 @@ def _lost_robot(seed: int, reanchor: bool) -> float:
     the estimator's map upkeep, re-anchored on the causal solve after each repair or not: the
     final map's aligned RMSE."""
     cfg = FilterConfig(v_std=0.05, omega_std=0.02, range_std=0.1, bearing_std=0.02, first_estimate_jacobians=True)
-    landmarks, start, run = slipping_ring(np.random.default_rng(seed), cfg.v_std, cfg.omega_std, cfg.range_std,
-                                          cfg.bearing_std, slip=0.0, turn_scale=0.7, steps=1100)
-    ekf, upkeep = EkfSlam(cfg, start), MapUpkeep(3, 40, cfg)
-    solve = CausalSolve(start, cfg.initial_pose_std, None, cfg.gate_prob) if reanchor else None
-    for v, w, dt, scan, _ in run:
-        ekf.predict(v, w, dt)
-        upkeep.odometry(v, w, dt)
-        obs = [Observation(r, b, lid) for r, b, lid, _ in scan]
-        res = ekf.update(obs)
-        done = upkeep.after_scan(ekf, obs, res, cfg.range_std ** 2, cfg.bearing_std ** 2)
-        if solve is not None:
-            solve.odometry(v, w, dt, cfg.v_std, cfg.omega_std, ekf.pose)
-            solve.scan(obs, cfg.range_std ** 2, cfg.bearing_std ** 2, res.accepted + res.new_landmarks)
-            if done.remapped or done.fix is not None:
-                solve.solve_into(ekf)
-    truth = {i: tuple(xy) for i, xy in enumerate(landmarks.tolist())}
-    return map_score(dict(zip(ekf.landmark_ids, map(tuple, ekf.landmark_means.tolist()))), truth)["map_aligned_rmse_m"]
+    out = lost_robot_run(seed, cfg, 3, 40, reanchor=reanchor, slip=0.0, turn_scale=0.7, steps=1100)
+    return map_score(dict(enumerate(map(tuple, out["map"].tolist()))),
+                     dict(enumerate(map(tuple, out["true_map"].tolist()))))["map_aligned_rmse_m"]
 
 
 def test_a_lost_robot_re_anchored_after_each_repair_ends_with_a_better_map():
