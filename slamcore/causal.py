@@ -1,8 +1,9 @@
 """A causal batch solve to re-anchor the filter on: the smoother (:func:`slamcore.smoother.smooth`)
-over every control and sighting the filter has taken so far, started from the filter's own poses
-and map. Where the filter had to repair its map (a re-mapped landmark, a relocalised robot) its
-estimate was wrong for a while; the solve over the same data is not (MRCLAM: docs/real-data.md),
-and :meth:`EkfSlam.reanchor` takes its pose, map and their joint covariance.
+over every control and sighting the filter has taken so far, started from the last solve's poses
+(the filter's own for the steps since) and the filter's map. Where the filter had to repair its
+map (a re-mapped landmark, a relocalised robot) its estimate was wrong for a while; the solve over
+the same data is not (MRCLAM: docs/real-data.md), and :meth:`EkfSlam.reanchor` takes its pose,
+map and their joint covariance.
 
 World frame, SI units, radians; pure and deterministic.
 """
@@ -47,9 +48,11 @@ class CausalSolve:
             self._trusted.append(ob.landmark_id in good)
 
     def solve_into(self, ekf: EkfSlam) -> SmoothedRun | None:
-        """Solve over everything so far, from the filter's poses and its map (sightings of landmarks
-        it no longer maps are left out), and re-anchor ``ekf`` on the answer; None (and ``ekf``
-        unchanged) with no odometry or no sighting of a mapped landmark yet."""
+        """Solve over everything so far, from the last solve's poses (the filter's since; the
+        filter's alone before a first solve) and the filter's map (sightings of landmarks it no
+        longer maps are left out), and re-anchor ``ekf`` on the answer; None (and ``ekf``
+        unchanged) with no odometry or no sighting of a mapped landmark yet. Started where the
+        last one ended, a solve on a long run takes a few iterations instead of dozens."""
         mapped = dict(zip(ekf.landmark_ids, map(tuple, ekf.landmark_means.tolist())))
         rows = [(s, t) for s, t in zip(self._sightings, self._trusted) if s[1] in mapped]
         if not self._controls or not rows:
@@ -62,4 +65,5 @@ class CausalSolve:
                      np.array(self._poses), {i: mapped[i] for i in sorted(set(ids.tolist()))},
                      self.pose_noise_std, self.gate_prob, np.array([t for _, t in rows]))
         ekf.reanchor(res.poses[-1], res.landmark_ids, res.landmarks, res.end_cov)
+        self._poses = [tuple(p) for p in res.poses.tolist()]  # the next solve starts from this one
         return res

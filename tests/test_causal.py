@@ -109,6 +109,52 @@ def test_a_nearly_linear_run_is_handed_back_its_own_estimate():
     np.testing.assert_allclose(ekf.cov, before_cov, rtol=0.01, atol=1e-3 * np.abs(before_cov).max())
 
 
+def _fed_run(seed: int, steps: int):
+    """A seeded noisy run fed to a filter and a causal solve side by side (what the estimator
+    does): the filter, the solve, and a function that feeds the next ``k`` steps."""
+    v_std, w_std, r_std, b_std = 0.05, 0.02, 0.1, 0.02
+    controls, rows, _, _ = simulated_run(np.random.default_rng(seed), steps, 0.1, v_std, w_std, r_std, b_std)
+    cfg = FilterConfig(v_std=v_std, omega_std=w_std, range_std=r_std, bearing_std=b_std)
+    ekf, solve = EkfSlam(cfg), CausalSolve((0.0, 0.0, 0.0), cfg.initial_pose_std, None, cfg.gate_prob)
+    by_node, done = {}, [0]
+    for node, lid, r, b in rows:
+        by_node.setdefault(node, []).append(Observation(r, b, int(lid)))
+
+    def feed(k: int) -> None:
+        for i in range(done[0], done[0] + k):
+            ekf.predict(controls.v[i], controls.omega[i], controls.dt[i])
+            solve.odometry(controls.v[i], controls.omega[i], controls.dt[i], v_std, w_std, ekf.pose)
+            if i + 1 in by_node:
+                res = ekf.update(by_node[i + 1])
+                solve.scan(by_node[i + 1], r_std ** 2, b_std ** 2, res.accepted + res.new_landmarks)
+        done[0] += k
+
+    return ekf, solve, feed
+
+
+def test_each_solve_starts_from_the_last_one():
+    """A solve starts from the previous solve's poses (the filter's only for the steps since):
+    solved again at once, it takes fewer iterations to the same answer (from the filter's poses it
+    would take as many as the first); solved after more steps, it ends where a solve from the
+    filter's poses does."""
+    ekf, solve, feed = _fed_run(3, 400)
+    feed(300)
+    first = solve.solve_into(ekf)
+    again = solve.solve_into(ekf)
+    assert first.converged and again.converged
+    assert again.iterations < first.iterations
+    np.testing.assert_allclose(again.poses, first.poses, atol=1e-6)
+    np.testing.assert_allclose(again.landmarks, first.landmarks, atol=1e-6)
+    feed(100)
+    later = solve.solve_into(ekf)
+    cold_ekf, cold, cold_feed = _fed_run(3, 400)
+    cold_feed(400)
+    reference = cold.solve_into(cold_ekf)  # one solve from the filter's own poses
+    assert later.converged and reference.converged
+    np.testing.assert_allclose(later.landmarks, reference.landmarks, atol=1e-4)
+    np.testing.assert_allclose(later.poses[-1], reference.poses[-1], atol=1e-4)
+
+
 def _lost_robot(seed: int, reanchor: bool) -> float:
     """A seeded slipping ring whose odometry under-reports its turns by 30% from step 600, through
     the estimator's map upkeep, re-anchored on the causal solve after each repair or not: the
