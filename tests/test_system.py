@@ -550,7 +550,8 @@ def test_a_run_the_estimator_keeps_relocalising_replays_byte_identical_in_proces
 def test_a_lost_robot_re_anchored_on_the_causal_solve_replays_byte_identical_in_process_and_over_zenoh(ns, tmp_path):
     """``zslam replay LOG --reanchor-on-repair``: the filter takes the causal solve after each
     repair; in-process and over Zenoh the same bytes, other estimates than the log's, and the
-    setting is stored in the new log, so replaying that log again gives its bytes again."""
+    setting is stored in the new log, so replaying that log again gives its bytes again, and
+    ``--no-reanchor-on-repair`` on it gives the first log's."""
     src = tmp_path / "lost.mcap"
     record_run(src, parse_scenario(LOST_SCENARIO), Keys(ns), {"scenario_toml": LOST_SCENARIO})
     for out, extra in (("in.mcap", ("--in-process",)), ("zenoh.mcap", ())):
@@ -565,6 +566,9 @@ def test_a_lost_robot_re_anchored_on_the_causal_solve_replays_byte_identical_in_
     res = _replay(tmp_path / "in.mcap", tmp_path / "again.mcap", "--in-process")
     assert res.returncode == 0, res.stderr
     assert compare(tmp_path / "in.mcap", tmp_path / "again.mcap") is None
+    res = _replay(tmp_path / "in.mcap", tmp_path / "off.mcap", "--in-process", "--no-reanchor-on-repair")
+    assert res.returncode == 0, res.stderr
+    assert compare(src, tmp_path / "off.mcap") is None
 
 
 def test_a_killed_launcher_leaves_no_node_running_no_checkpoints_and_the_log_readable(ns, tmp_path):

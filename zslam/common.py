@@ -1,5 +1,6 @@
 """Small helpers shared by the commands: scenario lookup, run metadata, progress display."""
 
+import argparse
 import importlib.metadata
 import json
 import math
@@ -90,10 +91,10 @@ def add_estimator_arguments(parser) -> None:
     parser.add_argument("--particles", type=int, help="fastslam2: particle count (default: the scenario's)")
     parser.add_argument("--association", choices=ASSOCIATIONS,
                         help="estimator's data association (default: the scenario's)")
-    parser.add_argument("--reanchor-on-repair", action="store_const", const=True,
+    parser.add_argument("--reanchor-on-repair", action=argparse.BooleanOptionalAction, default=None,
                         help="estimator (known association, ekf/fej/oc/riekf): after a scan that re-mapped a "
                              "landmark or relocalised the robot, take the smoother's answer over every input so "
-                             "far (estimator.reanchor_on_repair; default: the scenario's)")
+                             "far, or not (estimator.reanchor_on_repair; default: the scenario's)")
 
 
 def estimator_overrides(args) -> dict:
@@ -106,7 +107,10 @@ def override_argv(overrides: dict) -> list[str]:
     argv = []
     for k, v in sorted(overrides.items()):
         flag = "--" + k.replace("_", "-")
-        argv += [flag] if v is True else [flag, str(v)]  # True: a switch (--reanchor-on-repair)
+        if isinstance(v, bool):  # a switch: --reanchor-on-repair, --no-reanchor-on-repair
+            argv.append(flag if v else "--no-" + flag[2:])
+        else:
+            argv += [flag, str(v)]
     return argv
 
 
