@@ -38,7 +38,7 @@ from zslam.replay import ReplayInputs, estimator_logic, feed, replay_in_process
 from zslam.smooth import SmoothingProblem, smooth_log
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-REANCHOR = {"reanchor_on_repair": True}  # the opt-in setting, beside the defaults on every run
+NO_REANCHOR = {"reanchor_on_repair": False}  # the import's filter without re-anchoring, beside it on every run
 
 
 def run(res, tmp: pathlib.Path, name: str) -> tuple[dict, pathlib.Path]:
@@ -69,7 +69,7 @@ def smoothed(tmp: pathlib.Path, name: str) -> dict:
 def other_method(tmp: pathlib.Path, name: str, estimator: dict, prefix: str) -> dict:
     """The same log through the estimator with other ``estimator`` settings (``method = ekf``:
     the standard EKF, Jacobians at the current estimates; ``riekf``: the right-invariant EKF;
-    ``reanchor_on_repair``: the default re-anchored on the causal solve after each repair):
+    ``reanchor_on_repair = false``: the import's filter not re-anchored on the causal solve):
     aligned ATE and NEES where there is truth, else the map against the landmark truth and NIS;
     keys start with ``prefix``."""
     inputs = ReplayInputs(tmp / f"{name}.mcap", estimator=estimator)
@@ -250,7 +250,7 @@ def validation_run(base: pathlib.Path, tmp: pathlib.Path, dataset: int, robot: i
     return {"dataset": f"MRCLAM{dataset}", "robot": robot, "calibration": f"MRCLAM6 robot {robot}", **timing,
             **without_truth(frep, "filter_"), **without_truth(srep, "smoother_"),
             **other_method(tmp, name, {"method": "riekf"}, "riekf_"),
-            **other_method(tmp, name, REANCHOR, "reanchor_"),
+            **other_method(tmp, name, NO_REANCHOR, "no_reanchor_"),
             "smoother_iterations": smooth["smooth_iterations"],
             "filter_vs_smoother_aligned_rmse_m": trajectory_difference(filt, sm.est[:, :2]),
             "isam2_causal_vs_smoother_aligned_rmse_m": trajectory_difference(sm, anchor_xy),
@@ -283,7 +283,7 @@ def main():
             known = known_map_localisation(res)
             standard = other_method(tmp, name, {"method": "ekf"}, "standard_ekf_")
             invariant = other_method(tmp, name, {"method": "riekf"}, "riekf_")
-            reanchored = other_method(tmp, name, REANCHOR, "reanchor_")
+            unanchored = other_method(tmp, name, NO_REANCHOR, "no_reanchor_")
             smooth = smoothed(tmp, name)
             truth = np.array([(m.stamp_ns, m.x, m.y, m.theta) for k, m in res.messages
                               if k.endswith("truth/pose")], dtype=float)
@@ -294,13 +294,13 @@ def main():
             nominal = Evaluation(nominal_est).report()
             row = {"dataset": "MRCLAM6", "robot": robot, "calibration": "in-sample", **timing,
                    **{k: round(v, 4) if isinstance(v, float) else v for k, v in rep.items()}, **known,
-                   **standard, **invariant, **reanchored, **smooth, **anchor,
+                   **standard, **invariant, **unanchored, **smooth, **anchor,
                    "filter_over_isam2_causal": round(rep["ate_aligned_rmse_m"]
                                                      / anchor["isam2_causal_ate_aligned_rmse_m"], 3),
                    "riekf_over_isam2_causal": round(invariant["riekf_ate_aligned_rmse_m"]
                                                     / anchor["isam2_causal_ate_aligned_rmse_m"], 3),
-                   "reanchor_over_isam2_causal": round(reanchored["reanchor_ate_aligned_rmse_m"]
-                                                       / anchor["isam2_causal_ate_aligned_rmse_m"], 3),
+                   "no_reanchor_over_isam2_causal": round(unanchored["no_reanchor_ate_aligned_rmse_m"]
+                                                          / anchor["isam2_causal_ate_aligned_rmse_m"], 3),
                    "nominal_ate_aligned_rmse_m": round(nominal["ate_aligned_rmse_m"], 4),
                    "nominal_nees_mean": round(nominal["nees_mean"], 2),
                    "nominal_map_aligned_rmse_m": round(nominal.get("map_aligned_rmse_m", float("nan")), 4)}
@@ -335,8 +335,8 @@ def summary(rows: list[dict]) -> dict:
         out["MRCLAM6_mean_riekf_ate_aligned_rmse_m"] = round(float(np.mean([r["riekf_ate_aligned_rmse_m"]
                                                                            for r in six])), 4)
         out["MRCLAM6_robots_riekf_within_1.1x_isam2_causal"] = sum(r["riekf_over_isam2_causal"] <= 1.1 for r in six)
-        out["MRCLAM6_robots_reanchor_within_1.1x_isam2_causal"] = sum(r["reanchor_over_isam2_causal"] <= 1.1
-                                                                      for r in six)
+        out["MRCLAM6_robots_no_reanchor_within_1.1x_isam2_causal"] = sum(r["no_reanchor_over_isam2_causal"] <= 1.1
+                                                                         for r in six)
     # the smoother against GTSAM's LM: ATE (where there is truth) and map within 1%, with GTSAM's
     # BetweenFactorPose2; and where not, with the smoother's own odometry residual (its objective exactly)
     out["runs_smoother_within_1pct_of_gtsam_lm"] = sum(
@@ -370,11 +370,11 @@ def summary(rows: list[dict]) -> dict:
         out[f"{ds}_robots_riekf_map_at_most_0.20m_without_exchanged_labels"] = sum(
             r.get("riekf_map_aligned_rmse_without_those_labels_m", r["riekf_map_aligned_rmse_m"]) <= 0.20 for r in sel)
         out[f"{ds}_robots_riekf_nis_per_dof_in_0.5_2"] = sum(0.5 <= r["riekf_nis_per_dof_mean"] <= 2 for r in sel)
-        out[f"{ds}_robots_reanchor_map_at_most_0.20m_without_exchanged_labels"] = sum(
-            r.get("reanchor_map_aligned_rmse_without_those_labels_m", r["reanchor_map_aligned_rmse_m"]) <= 0.20
+        out[f"{ds}_robots_no_reanchor_map_at_most_0.20m_without_exchanged_labels"] = sum(
+            r.get("no_reanchor_map_aligned_rmse_without_those_labels_m", r["no_reanchor_map_aligned_rmse_m"]) <= 0.20
             for r in sel)
-        out[f"{ds}_robots_reanchor_nis_per_dof_in_0.5_2"] = sum(0.5 <= r["reanchor_nis_per_dof_mean"] <= 2
-                                                                for r in sel)
+        out[f"{ds}_robots_no_reanchor_nis_per_dof_in_0.5_2"] = sum(0.5 <= r["no_reanchor_nis_per_dof_mean"] <= 2
+                                                                   for r in sel)
     return out
 
 

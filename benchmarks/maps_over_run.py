@@ -13,7 +13,7 @@ the README's tables). A run's final figure is that of ``benchmarks.datasets``; t
 maps on the way.
 
 Usage: python -m benchmarks.maps_over_run --json [--robots 1 2] [--validation 1 4 9]
-       [--fractions 0.2 0.4 0.6 0.8 1.0] [--reanchor-on-repair] [--datasets DIR]
+       [--fractions 0.2 0.4 0.6 0.8 1.0] [--no-reanchor-on-repair] [--datasets DIR]
 """
 
 import argparse
@@ -43,11 +43,13 @@ def map_error(estimated: dict, truth: dict) -> float | None:
 
 def maps_at_cuts(log: pathlib.Path, truth: dict, fractions: list[float], estimator: dict | None = None) -> dict:
     """The filter's and the causal smoother's map errors after each fraction of the log's inputs
-    (``estimator``: settings to change, e.g. ``{"reanchor_on_repair": True}``)."""
+    (``estimator``: settings to change, e.g. ``{"reanchor_on_repair": False}``), and whether the
+    filter re-anchored."""
     inputs = ReplayInputs(log, estimator=estimator)
     events = list(inputs.events)
     seqs = [decode(Header, data).seq for _, data in events]
-    out = {"fractions": fractions, "filter_map_m": [], "causal_smoother_map_m": [], "causal_smoother_converged": []}
+    out = {"reanchor_on_repair": inputs.scenario.estimator.reanchor_on_repair, "fractions": fractions,
+           "filter_map_m": [], "causal_smoother_map_m": [], "causal_smoother_converged": []}
     for fraction in fractions:
         cut = max(1, round(len(events) * fraction))
         inputs.events = events[:cut]
@@ -92,8 +94,9 @@ def main():
     ap.add_argument("--robots", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     ap.add_argument("--validation", type=int, nargs="+", default=[1, 4, 9])
     ap.add_argument("--fractions", type=float, nargs="+", default=[0.2, 0.4, 0.6, 0.8, 1.0])
-    ap.add_argument("--reanchor-on-repair", action="store_true",
-                    help="the filter with estimator.reanchor_on_repair (README, Estimators)")
+    ap.add_argument("--reanchor-on-repair", action=argparse.BooleanOptionalAction, default=None,
+                    help="the filter with estimator.reanchor_on_repair or without (default: the import's, on; "
+                         "README, Estimators)")
     args = ap.parse_args()
     if not all(0.0 < f <= 1.0 for f in args.fractions):
         ap.error("--fractions: each in (0, 1]")
@@ -113,9 +116,8 @@ def main():
                 if dataset == 1:
                     truth = {i: xy for i, xy in truth.items() if i not in EXCHANGED_IN_DATASET_1}
                 row = {"dataset": f"MRCLAM{dataset}", "robot": robot, "calibration": f"MRCLAM6 robot {robot}",
-                       "reanchor_on_repair": args.reanchor_on_repair,
-                       **maps_at_cuts(log, truth, args.fractions,
-                                      {"reanchor_on_repair": True} if args.reanchor_on_repair else None)}
+                       **maps_at_cuts(log, truth, args.fractions, None if args.reanchor_on_repair is None
+                                      else {"reanchor_on_repair": args.reanchor_on_repair})}
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     print(json.dumps(summary(rows)), flush=True)

@@ -252,6 +252,7 @@ def test_calibrate_writes_a_reviewable_file_that_import_applies_exactly(tmp_path
     imported = parse_scenario(import_mrclam(MRCLAM, 1, calibration=cal).scenario_toml).estimator
     o = cal.odometry
     assert imported.odometry_noise_windows == [(w, v / o.v_std, om / o.omega_std) for w, v, om in windows]
+    assert imported.reanchor_on_repair  # re-anchored on the causal solve after each repair (README)
     # the file applied to the run it was fitted on gives the in-sample import, message for message
     applied = import_mrclam(MRCLAM, 1, calibration=cal)
     in_sample = import_mrclam(MRCLAM, 1, self_calibrate=True)

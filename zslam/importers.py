@@ -433,6 +433,9 @@ def noise_window_ratios(o: OdometryCalibration) -> list[tuple[float, float, floa
 
 
 def _scenario_toml(name: str, start, cal: dict, gate_prob: float = 0.999, noise_windows=()) -> str:
+    """An MRCLAM import's scenario. Its estimator re-anchors on the causal solve after each repair
+    (estimator.reanchor_on_repair): on the validation runs its map is over 0.2 m at 1 of 75 cuts
+    through the runs against 8 without, and every final map is within 0.2 m (README, Estimators)."""
     return f"""# written by zslam import: estimator settings for this dataset
 name = "{name}"
 
@@ -448,6 +451,7 @@ initial_pose_std = [0.01, 0.01, 0.01]
 gate_prob = {gate_prob!r}
 turn_bias_std = {MRCLAM_TURN_BIAS_STD!r}
 odometry_noise_windows = {toml_value(list(noise_windows))}
+reanchor_on_repair = true
 """
 
 
