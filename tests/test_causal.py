@@ -75,47 +75,14 @@ def test_reanchor_refuses_what_is_not_a_finite_pose_map_and_covariance(bad):
     np.testing.assert_array_equal(ekf.cov, cov)
 
 
-def test_a_nearly_linear_run_is_handed_back_its_own_estimate():
-    """The solve is fed the filter's own controls, sightings and noise, node by node: on a nearly
-    linear problem its answer is the filter's posterior, so re-anchoring changes the pose and
-    the map by a few hundredths of a sigma and the covariance by under 1%."""
-    rng = np.random.default_rng(5)
-    v_std, w_std, r_std, b_std, q = 1e-3, 1e-3, 1e-3, 1e-4, (2e-3, 2e-3, 1e-3)
-    controls, rows, _, _ = simulated_run(rng, 120, 0.1, v_std, w_std, r_std, b_std)
-    cfg = FilterConfig(v_std=v_std, omega_std=w_std, range_std=r_std, bearing_std=b_std, pose_noise_std=q)
-    ekf = EkfSlam(cfg)
-    solve = CausalSolve((0.0, 0.0, 0.0), cfg.initial_pose_std, q, cfg.gate_prob)
-    by_node = {}
-    for node, lid, r, b in rows:
-        by_node.setdefault(node, []).append(Observation(r, b, int(lid)))
-    for k in range(len(controls.v)):
-        ekf.predict(controls.v[k], controls.omega[k], controls.dt[k])
-        solve.odometry(controls.v[k], controls.omega[k], controls.dt[k], v_std, w_std, ekf.pose)
-        if k + 1 in by_node:
-            res = ekf.update(by_node[k + 1])
-            solve.scan(by_node[k + 1], r_std ** 2, b_std ** 2, res.accepted + res.new_landmarks)
-    before_pose, before_cov = ekf.pose.copy(), ekf.cov
-    before = {lid: ekf.landmark(lid) for lid in ekf.landmark_ids}
-    res = solve.solve_into(ekf)
-    assert res is not None and res.converged and not res.outliers.any()
-
-    def apart(a, b, cov):
-        d = a - b
-        return math.sqrt(d @ np.linalg.solve(cov, d))
-
-    assert apart(ekf.pose, before_pose, before_cov[:3, :3]) < 0.02
-    for lid, (mean, cov) in before.items():
-        assert apart(ekf.landmark(lid)[0], mean, cov) < 0.02
-    np.testing.assert_allclose(ekf.cov, before_cov, rtol=0.01, atol=1e-3 * np.abs(before_cov).max())
-
-
-def _fed_run(seed: int, steps: int):
-    """A seeded noisy run fed to a filter and a causal solve side by side (what the estimator
-    does): the filter, the solve, and a function that feeds the next ``k`` steps."""
-    v_std, w_std, r_std, b_std = 0.05, 0.02, 0.1, 0.02
+def _fed_run(seed: int, steps: int, v_std=0.05, w_std=0.02, r_std=0.1, b_std=0.02, pose_noise_std=None):
+    """A seeded run fed to a filter and a causal solve side by side, node by node (what the
+    estimator does): the filter, the solve, and a function that feeds the next ``k`` steps."""
     controls, rows, _, _ = simulated_run(np.random.default_rng(seed), steps, 0.1, v_std, w_std, r_std, b_std)
-    cfg = FilterConfig(v_std=v_std, omega_std=w_std, range_std=r_std, bearing_std=b_std)
-    ekf, solve = EkfSlam(cfg), CausalSolve((0.0, 0.0, 0.0), cfg.initial_pose_std, None, cfg.gate_prob)
+    cfg = FilterConfig(v_std=v_std, omega_std=w_std, range_std=r_std, bearing_std=b_std,
+                       pose_noise_std=pose_noise_std)
+    ekf = EkfSlam(cfg)
+    solve = CausalSolve((0.0, 0.0, 0.0), cfg.initial_pose_std, pose_noise_std, cfg.gate_prob)
     by_node, done = {}, [0]
     for node, lid, r, b in rows:
         by_node.setdefault(node, []).append(Observation(r, b, int(lid)))
@@ -130,6 +97,27 @@ def _fed_run(seed: int, steps: int):
         done[0] += k
 
     return ekf, solve, feed
+
+
+def test_a_nearly_linear_run_is_handed_back_its_own_estimate():
+    """The solve is fed the filter's own controls, sightings and noise, node by node: on a nearly
+    linear problem its answer is the filter's posterior, so re-anchoring changes the pose and
+    the map by a few hundredths of a sigma and the covariance by under 1%."""
+    ekf, solve, feed = _fed_run(5, 120, 1e-3, 1e-3, 1e-3, 1e-4, pose_noise_std=(2e-3, 2e-3, 1e-3))
+    feed(120)
+    before_pose, before_cov = ekf.pose.copy(), ekf.cov
+    before = {lid: ekf.landmark(lid) for lid in ekf.landmark_ids}
+    res = solve.solve_into(ekf)
+    assert res is not None and res.converged and not res.outliers.any()
+
+    def apart(a, b, cov):
+        d = a - b
+        return math.sqrt(d @ np.linalg.solve(cov, d))
+
+    assert apart(ekf.pose, before_pose, before_cov[:3, :3]) < 0.02
+    for lid, (mean, cov) in before.items():
+        assert apart(ekf.landmark(lid)[0], mean, cov) < 0.02
+    np.testing.assert_allclose(ekf.cov, before_cov, rtol=0.01, atol=1e-3 * np.abs(before_cov).max())
 
 
 def test_each_solve_starts_from_the_last_one():
