@@ -26,7 +26,7 @@ class CausalSolve:
         self.pose_noise_std = pose_noise_std
         self.gate_prob = gate_prob
         self._controls: list[tuple[float, float, float, float, float]] = []  # v, omega, dt and their stds
-        self._poses: list[tuple[float, float, float]] = [self.initial_pose]  # the filter's, one per node
+        self._poses: list = [self.initial_pose]  # (x, y, theta) per node: the last solve's, then the filter's
         self._sightings: list[tuple[int, int, float, float, float, float]] = []  # node, id, r, b, r_std, b_std
         self._trusted: list[bool] = []  # the filter fused it (or mapped its landmark from it)
 
@@ -65,5 +65,5 @@ class CausalSolve:
                      np.array(self._poses), {i: mapped[i] for i in sorted(set(ids.tolist()))},
                      self.pose_noise_std, self.gate_prob, np.array([t for _, t in rows]))
         ekf.reanchor(res.poses[-1], res.landmark_ids, res.landmarks, res.end_cov)
-        self._poses = [tuple(p) for p in res.poses.tolist()]  # the next solve starts from this one
+        self._poses = res.poses.tolist()  # the next solve starts from this one
         return res
