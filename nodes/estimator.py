@@ -487,18 +487,19 @@ class EstimatorLogic:
             obs.append(Observation(o.range, o.bearing, o.landmark_id, o.range_std, o.bearing_std))
         res = self.filter.update(obs, msg.range_std, msg.bearing_std)
         if self.upkeep is not None:
+            r_std = cfg.range_std if msg.range_std is None else msg.range_std
+            b_std = cfg.bearing_std if msg.bearing_std is None else msg.bearing_std
+            variances = (r_std * r_std, b_std * b_std)
             repairs = self.remapped + self.relocalised
-            self._keep_map(msg, obs, res)
+            self._keep_map(msg, obs, res, *variances)
             if self.causal is not None:
-                self._reanchor(msg, obs, res, self.remapped + self.relocalised > repairs)
+                self._reanchor(msg, obs, res, *variances, self.remapped + self.relocalised > repairs)
         rejected = set(res.rejected)
         return res, [None if a in rejected else a for a in assoc], 0
 
-    def _keep_map(self, msg, obs, res) -> None:
+    def _keep_map(self, msg, obs, res, r_var: float, b_var: float) -> None:
         """Known association: re-map landmarks rejected scan after scan, or relocalise a lost robot."""
-        r_std = self.cfg.range_std if msg.range_std is None else msg.range_std
-        b_std = self.cfg.bearing_std if msg.bearing_std is None else msg.bearing_std
-        done = self.upkeep.after_scan(self.filter, obs, res, r_std * r_std, b_std * b_std)
+        done = self.upkeep.after_scan(self.filter, obs, res, r_var, b_var)
         after = self.upkeep.streaks.after
         for lid in done.remapped:
             self.remapped += 1
@@ -523,11 +524,9 @@ class EstimatorLogic:
             self.causal.odometry(msg.v, msg.omega, msg.dt, cfg.v_std if msg.v_std is None else msg.v_std,
                                  cfg.omega_std if msg.omega_std is None else msg.omega_std, self.ekf.pose)
 
-    def _reanchor(self, msg, obs, res, repaired: bool) -> None:
+    def _reanchor(self, msg, obs, res, r_var: float, b_var: float, repaired: bool) -> None:
         """Record the scan for the causal solve; after a repair, re-anchor the filter on it."""
-        r_std = self.cfg.range_std if msg.range_std is None else msg.range_std
-        b_std = self.cfg.bearing_std if msg.bearing_std is None else msg.bearing_std
-        self.causal.scan(obs, r_std * r_std, b_std * b_std, res.accepted + res.new_landmarks)
+        self.causal.scan(obs, r_var, b_var, res.accepted + res.new_landmarks)
         if not repaired:
             return
         try:
