@@ -156,11 +156,12 @@ def lost_robot_run(seed: int, config, remap_after: int, window: int, reanchor: b
     for k, (v, w, dt, scan, truth) in enumerate(run):
         ekf.predict(v, w, dt)
         upkeep.odometry(v, w, dt)
+        if solve is not None:  # the predicted pose, as the estimator records it
+            solve.odometry(v, w, dt, cfg.v_std, cfg.omega_std, ekf.pose)
         obs = [Observation(r, b, lid) for r, b, lid, _ in scan]
         res = ekf.update(obs)
         done = upkeep.after_scan(ekf, obs, res, r_var, b_var)
         if solve is not None:
-            solve.odometry(v, w, dt, cfg.v_std, cfg.omega_std, ekf.pose)
             solve.scan(obs, r_var, b_var, res.accepted + res.new_landmarks)
             if done.remapped or done.fix is not None:
                 solve.solve_into(ekf)
